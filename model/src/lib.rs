@@ -1,0 +1,9 @@
+//! MVSA-Net code shared by training and serving: the ONNX Runtime loader and ONNX fixtures.
+
+pub mod onnx_writer;
+pub mod runtime;
+
+pub use runtime::{
+    LookupEnv, Optimization, RuntimeError, SessionOptions, environment, locate, locate_with,
+    open_session,
+};
