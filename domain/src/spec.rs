@@ -46,7 +46,9 @@ pub enum SpecError {
     },
     #[error("state id needs {expected} class indices (one per state variable), got {got}")]
     StateArity { expected: usize, got: usize },
-    #[error("class index {index} of state variable {var:?} is out of range (it has {classes} classes)")]
+    #[error(
+        "class index {index} of state variable {var:?} is out of range (it has {classes} classes)"
+    )]
     ClassIndex {
         var: String,
         index: usize,
@@ -203,7 +205,10 @@ impl DomainSpec {
         unique("state variable", self.state.iter().map(|s| s.name.as_str()))?;
         for s in &self.state {
             check_name("state variable name", &s.name)?;
-            non_empty(&format!("classes of state variable {:?}", s.name), s.classes.len())?;
+            non_empty(
+                &format!("classes of state variable {:?}", s.name),
+                s.classes.len(),
+            )?;
             for c in &s.classes {
                 check_name(&format!("class of state variable {:?}", s.name), c)?;
             }
@@ -216,7 +221,10 @@ impl DomainSpec {
         for c in &self.action.classes {
             check_name("action class", c)?;
         }
-        unique("action class", self.action.classes.iter().map(String::as_str))?;
+        unique(
+            "action class",
+            self.action.classes.iter().map(String::as_str),
+        )?;
         non_empty("experts", self.experts.names.len())?;
         for e in &self.experts.names {
             check_id("expert name", e)?;
@@ -362,7 +370,10 @@ pub fn check_id(what: &str, id: &str) -> Result<(), SpecError> {
             reason: "longer than 64 bytes",
         });
     }
-    if id.chars().any(|c| matches!(c, '/' | '*' | '$' | '?' | '#' | '\\')) {
+    if id
+        .chars()
+        .any(|c| matches!(c, '/' | '*' | '$' | '?' | '#' | '\\'))
+    {
         return Err(SpecError::BadId {
             what: what.into(),
             id: id.into(),
@@ -416,7 +427,10 @@ mod tests {
         }
         assert!(matches!(
             spec.state_id(&[0, 0]),
-            Err(SpecError::StateArity { expected: 3, got: 2 })
+            Err(SpecError::StateArity {
+                expected: 3,
+                got: 2
+            })
         ));
         assert!(matches!(
             spec.state_id(&[4, 0, 0]),
@@ -458,22 +472,46 @@ mod tests {
     #[test]
     fn validation_errors_are_typed_and_say_what() {
         let e = edit(|s| s.window = 0);
-        assert!(matches!(e, SpecError::OutOfRange { field: "window", .. }));
+        assert!(matches!(
+            e,
+            SpecError::OutOfRange {
+                field: "window",
+                ..
+            }
+        ));
         let e = edit(|s| s.frame_rate_hz = 0.0);
-        assert!(matches!(e, SpecError::OutOfRange { field: "frame_rate_hz", .. }));
+        assert!(matches!(
+            e,
+            SpecError::OutOfRange {
+                field: "frame_rate_hz",
+                ..
+            }
+        ));
         let e = edit(|s| s.frame_rate_hz = f64::NAN);
-        assert!(matches!(e, SpecError::OutOfRange { field: "frame_rate_hz", .. }));
+        assert!(matches!(
+            e,
+            SpecError::OutOfRange {
+                field: "frame_rate_hz",
+                ..
+            }
+        ));
         let e = edit(|s| s.input.width = 0);
         assert!(matches!(e, SpecError::OutOfRange { field: "input", .. }));
         let e = edit(|s| s.depth_units_per_m = 0);
         assert!(matches!(e, SpecError::OutOfRange { .. }));
         let e = edit(|s| s.views[1].name = "front".into());
-        assert!(matches!(e, SpecError::Duplicate { ref name, .. } if name == "front"), "{e}");
+        assert!(
+            matches!(e, SpecError::Duplicate { ref name, .. } if name == "front"),
+            "{e}"
+        );
         let e = edit(|s| s.views[1].camera = "cam/1".into());
         assert!(matches!(e, SpecError::BadId { .. }), "{e}");
         for bad in ["a*b", "a$b", "a?b", "a#b", "a b", "a\tb", ""] {
             let e = edit(|s| s.views[0].camera = bad.into());
-            assert!(matches!(e, SpecError::BadId { .. } | SpecError::Empty { .. }), "{bad}: {e}");
+            assert!(
+                matches!(e, SpecError::BadId { .. } | SpecError::Empty { .. }),
+                "{bad}: {e}"
+            );
         }
         let e = edit(|s| s.experts.names[0] = "x".repeat(65));
         assert!(e.to_string().contains("64 bytes"), "{e}");
@@ -502,7 +540,10 @@ mod tests {
             Err(SpecError::Parse(_))
         ));
         let text = format!("{ONION_SORTING_TOML}\nsurprise = 1\n");
-        assert!(matches!(DomainSpec::from_toml_str(&text), Err(SpecError::Parse(_))));
+        assert!(matches!(
+            DomainSpec::from_toml_str(&text),
+            Err(SpecError::Parse(_))
+        ));
         let err = DomainSpec::from_path(Path::new("/nonexistent/spec.toml")).unwrap_err();
         assert!(err.to_string().ends_with("/nonexistent/spec.toml"), "{err}");
     }

@@ -1,5 +1,8 @@
-//! MVSA-Net code shared by training and serving: the ONNX Runtime loader and ONNX fixtures.
+//! MVSA-Net code shared by training and serving: the ONNX Runtime loader, the decision function,
+//! the model manifest and ONNX fixtures.
 
+pub mod decision;
+pub mod manifest;
 pub mod onnx_writer;
 pub mod runtime;
 

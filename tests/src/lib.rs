@@ -1,1 +1,192 @@
-//! placeholder
+//! Test support for MVSA's cross-process tests: an in-process Zenoh router on a unix socket or
+//! an ephemeral TCP port, client sessions with multicast scouting off, every await under a
+//! timeout, and teardown in a fixed order (clients, then the router).
+
+use std::future::Future;
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use mvsa_transport::{ZenohArgs, router_config};
+use zenoh::Session;
+
+/// The default bound on one await in a test.
+pub const STEP_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Awaits `fut`, failing with `what` if it takes longer than `limit`.
+pub async fn within<T>(limit: Duration, what: &str, fut: impl Future<Output = T>) -> Result<T> {
+    tokio::time::timeout(limit, fut)
+        .await
+        .map_err(|_| anyhow!("timed out after {limit:?}: {what}"))
+}
+
+/// Like [`within`] for fallible futures (zenoh's boxed errors included).
+pub async fn try_within<T, E: std::fmt::Display>(
+    limit: Duration,
+    what: &str,
+    fut: impl Future<Output = Result<T, E>>,
+) -> Result<T> {
+    within(limit, what, fut)
+        .await?
+        .map_err(|e| anyhow!("{what}: {e}"))
+}
+
+/// Polls `check` every 20 ms until it returns `Some`, for at most `limit`.
+pub async fn eventually<T>(
+    limit: Duration,
+    what: &str,
+    mut check: impl FnMut() -> Option<T>,
+) -> Result<T> {
+    within(limit, what, async {
+        loop {
+            if let Some(v) = check() {
+                return v;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await
+}
+
+/// Sets up `tracing` once for a test binary, honouring `RUST_LOG` (default: warnings).
+pub fn init_tracing() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_test_writer()
+        .try_init();
+}
+
+/// A port on 127.0.0.1 that was free a moment ago.
+pub fn free_tcp_port() -> Result<u16> {
+    let listener = TcpListener::bind("127.0.0.1:0").context("binding an ephemeral port")?;
+    Ok(listener.local_addr()?.port())
+}
+
+/// An in-process Zenoh router. Close it with [`TestRouter::close`] after its clients.
+pub struct TestRouter {
+    session: Option<Session>,
+    endpoint: String,
+    // Holds the socket's directory for the router's lifetime.
+    _dir: Option<tempfile::TempDir>,
+}
+
+impl std::fmt::Debug for TestRouter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TestRouter")
+            .field("endpoint", &self.endpoint)
+            .finish()
+    }
+}
+
+impl TestRouter {
+    /// A router on a unix socket in a fresh temporary directory: no port to collide on.
+    pub async fn start() -> Result<Self> {
+        let dir = tempfile::tempdir()?;
+        let endpoint = format!(
+            "unixsock-stream/{}",
+            dir.path().join("router.sock").display()
+        );
+        let session = open_router(&endpoint).await?;
+        Ok(Self {
+            session: Some(session),
+            endpoint,
+            _dir: Some(dir),
+        })
+    }
+
+    /// A router on an ephemeral TCP port of 127.0.0.1, for clients that only speak TCP.
+    pub async fn start_tcp() -> Result<Self> {
+        let mut last = None;
+        // Another process may take the port between probing and binding it: try a few.
+        for _ in 0..5 {
+            let endpoint = format!("tcp/127.0.0.1:{}", free_tcp_port()?);
+            match open_router(&endpoint).await {
+                Ok(session) => {
+                    return Ok(Self {
+                        session: Some(session),
+                        endpoint,
+                        _dir: None,
+                    });
+                }
+                Err(e) => last = Some(e),
+            }
+        }
+        Err(last.unwrap_or_else(|| anyhow!("no port found")))
+    }
+
+    /// A router on exactly `endpoint`, e.g. to restart one where clients expect it.
+    pub async fn start_at(endpoint: &str) -> Result<Self> {
+        Ok(Self {
+            session: Some(open_router(endpoint).await?),
+            endpoint: endpoint.to_owned(),
+            _dir: None,
+        })
+    }
+
+    pub fn endpoint(&self) -> &str {
+        &self.endpoint
+    }
+
+    /// Flags for a client of this router, as a binary under test would be given them.
+    pub fn client_args(&self) -> ZenohArgs {
+        ZenohArgs::client_of(&[self.endpoint.clone()])
+    }
+
+    /// A client session connected to this router.
+    pub async fn client(&self) -> Result<Session> {
+        let config = self.client_args().to_config()?;
+        try_within(STEP_TIMEOUT, "opening a client session", async {
+            zenoh::open(config).await.map_err(|e| anyhow!("{e}"))
+        })
+        .await
+    }
+
+    /// Closes the router. Close its clients first.
+    pub async fn close(mut self) -> Result<()> {
+        if let Some(session) = self.session.take() {
+            close_session(session).await?;
+        }
+        Ok(())
+    }
+
+    /// Stops the router but keeps its socket directory, so [`TestRouter::restart`] can listen
+    /// on the same endpoint again.
+    pub async fn stop(&mut self) -> Result<()> {
+        if let Some(session) = self.session.take() {
+            close_session(session).await?;
+        }
+        Ok(())
+    }
+
+    /// Starts the router again on the same endpoint after [`TestRouter::stop`].
+    pub async fn restart(&mut self) -> Result<()> {
+        if self.session.is_none() {
+            if let Some(path) = self.endpoint.strip_prefix("unixsock-stream/") {
+                // A closed router may leave its socket file behind.
+                let _ = std::fs::remove_file(PathBuf::from(path));
+            }
+            self.session = Some(open_router(&self.endpoint).await?);
+        }
+        Ok(())
+    }
+}
+
+/// Closes a session under the step timeout.
+pub async fn close_session(session: Session) -> Result<()> {
+    try_within(STEP_TIMEOUT, "closing a zenoh session", async {
+        session.close().await
+    })
+    .await
+}
+
+async fn open_router(endpoint: &str) -> Result<Session> {
+    let config = router_config(&[endpoint.to_owned()])?;
+    try_within(STEP_TIMEOUT, "opening the test router", async {
+        zenoh::open(config).await
+    })
+    .await
+    .with_context(|| format!("router on {endpoint}"))
+}

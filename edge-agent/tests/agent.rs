@@ -1,0 +1,313 @@
+//! The edge agent against a real Zenoh router on loopback.
+
+use std::collections::BTreeMap;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use clap::Parser as _;
+use mvsa_edge_agent::encode::decode_pixels;
+use mvsa_edge_agent::{Args, Config, Snapshot, run};
+use mvsa_proto::keys::CamPrefix;
+use mvsa_proto::{CameraId, DecodeLimits, Frame, decode_frame};
+use mvsa_sim::{World, WorldParams};
+use mvsa_tests::{
+    STEP_TIMEOUT, TestRouter, close_session, eventually, init_tracing, try_within, within,
+};
+use zenoh::sample::SampleKind;
+
+fn agent_args(router: &TestRouter, extra: &[&str]) -> Args {
+    let mut argv = vec![
+        "edge-agent",
+        "-m",
+        "client",
+        "-e",
+        router.endpoint(),
+        "--no-multicast-scouting",
+    ];
+    argv.extend_from_slice(extra);
+    Args::try_parse_from(argv).unwrap()
+}
+
+/// Collects decoded frames of every camera published through `router`.
+async fn collect_frames(
+    session: &zenoh::Session,
+) -> anyhow::Result<(zenoh::pubsub::Subscriber<()>, Arc<Mutex<Vec<Frame>>>)> {
+    let frames = Arc::new(Mutex::new(Vec::new()));
+    let sink = frames.clone();
+    let sub = session
+        .declare_subscriber(CamPrefix::default().all())
+        .callback(move |sample| {
+            let frame =
+                decode_frame(&sample.payload().to_bytes(), &DecodeLimits::default()).unwrap();
+            sink.lock().unwrap().push(frame);
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok((sub, frames))
+}
+
+/// Runs an in-process agent to completion (it stops after --max-frames).
+async fn run_agent(args: Args) -> anyhow::Result<Snapshot> {
+    let config = Config::from_args(&args)?;
+    Ok(within(
+        Duration::from_secs(60),
+        "agent run",
+        run(config, std::future::pending()),
+    )
+    .await??)
+}
+
+fn world(seed: u64, w: u32, h: u32) -> World {
+    World::from_name(
+        "onion_sorting",
+        seed,
+        WorldParams {
+            width: w,
+            height: h,
+            ..WorldParams::default()
+        },
+    )
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sim_frames_arrive_in_order_with_the_rendered_pixels() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let receiver = router.client().await?;
+    let (sub, frames) = collect_frames(&receiver).await?;
+    // Let the subscription reach the router before the agent's first frame.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    let summary = run_agent(agent_args(
+        &router,
+        &[
+            "--camera",
+            "side",
+            "--seed",
+            "5",
+            "--fps",
+            "20",
+            "--max-frames",
+            "60",
+            "--rgb-encoding",
+            "png",
+        ],
+    ))
+    .await?;
+    assert_eq!(summary.captured, 60);
+    // Give the last frames time to arrive.
+    eventually(STEP_TIMEOUT, "last frame", || {
+        (frames.lock().unwrap().len() as u64 >= summary.published.min(57)).then_some(())
+    })
+    .await?;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+
+    let frames = frames.lock().unwrap().clone();
+    assert!(
+        frames.len() as f64 >= 0.95 * summary.captured as f64,
+        "received {} of {} frames ({summary:?})",
+        frames.len(),
+        summary.captured
+    );
+    assert!(
+        frames
+            .windows(2)
+            .all(|w| w[0].seq < w[1].seq && w[0].capture_ns < w[1].capture_ns)
+    );
+    // Lossless PNG: every pixel is exactly what the simulator renders for the stamped instant.
+    let world = world(5, 160, 96);
+    let cam = world.camera_index("side")?;
+    let mut expected = world.new_frame();
+    for frame in frames.iter().step_by(7) {
+        assert_eq!(frame.camera.as_str(), "side");
+        world.render(cam, frame.capture_ns as i64, &mut expected)?;
+        assert_eq!(decode_pixels(frame)?, expected, "frame {}", frame.seq);
+    }
+
+    drop(sub);
+    close_session(receiver).await?;
+    router.close().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jpeg_frames_are_within_tolerance() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let receiver = router.client().await?;
+    let (sub, frames) = collect_frames(&receiver).await?;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let summary = run_agent(agent_args(
+        &router,
+        &[
+            "--camera",
+            "top",
+            "--fps",
+            "20",
+            "--max-frames",
+            "20",
+            "--jpeg-quality",
+            "90",
+        ],
+    ))
+    .await?;
+    eventually(STEP_TIMEOUT, "frames", || {
+        (frames.lock().unwrap().len() >= 19).then_some(())
+    })
+    .await?;
+
+    let world = world(1, 160, 96);
+    let cam = world.camera_index("top")?;
+    let mut expected = world.new_frame();
+    let frames = frames.lock().unwrap().clone();
+    assert!(frames.len() as u64 <= summary.published);
+    for frame in &frames {
+        world.render(cam, frame.capture_ns as i64, &mut expected)?;
+        let got = decode_pixels(frame)?;
+        assert_eq!(got.depth, expected.depth, "depth is lossless");
+        let mean_err = got
+            .rgb
+            .iter()
+            .zip(&expected.rgb)
+            .map(|(a, b)| f64::from(a.abs_diff(*b)))
+            .sum::<f64>()
+            / got.rgb.len() as f64;
+        assert!(
+            mean_err < 6.0,
+            "frame {}: mean abs rgb error {mean_err:.2}",
+            frame.seq
+        );
+    }
+    drop(sub);
+    close_session(receiver).await?;
+    router.close().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_flags_are_refused_with_their_name() {
+    let router = TestRouter::start().await.unwrap();
+    for (extra, flag) in [
+        (&["--camera", "a/b"][..], "--camera"),
+        (&["--camera", "nosuchcam"][..], "--camera"),
+        (
+            &["--camera", "front", "--domain", "nosuchdomain"][..],
+            "--domain",
+        ),
+        (&["--camera", "front", "--fps", "0"][..], "--fps"),
+        (
+            &["--camera", "front", "--degrade", "melt@1s"][..],
+            "--degrade",
+        ),
+        (
+            &["--camera", "front", "--source", "replay"][..],
+            "--dataset",
+        ),
+    ] {
+        let err = Config::from_args(&agent_args(&router, extra))
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with(flag), "{extra:?}: {err}");
+    }
+    router.close().await.unwrap();
+}
+
+struct Agent(Child);
+
+impl Agent {
+    fn spawn(router_endpoint: &str, camera: &str) -> Self {
+        let child = Command::new(env!("CARGO_BIN_EXE_edge-agent"))
+            .args([
+                "--camera",
+                camera,
+                "-m",
+                "client",
+                "-e",
+                router_endpoint,
+                "--no-multicast-scouting",
+            ])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap();
+        Self(child)
+    }
+}
+
+impl Drop for Agent {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn liveliness_follows_the_process_and_frames_survive_a_router_restart() -> anyhow::Result<()>
+{
+    init_tracing();
+    let mut router = TestRouter::start_tcp().await?;
+    let mut agent = Agent::spawn(router.endpoint(), "front");
+    let prefix = CamPrefix::default();
+    let camera = CameraId::new("front")?;
+
+    let watcher = router.client().await?;
+    let alive = watcher
+        .liveliness()
+        .declare_subscriber(prefix.all_liveliness())
+        .history(true)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let up = try_within(STEP_TIMEOUT, "token appears", alive.recv_async()).await?;
+    assert_eq!(
+        (up.kind(), prefix.parse_liveliness(up.key_expr().as_str())?),
+        (SampleKind::Put, camera.clone())
+    );
+    drop(alive);
+    close_session(watcher).await?;
+
+    // The router goes away and comes back on the same endpoint; the agent is not restarted.
+    router.stop().await?;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    router.restart().await?;
+    let receiver = router.client().await?;
+    let (sub, frames) = collect_frames(&receiver).await?;
+    eventually(
+        Duration::from_secs(30),
+        "frames after the router restart",
+        || (frames.lock().unwrap().len() >= 5).then_some(()),
+    )
+    .await?;
+    let seqs: BTreeMap<u64, ()> = frames.lock().unwrap().iter().map(|f| (f.seq, ())).collect();
+    assert!(seqs.len() >= 5);
+
+    // A killed host (no clean shutdown) loses its token within the session lease.
+    let alive = receiver
+        .liveliness()
+        .declare_subscriber(prefix.all_liveliness())
+        .history(true)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let up = try_within(STEP_TIMEOUT, "token after restart", alive.recv_async()).await?;
+    assert_eq!(up.kind(), SampleKind::Put);
+    agent.0.kill()?;
+    agent.0.wait()?;
+    let gone = try_within(
+        Duration::from_secs(20),
+        "token withdrawn after kill",
+        alive.recv_async(),
+    )
+    .await?;
+    assert_eq!(
+        (
+            gone.kind(),
+            prefix.parse_liveliness(gone.key_expr().as_str())?
+        ),
+        (SampleKind::Delete, camera)
+    );
+
+    drop(alive);
+    drop(sub);
+    close_session(receiver).await?;
+    router.close().await
+}

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# The whole MVSA test suite on a fresh machine: installs what it needs (ONNX Runtime from PyPI),
+# then checks formatting, the wire crate's dependency boundary and lints, and runs every test.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$root"
+
+step() { printf '\n== %s\n' "$*"; }
+
+step "setup: onnx runtime"
+bash scripts/setup-ort.sh
+
+step "format"
+cargo fmt --all --check
+
+step "proto has no async, zenoh or onnx runtime dependency"
+forbidden=$(cargo tree --locked -p mvsa-proto -e normal,build --prefix none \
+  | grep -E '^(tokio|zenoh|ort|ort-sys|async-std|mio) ' || true)
+if [ -n "$forbidden" ]; then
+  echo "error: mvsa-proto must stay free of these dependencies:"
+  echo "$forbidden"
+  exit 1
+fi
+echo "ok"
+
+step "clippy"
+cargo clippy --locked --workspace --all-targets -- -D warnings
+
+step "tests"
+if cargo nextest --version >/dev/null 2>&1; then
+  cargo nextest run --locked --workspace --no-fail-fast
+else
+  echo "(cargo-nextest not installed: using cargo test)"
+  cargo test --locked --workspace --no-fail-fast
+fi

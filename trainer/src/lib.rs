@@ -1,0 +1,7 @@
+//! Trains, evaluates and exports MVSA-Net (burn on the CPU) to the ONNX graphs and manifest the
+//! fusion server loads.
+
+pub mod arch;
+pub mod export;
+pub mod nets;
+pub mod run;

@@ -1,0 +1,493 @@
+//! The networks in burn: the state branch, the action branch (per-frame encoder and ConvGRU
+//! temporal head) and the classifier / gating MLPs, for MVSA-Net and its ablations.
+//!
+//! Every forward pass uses only operations `burn-onnx` 0.22 exports (Conv, BatchNorm, MaxPool,
+//! Linear, Relu, Sigmoid, Tanh, elementwise math, Slice, Concat, Reshape): LeakyReLU is written
+//! as `a*x + (1-a)*relu(x)`, the ConvGRU cell by hand, and the networks output logits; softmax,
+//! gating weights and argmax are `mvsa_model::decision`.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::activation::{relu, sigmoid, tanh};
+use burn::tensor::{Device, Tensor};
+
+use crate::arch::{Arch, ConvSpec, PoolSpec};
+
+/// How the views' outputs are combined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Fusion {
+    /// One classifier per view, weighted by a gating network (MVSA-Net).
+    Gated,
+    /// One classifier over the concatenated features of all views (the no-gating ablation, and
+    /// single-view SA-Net with one view).
+    Concat,
+}
+
+/// What to build: sizes from the domain, structure from the variant.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct NetConfig {
+    pub arch: Arch,
+    pub views: usize,
+    /// Classes of each state variable, in spec order.
+    pub state_classes: Vec<usize>,
+    pub action_classes: usize,
+    pub fusion: Fusion,
+    /// Whether the action branch sees the state features of frame t.
+    pub state_to_action: bool,
+}
+
+impl NetConfig {
+    /// Length of the logits' view axis: `views` with gating, 1 without.
+    pub fn logit_views(&self) -> usize {
+        match self.fusion {
+            Fusion::Gated => self.views,
+            Fusion::Concat => 1,
+        }
+    }
+
+    pub fn has_gating(&self) -> bool {
+        self.fusion == Fusion::Gated
+    }
+}
+
+fn leaky(x: Tensor<4>, slope: f64) -> Tensor<4> {
+    relu(x.clone()).mul_scalar(1.0 - slope) + x.mul_scalar(slope)
+}
+
+fn leaky2(x: Tensor<2>, slope: f64) -> Tensor<2> {
+    relu(x.clone()).mul_scalar(1.0 - slope) + x.mul_scalar(slope)
+}
+
+fn conv(spec: &ConvSpec, channels: [usize; 2], bias: bool, device: &Device) -> Conv2d {
+    let [ph, pw] = spec.padding;
+    Conv2dConfig::new(channels, spec.kernel)
+        .with_stride(spec.stride)
+        .with_padding(PaddingConfig2d::Explicit(ph, pw, ph, pw))
+        .with_bias(bias)
+        .init(device)
+}
+
+fn pool(spec: &PoolSpec) -> MaxPool2d {
+    MaxPool2dConfig::new(spec.kernel)
+        .with_strides(spec.stride)
+        .init()
+}
+
+/// Flattens `[b, c, h, w]` to `[b, c*h*w]`.
+fn flatten(x: Tensor<4>) -> Tensor<2> {
+    let [b, c, h, w] = x.dims();
+    x.reshape([b, c * h * w])
+}
+
+/// Two hidden layers (Linear, BatchNorm, LeakyReLU) and one linear head per output.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    fc1: Linear,
+    bn1: BatchNorm,
+    fc2: Linear,
+    bn2: BatchNorm,
+    heads: Vec<Linear>,
+    slope: f64,
+}
+
+impl Mlp {
+    pub fn new(input: usize, hidden: [usize; 2], outputs: &[usize], slope: f64, device: &Device) -> Self {
+        Self {
+            fc1: LinearConfig::new(input, hidden[0]).init(device),
+            bn1: BatchNormConfig::new(hidden[0]).init(device),
+            fc2: LinearConfig::new(hidden[0], hidden[1]).init(device),
+            bn2: BatchNormConfig::new(hidden[1]).init(device),
+            heads: outputs
+                .iter()
+                .map(|&n| LinearConfig::new(hidden[1], n).init(device))
+                .collect(),
+            slope,
+        }
+    }
+
+    /// Logits of every head, `[b, classes]` each.
+    pub fn forward(&self, x: Tensor<2>) -> Vec<Tensor<2>> {
+        let x = leaky2(self.bn1.forward(self.fc1.forward(x)), self.slope);
+        let x = leaky2(self.bn2.forward(self.fc2.forward(x)), self.slope);
+        self.heads.iter().map(|h| h.forward(x.clone())).collect()
+    }
+}
+
+/// The state branch of one view: five 3x9 convolutions, three pools, batch norm after conv 5.
+#[derive(Module, Debug)]
+pub struct StateBranch {
+    convs: Vec<Conv2d>,
+    pools: Vec<MaxPool2d>,
+    bn: BatchNorm,
+    slope: f64,
+}
+
+impl StateBranch {
+    pub fn new(arch: &Arch, device: &Device) -> Self {
+        let f = arch.filters;
+        let convs = arch
+            .state_convs
+            .iter()
+            .enumerate()
+            .map(|(i, spec)| conv(spec, [if i == 0 { arch.in_channels } else { f }, f], true, device))
+            .collect();
+        Self {
+            convs,
+            pools: arch.state_pools.iter().map(pool).collect(),
+            bn: BatchNormConfig::new(f).init(device),
+            slope: arch.leaky_slope,
+        }
+    }
+
+    /// `[b, in_channels, H, W]` -> flattened features `f_n`, `[b, state_features]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        let s = self.slope;
+        let x = self.pools[0].forward(leaky(self.convs[0].forward(x), s));
+        let x = leaky(self.convs[1].forward(x), s);
+        let x = self.pools[1].forward(leaky(self.convs[2].forward(x), s));
+        let x = leaky(self.convs[3].forward(x), s);
+        let x = self.bn.forward(self.convs[4].forward(x));
+        flatten(self.pools[2].forward(leaky(x, s)))
+    }
+}
+
+/// `mask[:, n]` as `[b, 1]`, to zero an absent view's features.
+fn view_column(mask: &Tensor<2>, n: usize) -> Tensor<2> {
+    mask.clone().narrow(1, n, 1)
+}
+
+/// Per-view `[b, classes]` logits stacked into `[b, views, classes]`.
+fn stack_views(per_view: Vec<Tensor<2>>) -> Tensor<3> {
+    let stacked: Vec<Tensor<3>> = per_view
+        .into_iter()
+        .map(|t| {
+            let [b, c] = t.dims();
+            t.reshape([b, 1, c])
+        })
+        .collect();
+    Tensor::cat(stacked, 1)
+}
+
+/// What the state network computes for a batch.
+#[derive(Debug, Clone)]
+pub struct StateOut {
+    /// `f_n` per view, `[b, state_features]`.
+    pub features: Vec<Tensor<2>>,
+    /// Per state variable, `[b, logit_views, classes]`.
+    pub logits: Vec<Tensor<3>>,
+    /// `[b, views]` with gating.
+    pub gating: Option<Tensor<2>>,
+}
+
+/// The state side: one branch per view, classifiers, gating.
+#[derive(Module, Debug)]
+pub struct StateNet {
+    branches: Vec<StateBranch>,
+    classifiers: Vec<Mlp>,
+    gating: Option<Mlp>,
+}
+
+impl StateNet {
+    pub fn new(cfg: &NetConfig, device: &Device) -> Self {
+        let arch = &cfg.arch;
+        let features = arch.shapes().map(|s| s.state_features).unwrap_or(0);
+        let branches = (0..cfg.views).map(|_| StateBranch::new(arch, device)).collect();
+        let (classifiers, gating) = match cfg.fusion {
+            Fusion::Gated => (
+                (0..cfg.views)
+                    .map(|_| Mlp::new(features, arch.hidden, &cfg.state_classes, arch.leaky_slope, device))
+                    .collect(),
+                Some(Mlp::new(features * cfg.views, arch.hidden, &[cfg.views], arch.leaky_slope, device)),
+            ),
+            Fusion::Concat => (
+                vec![Mlp::new(features * cfg.views, arch.hidden, &cfg.state_classes, arch.leaky_slope, device)],
+                None,
+            ),
+        };
+        Self {
+            branches,
+            classifiers,
+            gating,
+        }
+    }
+
+    /// `frames[n]`: `[b, in_channels, H, W]` of view n; `mask`: `[b, views]`, 1 present, 0 absent.
+    pub fn forward(&self, frames: Vec<Tensor<4>>, mask: Tensor<2>) -> StateOut {
+        let features: Vec<Tensor<2>> = self
+            .branches
+            .iter()
+            .zip(frames)
+            .map(|(branch, x)| branch.forward(x))
+            .collect();
+        let masked = || {
+            let cols: Vec<Tensor<2>> = features
+                .iter()
+                .enumerate()
+                .map(|(n, f)| f.clone() * view_column(&mask, n))
+                .collect();
+            Tensor::cat(cols, 1)
+        };
+        let (logits, gating) = match &self.gating {
+            Some(gating) => {
+                let per_view: Vec<Vec<Tensor<2>>> = self
+                    .classifiers
+                    .iter()
+                    .zip(&features)
+                    .map(|(c, f)| c.forward(f.clone()))
+                    .collect();
+                let vars = per_view.first().map(Vec::len).unwrap_or(0);
+                let logits = (0..vars)
+                    .map(|v| stack_views(per_view.iter().map(|heads| heads[v].clone()).collect()))
+                    .collect();
+                let g = gating.forward(masked()).into_iter().next();
+                (logits, g)
+            }
+            None => {
+                let heads = self.classifiers[0].forward(masked());
+                (heads.into_iter().map(|h| stack_views(vec![h])).collect(), None)
+            }
+        };
+        StateOut {
+            features,
+            logits,
+            gating,
+        }
+    }
+}
+
+/// The per-frame part of one view's action branch: two time-distributed 3x3/2 convolutions and
+/// a 4x4/3 max-pool. Run once per frame; its output is what the server caches.
+#[derive(Module, Debug)]
+pub struct FrameEncoder {
+    conv1: Conv2d,
+    conv2: Conv2d,
+    pool: MaxPool2d,
+    slope: f64,
+}
+
+impl FrameEncoder {
+    pub fn new(arch: &Arch, device: &Device) -> Self {
+        let f = arch.filters;
+        Self {
+            conv1: conv(&arch.action_convs[0], [arch.in_channels, f], true, device),
+            conv2: conv(&arch.action_convs[1], [f, f], true, device),
+            pool: pool(&arch.action_pool),
+            slope: arch.leaky_slope,
+        }
+    }
+
+    /// `[b, in_channels, H, W]` -> encoding `[b, filters, h, w]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let x = leaky(self.conv1.forward(x), self.slope);
+        let x = leaky(self.conv2.forward(x), self.slope);
+        self.pool.forward(x)
+    }
+}
+
+/// A convolutional GRU layer, as in the public SA-Net code: the input convolution carries the
+/// stride, the hidden convolution is 3x3 stride 1 padded; `r, z = sigmoid(Wx + Uh)`,
+/// `n = tanh(W_n x + r * (U_n h))`, `h' = z*h + (1-z)*n`, the hidden state starts at zero.
+#[derive(Module, Debug)]
+pub struct ConvGru {
+    input: Conv2d,
+    hidden: Conv2d,
+    channels: usize,
+}
+
+impl ConvGru {
+    pub fn new(spec: &ConvSpec, channels: usize, device: &Device) -> Self {
+        let hidden_spec = ConvSpec {
+            kernel: [3, 3],
+            stride: [1, 1],
+            padding: [1, 1],
+        };
+        Self {
+            input: conv(spec, [channels, 3 * channels], true, device),
+            hidden: conv(&hidden_spec, [channels, 3 * channels], true, device),
+            channels,
+        }
+    }
+
+    /// Runs over a sequence of `[b, c, h, w]` maps and returns every hidden state.
+    pub fn forward(&self, xs: Vec<Tensor<4>>) -> Vec<Tensor<4>> {
+        let c = self.channels;
+        let mut h: Option<Tensor<4>> = None;
+        let mut out = Vec::with_capacity(xs.len());
+        for x in xs {
+            let wx = self.input.forward(x);
+            let uh = match &h {
+                Some(h) => self.hidden.forward(h.clone()),
+                // U·0 is the bias alone; a zero map keeps the exported graph one shape.
+                None => self.hidden.forward(wx.zeros_like().narrow(1, 0, c)),
+            };
+            let r = sigmoid(wx.clone().narrow(1, 0, c) + uh.clone().narrow(1, 0, c));
+            let z = sigmoid(wx.clone().narrow(1, c, c) + uh.clone().narrow(1, c, c));
+            let n = tanh(wx.narrow(1, 2 * c, c) + r * uh.narrow(1, 2 * c, c));
+            let one_minus_z = z.clone().neg().add_scalar(1.0);
+            let next = match &h {
+                Some(h) => z * h.clone() + one_minus_z * n,
+                None => one_minus_z * n,
+            };
+            out.push(next.clone());
+            h = Some(next);
+        }
+        out
+    }
+}
+
+/// The temporal part of one view's action branch: two ConvGRU layers over the window's
+/// encodings, batch norm, flattened.
+#[derive(Module, Debug)]
+pub struct TemporalHead {
+    gru1: ConvGru,
+    gru2: ConvGru,
+    bn: BatchNorm,
+}
+
+impl TemporalHead {
+    pub fn new(arch: &Arch, device: &Device) -> Self {
+        Self {
+            gru1: ConvGru::new(&arch.gru_convs[0], arch.filters, device),
+            gru2: ConvGru::new(&arch.gru_convs[1], arch.filters, device),
+            bn: BatchNormConfig::new(arch.filters).init(device),
+        }
+    }
+
+    /// `encodings[k]`: frame `t-window+1+k`, `[b, c, h, w]` -> `[b, action_features]`.
+    pub fn forward(&self, encodings: Vec<Tensor<4>>) -> Tensor<2> {
+        let h1 = self.gru1.forward(encodings);
+        let h2 = self.gru2.forward(h1);
+        let last = h2.into_iter().last();
+        match last {
+            Some(h) => flatten(self.bn.forward(h)),
+            None => Tensor::zeros([0, 0], &self.bn.gamma.val().device()),
+        }
+    }
+}
+
+/// What the action head computes for a batch.
+#[derive(Debug, Clone)]
+pub struct ActionOut {
+    /// `[b, logit_views, action_classes]`.
+    pub logits: Tensor<3>,
+    /// `[b, views]` with gating.
+    pub gating: Option<Tensor<2>>,
+}
+
+/// The action side: per-view encoders and temporal heads, classifiers, gating.
+#[derive(Module, Debug)]
+pub struct ActionNet {
+    encoders: Vec<FrameEncoder>,
+    temporal: Vec<TemporalHead>,
+    classifiers: Vec<Mlp>,
+    gating: Option<Mlp>,
+    state_to_action: bool,
+}
+
+impl ActionNet {
+    pub fn new(cfg: &NetConfig, device: &Device) -> Self {
+        let arch = &cfg.arch;
+        let shapes = arch.shapes().ok();
+        let action = shapes.as_ref().map(|s| s.action_features).unwrap_or(0);
+        let state = shapes.as_ref().map(|s| s.state_features).unwrap_or(0);
+        let per_view = action + if cfg.state_to_action { state } else { 0 };
+        let slope = arch.leaky_slope;
+        let classes = [cfg.action_classes];
+        let (classifiers, gating) = match cfg.fusion {
+            Fusion::Gated => (
+                (0..cfg.views)
+                    .map(|_| Mlp::new(per_view, arch.hidden, &classes, slope, device))
+                    .collect(),
+                Some(Mlp::new(per_view * cfg.views, arch.hidden, &[cfg.views], slope, device)),
+            ),
+            Fusion::Concat => (
+                vec![Mlp::new(per_view * cfg.views, arch.hidden, &classes, slope, device)],
+                None,
+            ),
+        };
+        Self {
+            encoders: (0..cfg.views).map(|_| FrameEncoder::new(arch, device)).collect(),
+            temporal: (0..cfg.views).map(|_| TemporalHead::new(arch, device)).collect(),
+            classifiers,
+            gating,
+            state_to_action: cfg.state_to_action,
+        }
+    }
+
+    /// Encodes one frame per view.
+    pub fn encode(&self, frames: Vec<Tensor<4>>) -> Vec<Tensor<4>> {
+        self.encoders
+            .iter()
+            .zip(frames)
+            .map(|(e, x)| e.forward(x))
+            .collect()
+    }
+
+    /// `windows[n][k]`: encoding of view n at window position k, `[b, c, h, w]`;
+    /// `state_features[n]`: `f_n` of frame t (ignored without the state -> action connection);
+    /// `mask`: `[b, views]`.
+    pub fn head(
+        &self,
+        windows: Vec<Vec<Tensor<4>>>,
+        state_features: Vec<Tensor<2>>,
+        mask: Tensor<2>,
+    ) -> ActionOut {
+        let mut state_features = state_features.into_iter();
+        let per_view: Vec<Tensor<2>> = self
+            .temporal
+            .iter()
+            .zip(windows)
+            .map(|(t, w)| {
+                let a = t.forward(w);
+                match (self.state_to_action, state_features.next()) {
+                    (true, Some(f)) => Tensor::cat(vec![a, f], 1),
+                    _ => a,
+                }
+            })
+            .collect();
+        let masked = || {
+            let cols: Vec<Tensor<2>> = per_view
+                .iter()
+                .enumerate()
+                .map(|(n, f)| f.clone() * view_column(&mask, n))
+                .collect();
+            Tensor::cat(cols, 1)
+        };
+        match &self.gating {
+            Some(gating) => {
+                let logits = self
+                    .classifiers
+                    .iter()
+                    .zip(&per_view)
+                    .filter_map(|(c, f)| c.forward(f.clone()).into_iter().next())
+                    .collect();
+                ActionOut {
+                    logits: stack_views(logits),
+                    gating: gating.forward(masked()).into_iter().next(),
+                }
+            }
+            None => ActionOut {
+                logits: stack_views(self.classifiers[0].forward(masked())),
+                gating: None,
+            },
+        }
+    }
+}
+
+/// The whole network of one variant.
+#[derive(Module, Debug)]
+pub struct MvsaNet {
+    pub state: StateNet,
+    pub action: ActionNet,
+}
+
+impl MvsaNet {
+    pub fn new(cfg: &NetConfig, device: &Device) -> Self {
+        Self {
+            state: StateNet::new(cfg, device),
+            action: ActionNet::new(cfg, device),
+        }
+    }
+}

@@ -1,0 +1,76 @@
+//! Forward passes over contiguous runs of an episode and the fused negative log likelihood.
+//!
+//! A run of `L` consecutive frames per view yields `L - window + 1` samples (one per action
+//! window). Each frame is encoded once by the action encoder and the windows slide over the
+//! encodings, so the encoder costs one pass per frame instead of `window` passes per sample.
+
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Int, Tensor};
+
+use crate::nets::{ActionOut, MvsaNet, StateOut};
+
+/// Outputs for the windows of one run (or several runs concatenated along the batch axis).
+#[derive(Debug, Clone)]
+pub struct RunOut {
+    pub state: StateOut,
+    pub action: ActionOut,
+}
+
+/// `frames[n]`: `[L, C, H, W]` of view n, consecutive; `mask`: `[L - window + 1, views]` for
+/// the samples (frames `window-1..L`). Returns the outputs of those samples.
+pub fn forward_run(net: &MvsaNet, frames: Vec<Tensor<4>>, mask: Tensor<2>, window: usize) -> RunOut {
+    let len = frames.first().map(|f| f.dims()[0]).unwrap_or(0);
+    let samples = (len + 1).saturating_sub(window);
+    let encodings = net.action.encode(frames.clone());
+    let windows: Vec<Vec<Tensor<4>>> = encodings
+        .into_iter()
+        .map(|e| (0..window).map(|k| e.clone().narrow(0, k, samples)).collect())
+        .collect();
+    let latest: Vec<Tensor<4>> = frames
+        .into_iter()
+        .map(|f| f.narrow(0, window - 1, samples))
+        .collect();
+    let state = net.state.forward(latest, mask.clone());
+    let action = net.action.head(windows, state.features.clone(), mask);
+    RunOut { state, action }
+}
+
+/// Added to absent views' gating logits so their weight is zero in the loss; finite so the
+/// gradient stays defined.
+const ABSENT: f32 = -1.0e4;
+
+/// `-mean_b log sum_n w_n softmax(l_n)[y_b]`, the negative log likelihood of the fused output,
+/// with `w = softmax over present views of the gating logits` (as `mvsa_model::decision`).
+///
+/// `logits`: `[b, v, classes]`; `gating`: `[b, v]` or `None` when `v == 1`; `mask`: `[b, views]`;
+/// `targets`: `[b]`.
+pub fn fused_nll(
+    logits: Tensor<3>,
+    gating: Option<Tensor<2>>,
+    mask: Tensor<2>,
+    targets: Tensor<1, Int>,
+) -> Tensor<1> {
+    let [b, v, _] = logits.dims();
+    let index = targets.reshape([b, 1, 1]).repeat_dim(1, v);
+    let picked = log_softmax(logits, 2).gather(2, index).reshape([b, v]);
+    let joint = match gating {
+        Some(g) => {
+            let g = g + (mask.neg().add_scalar(1.0)).mul_scalar(ABSENT);
+            picked + log_softmax(g, 1)
+        }
+        None => picked,
+    };
+    let max = joint.clone().max_dim(1).detach();
+    let lse = (joint - max.clone()).exp().sum_dim(1).log() + max;
+    lse.neg().mean()
+}
+
+/// Mean per-view NLL over present views (an auxiliary term that keeps every view's classifier
+/// a usable expert on its own); `logits`: `[b, v, classes]` with `v == views`.
+pub fn per_view_nll(logits: Tensor<3>, mask: Tensor<2>, targets: Tensor<1, Int>) -> Tensor<1> {
+    let [b, v, _] = logits.dims();
+    let index = targets.reshape([b, 1, 1]).repeat_dim(1, v);
+    let picked = log_softmax(logits, 2).gather(2, index).reshape([b, v]);
+    let present = mask.clone().sum().add_scalar(1e-6);
+    (picked * mask).sum().neg() / present
+}
