@@ -344,11 +344,14 @@ pub enum Channel {
     Depth,
 }
 
-/// How a camera frame becomes a network input.
+/// How a camera frame becomes a network input ([`Preprocessing::apply`], used by the trainer
+/// and the server alike).
 ///
-/// `x_rgb = rgb_u8 * rgb_scale`; `x_depth = clamp(depth_raw * depth_scale, 0, depth_clip_m)`
-/// with `depth_scale = 1 / depth_units_per_m` (metres) and 0 meaning no return. Frames are
-/// resized to `height x width` (nearest neighbour) and laid out NCHW in `channels` order.
+/// `x_rgb = rgb_u8 * rgb_scale`; `x_depth = min(depth_m, depth_clip_m) / depth_clip_m` where
+/// `depth_m = depth_raw * depth_scale`, `depth_scale = 1 / depth_units_per_m` of the domain (a
+/// frame that carries other units is converted with its own), and 0 (no return) stays 0. Frames
+/// are resized to `height x width` (nearest neighbour, pixel centres) and laid out CHW in
+/// `channels` order.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Preprocessing {
@@ -378,6 +381,63 @@ impl Preprocessing {
             rgb_scale: 1.0 / 255.0,
             depth_scale: 1.0 / spec.depth_units_per_m as f32,
             depth_clip_m,
+        }
+    }
+}
+
+impl Preprocessing {
+    /// Values per frame: `channels * height * width`.
+    pub fn frame_len(&self) -> usize {
+        self.channels.len() * self.height as usize * self.width as usize
+    }
+
+    /// Writes one frame's network input (CHW) into `out` (`frame_len()` values). A frame with
+    /// no pixels or inconsistent buffers gives zeros, as for an absent view.
+    pub fn apply(&self, frame: &mvsa_domain::RgbdFrame, out: &mut [f32]) {
+        out.fill(0.0);
+        let (sw, sh) = (frame.width as usize, frame.height as usize);
+        let (dw, dh) = (self.width as usize, self.height as usize);
+        let n = sw * sh;
+        if n == 0
+            || frame.rgb.len() != n * 3
+            || frame.depth.len() != n
+            || out.len() != self.frame_len()
+        {
+            return;
+        }
+        let plane = dw * dh;
+        let metres_per_unit = if frame.depth_units_per_m > 0 {
+            1.0 / frame.depth_units_per_m as f32
+        } else {
+            self.depth_scale
+        };
+        let clip = if self.depth_clip_m > 0.0 {
+            self.depth_clip_m
+        } else {
+            f32::INFINITY
+        };
+        for y in 0..dh {
+            let sy = ((2 * y + 1) * sh / (2 * dh)).min(sh - 1);
+            for x in 0..dw {
+                let sx = ((2 * x + 1) * sw / (2 * dw)).min(sw - 1);
+                let si = sy * sw + sx;
+                let di = y * dw + x;
+                for (c, ch) in self.channels.iter().enumerate() {
+                    out[c * plane + di] = match ch {
+                        Channel::R => f32::from(frame.rgb[si * 3]) * self.rgb_scale,
+                        Channel::G => f32::from(frame.rgb[si * 3 + 1]) * self.rgb_scale,
+                        Channel::B => f32::from(frame.rgb[si * 3 + 2]) * self.rgb_scale,
+                        Channel::Depth => {
+                            let m = f32::from(frame.depth[si]) * metres_per_unit;
+                            if clip.is_finite() {
+                                m.min(clip) / clip
+                            } else {
+                                m
+                            }
+                        }
+                    };
+                }
+            }
         }
     }
 }
@@ -888,5 +948,38 @@ mod tests {
             differences[1].contains("outputs are [y], the manifest says [logits]"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn preprocessing_scales_resizes_and_clips() {
+        let spec = spec();
+        let mut p = Preprocessing::for_spec(&spec, true, 2.0);
+        p.height = 2;
+        p.width = 2;
+        let mut frame = mvsa_domain::RgbdFrame::new(4, 4, 1000);
+        // Top-left quadrant: white, 1 m; bottom-right: depth 5 m (clipped to 2 m).
+        for (y, x) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+            let i = y * 4 + x;
+            frame.rgb[i * 3..i * 3 + 3].copy_from_slice(&[255, 255, 255]);
+            frame.depth[i] = 1000;
+        }
+        for (y, x) in [(2, 2), (2, 3), (3, 2), (3, 3)] {
+            frame.depth[y * 4 + x] = 5000;
+        }
+        let mut out = vec![9.0; p.frame_len()];
+        p.apply(&frame, &mut out);
+        // Planes R, G, B, D; pixel order (0,0), (0,1), (1,0), (1,1).
+        assert_eq!(&out[0..4], &[1.0, 0.0, 0.0, 0.0]);
+        assert_eq!(&out[12..16], &[0.5, 0.0, 0.0, 1.0]);
+        // A frame in other depth units is converted with its own.
+        frame.depth_units_per_m = 5000;
+        p.apply(&frame, &mut out);
+        assert!((out[12] - 0.1).abs() < 1e-6 && (out[15] - 0.5).abs() < 1e-6);
+        // Inconsistent buffers give zeros rather than a panic.
+        frame.depth.pop();
+        p.apply(&frame, &mut out);
+        assert!(out.iter().all(|v| *v == 0.0));
+        let rgb_only = Preprocessing::for_spec(&spec, false, 2.0);
+        assert_eq!(rgb_only.channels.len(), 3);
     }
 }

@@ -45,7 +45,10 @@ fn main() {
                 let _ = world.render(i % cams, i as i64 * 100_000_000, &mut frame);
             }
             let wall = start.elapsed().as_secs_f64();
-            let cpu = cpu_seconds().zip(cpu0).map(|(b, a)| b - a).filter(|c| *c > 0.0);
+            let cpu = cpu_seconds()
+                .zip(cpu0)
+                .map(|(b, a)| b - a)
+                .filter(|c| *c > 0.0);
             let per_cpu = cpu.map_or("-".to_string(), |c| format!("{:.1}", n as f64 / c));
             println!(
                 "{domain:<14} {w}x{h}: {:7.1} frames/s wall, {per_cpu:>7} frames per CPU-second ({n} frames, cameras in turn)",

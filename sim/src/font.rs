@@ -92,7 +92,7 @@ mod tests {
         let (w, h) = (20u32, 9u32);
         let mut img = vec![0u8; (w * h * 3) as usize];
         draw_text(&mut img, w, h, 0, 0, "AB_cd%", [255, 255, 255]);
-        assert!(img.iter().any(|b| *b == 255));
+        assert!(img.contains(&255));
         // 'I' has a full-width top bar in columns 1..=3.
         let mut img = vec![0u8; (w * h * 3) as usize];
         draw_text(&mut img, w, h, 0, 0, "I", [9, 9, 9]);

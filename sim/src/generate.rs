@@ -122,12 +122,15 @@ pub fn episode_id(k: u64) -> String {
     format!("ep{k:06}")
 }
 
+/// What one camera gave at one step: (frame seq, capture time) if delivered, and its labels.
+pub type CameraOutcome = (Option<(u64, i64)>, Option<CameraLabels>);
+
 /// Turns world and camera labels into a dataset step record.
 pub fn step_record(
     world: &World,
     step: u64,
     labels: &Labels,
-    cams: &[(Option<(u64, i64)>, Option<CameraLabels>)],
+    cams: &[CameraOutcome],
 ) -> StepRecord {
     let spec = world.spec();
     let mut cameras = BTreeMap::new();

@@ -79,9 +79,7 @@ pub fn occluder_at(
     let local = t_s - slot * SLOT_S;
     let mut rng = Rng::new(&[seed, stream::OCCLUDER, camera as u64, slot as u64]);
     let max_dwell = SLOT_S - 2.0 * CROSS_S - 0.2;
-    let q = (rate * SLOT_S / (0.3 + CROSS_COVER_S))
-        .min(EVENT_PROB)
-        .max(0.0);
+    let q = (rate * SLOT_S / (0.3 + CROSS_COVER_S)).clamp(0.0, EVENT_PROB);
     let mean_dwell = (rate * SLOT_S / q - CROSS_COVER_S).clamp(0.3, max_dwell);
     let active = rng.chance(q);
     let dwell = (mean_dwell * rng.range(0.5, 1.5)).min(max_dwell);

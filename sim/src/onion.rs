@@ -35,8 +35,9 @@ const BIN_H: f32 = 0.5;
 const BODY_Y: f32 = -0.15;
 const HOME: Vec3 = v3(0.26, 0.02, 0.98);
 const FRONT: Vec3 = v3(0.03, 0.16, 1.33);
-/// Held onion centre relative to the hand centre (held at the fingertips, in front).
-const HOLD_OFFSET: Vec3 = v3(0.0, 0.065, -0.01);
+/// Held onion centre relative to the hand centre: below and to the left of the palm, so that
+/// neither hides the other from every view.
+const HOLD_OFFSET: Vec3 = v3(-0.04, 0.02, -0.065);
 /// Centre of the task, the point occluders hide from each camera.
 pub const TASK_CENTER: Vec3 = v3(0.1, 0.25, 1.05);
 
@@ -611,7 +612,7 @@ impl OnionEpisode {
         scene.sphere(hand, 0.05, glove, hand_id);
         scene.capsule(
             hand + v3(0.0, 0.02, 0.0),
-            hand + v3(0.0, 0.07, -0.03),
+            hand + HOLD_OFFSET * 0.6 + v3(0.0, 0.03, 0.0),
             0.022,
             glove,
             hand_id,

@@ -332,6 +332,8 @@ struct Prepared {
     k2: f32,
     m: Mat3,
     rect: [i32; 4],
+    /// Nearest possible z-depth of a hit (0 for planes).
+    zmin: f32,
     src: usize,
 }
 
@@ -350,6 +352,7 @@ const EMPTY_PREP: Prepared = Prepared {
     k2: 0.0,
     m: Mat3::IDENTITY,
     rect: [0; 4],
+    zmin: 0.0,
     src: 0,
 };
 
@@ -411,6 +414,7 @@ fn prepare(scene: &Scene, cam: &Camera, out: &mut [Prepared; MAX_PRIMS]) -> usiz
                 q.a = c;
                 q.r = r;
                 q.k0 = c.dot(c) - r * r;
+                q.zmin = c.z - r;
                 let rv = v3(r, r, r);
                 project_rect(cam, &aabb_corners(c - rv, c + rv))
             }
@@ -426,6 +430,7 @@ fn prepare(scene: &Scene, cam: &Camera, out: &mut [Prepared; MAX_PRIMS]) -> usiz
                 q.k0 = ba.dot(ba);
                 q.k1 = ba.dot(oa);
                 q.k2 = oa.dot(oa);
+                q.zmin = a.z.min(b.z) - r;
                 let rv = v3(r, r, r);
                 project_rect(cam, &aabb_corners(a.min(b) - rv, a.max(b) + rv))
             }
@@ -441,6 +446,7 @@ fn prepare(scene: &Scene, cam: &Camera, out: &mut [Prepared; MAX_PRIMS]) -> usiz
                 q.k1 = cc.y;
                 q.k2 = cc.z;
                 let corners = aabb_corners(-half, half).map(|l| cc + cam_from_local.mul_vec(l));
+                q.zmin = corners.iter().fold(f32::MAX, |m, p| m.min(p.z));
                 project_rect(cam, &corners)
             }
             Shape::Plane { p, n } => {
@@ -462,10 +468,15 @@ fn prepare(scene: &Scene, cam: &Camera, out: &mut [Prepared; MAX_PRIMS]) -> usiz
             n += 1;
         }
     }
+    // Front to back, planes last: a pixel skips primitives that cannot beat its nearest hit.
+    out[..n].sort_unstable_by(|a, b| {
+        let key = |q: &Prepared| if q.kind == P_PLANE { f32::MAX } else { q.zmin };
+        key(a).total_cmp(&key(b)).then(a.src.cmp(&b.src))
+    });
     n
 }
 
-#[inline]
+#[inline(always)]
 fn intersect(q: &Prepared, d: Vec3, dd: f32) -> Option<f32> {
     match q.kind {
         P_SPHERE => {
@@ -670,7 +681,12 @@ fn render_impl<const LABELS: bool>(
                     for &ci in cands {
                         let q = &prep[ci as usize];
                         let (xi, yi) = (x as i32, y as i32);
-                        if xi < q.rect[0] || xi >= q.rect[2] || yi < q.rect[1] || yi >= q.rect[3] {
+                        if xi < q.rect[0]
+                            || xi >= q.rect[2]
+                            || yi < q.rect[1]
+                            || yi >= q.rect[3]
+                            || (!LABELS && q.zmin >= best_t)
+                        {
                             continue;
                         }
                         if let Some(t) = intersect(q, d, dd) {

@@ -1,6 +1,8 @@
 //! The simulated world: every frame and label is a pure function of (domain, seed, params,
 //! camera, time), so separate processes rendering separate cameras see one consistent world.
 
+use std::sync::{Arc, Mutex};
+
 use mvsa_domain::{DomainSpec, RgbdFrame, SpecError};
 
 use crate::math::{Vec3, v3};
@@ -177,6 +179,18 @@ pub struct WorldParams {
     /// Holes on the far side of depth discontinuities.
     pub edge_hole_rate: f32,
     pub degradations: Vec<Degradation>,
+    /// Changes to the default camera rigs (pose, field of view, exposure), by camera id.
+    pub cameras: Vec<CameraOverride>,
+}
+
+/// Overrides of one camera's default pose and optics; `None` keeps the default.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CameraOverride {
+    pub camera: String,
+    pub position_m: Option<[f32; 3]>,
+    pub look_at_m: Option<[f32; 3]>,
+    pub hfov_deg: Option<f32>,
+    pub exposure: Option<f32>,
 }
 
 impl Default for WorldParams {
@@ -191,6 +205,7 @@ impl Default for WorldParams {
             hole_rate: 0.004,
             edge_hole_rate: 0.35,
             degradations: Vec::new(),
+            cameras: Vec::new(),
         }
     }
 }
@@ -336,6 +351,48 @@ pub struct World {
     episode_ns: i64,
     /// Degradations resolved to camera indices.
     degr: Vec<(usize, DegradationKind, DegradeFrom)>,
+    onion_cache: ScriptCache<OnionEpisode>,
+    robot_cache: ScriptCache<Vec<RobotScript>>,
+}
+
+/// One cached script: episode index and script.
+type CacheEntry<T> = (u64, Arc<T>);
+
+/// The last few episode scripts, so rendering frame after frame does not regenerate (and
+/// allocate) the script each time. Scripts are pure functions of (seed, episode): the cache
+/// changes nothing but speed.
+#[derive(Debug, Clone)]
+struct ScriptCache<T> {
+    entries: Arc<Mutex<Vec<CacheEntry<T>>>>,
+}
+
+impl<T> ScriptCache<T> {
+    const CAPACITY: usize = 4;
+
+    fn new() -> Self {
+        ScriptCache {
+            entries: Arc::new(Mutex::new(Vec::with_capacity(Self::CAPACITY))),
+        }
+    }
+
+    fn get(&self, k: u64, make: impl FnOnce() -> T) -> Arc<T> {
+        let mut entries = match self.entries.lock() {
+            Ok(g) => g,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        if let Some(pos) = entries.iter().position(|(key, _)| *key == k) {
+            let e = entries.remove(pos);
+            let v = Arc::clone(&e.1);
+            entries.push(e);
+            return v;
+        }
+        let v = Arc::new(make());
+        if entries.len() >= Self::CAPACITY {
+            entries.remove(0);
+        }
+        entries.push((k, Arc::clone(&v)));
+        v
+    }
 }
 
 fn check_compatible(spec: &DomainSpec, reference: &DomainSpec) -> Result<(), SimError> {
@@ -418,8 +475,13 @@ impl World {
                    target: Vec3,
                    dist: f32,
                    kinds: Vec<OccluderKind>| {
+            let o = params.cameras.iter().find(|o| o.camera == names[i]);
+            let v = |a: [f32; 3]| v3(a[0], a[1], a[2]);
+            let pos = o.and_then(|o| o.position_m).map_or(pos, v);
+            let at = o.and_then(|o| o.look_at_m).map_or(at, v);
+            let hfov = o.and_then(|o| o.hfov_deg).unwrap_or(hfov);
             let mut camera = Camera::look_at(pos, at, hfov, w, h);
-            camera.exposure = exposure;
+            camera.exposure = o.and_then(|o| o.exposure).unwrap_or(exposure);
             camera.max_range_m = 12.0;
             CameraRig {
                 name: names[i].clone(),
@@ -478,8 +540,8 @@ impl World {
                 rig(
                     1,
                     v3(11.8, 0.2, 0.6),
-                    v3(8.8, 3.2, 0.3),
-                    88.0,
+                    v3(9.34, 1.92, 0.3),
+                    70.0,
                     1.0,
                     v3(9.5, 1.5, 0.3),
                     1.3,
@@ -487,6 +549,26 @@ impl World {
                 ),
             ],
         };
+        for o in &params.cameras {
+            if !names.contains(&o.camera) {
+                return Err(SimError::UnknownCamera {
+                    name: o.camera.clone(),
+                    known: names.join(", "),
+                });
+            }
+            let bad_hfov = o.hfov_deg.is_some_and(|f| !(1.0..=170.0).contains(&f));
+            let bad_exp = o.exposure.is_some_and(|e| !(e.is_finite() && e > 0.0));
+            let same = o.position_m.is_some() && o.position_m == o.look_at_m;
+            if bad_hfov || bad_exp || same {
+                return Err(SimError::Param {
+                    name: "cameras",
+                    reason: format!(
+                        "camera {:?}: hfov must be 1..=170 degrees, exposure > 0, look_at away from position",
+                        o.camera
+                    ),
+                });
+            }
+        }
         let mut degr = Vec::new();
         for d in &params.degradations {
             let index = names.iter().position(|n| *n == d.camera).ok_or_else(|| {
@@ -506,6 +588,8 @@ impl World {
             occlusion_rate,
             episode_ns: (episode_s * 1e9).round() as i64,
             degr,
+            onion_cache: ScriptCache::new(),
+            robot_cache: ScriptCache::new(),
         })
     }
 
@@ -645,14 +729,18 @@ impl World {
         opts
     }
 
-    fn onion_episode(&self, k: u64) -> OnionEpisode {
-        OnionEpisode::generate(self.seed, k, self.episode_ns as f64 * 1e-9)
+    fn onion_episode(&self, k: u64) -> Arc<OnionEpisode> {
+        self.onion_cache.get(k, || {
+            OnionEpisode::generate(self.seed, k, self.episode_ns as f64 * 1e-9)
+        })
     }
 
-    fn robot_scripts(&self, k: u64) -> Vec<RobotScript> {
-        (0..2)
-            .map(|r| RobotScript::generate(self.seed, k, r, self.episode_ns as f64 * 1e-9))
-            .collect()
+    fn robot_scripts(&self, k: u64) -> Arc<Vec<RobotScript>> {
+        self.robot_cache.get(k, || {
+            (0..2)
+                .map(|r| RobotScript::generate(self.seed, k, r, self.episode_ns as f64 * 1e-9))
+                .collect()
+        })
     }
 
     /// Ground truth at world time `t_ns` (no rendering).
@@ -909,6 +997,45 @@ mod tests {
         let w = World::from_name("patrol", 0, WorldParams::default()).unwrap();
         assert!(w.render(2, 0, &mut w.new_frame()).is_err());
     }
+
+    #[test]
+    fn camera_overrides_change_only_their_camera() {
+        let base = World::from_name("onion_sorting", 1, WorldParams::clean(64, 40)).unwrap();
+        let mut params = WorldParams::clean(64, 40);
+        params.cameras.push(CameraOverride {
+            camera: "top".into(),
+            position_m: Some([0.0, 0.3, 3.0]),
+            look_at_m: Some([0.0, 0.35, 0.8]),
+            hfov_deg: Some(40.0),
+            exposure: Some(1.5),
+        });
+        let moved = World::from_name("onion_sorting", 1, params.clone()).unwrap();
+        let cam = &moved.cameras()[2].camera;
+        assert_eq!(cam.position, v3(0.0, 0.3, 3.0));
+        assert!((cam.fx - 32.0 / 20f32.to_radians().tan()).abs() < 1e-3);
+        let (mut a, mut b) = (base.new_frame(), moved.new_frame());
+        for c in 0..2 {
+            base.render(c, SEC, &mut a).unwrap();
+            moved.render(c, SEC, &mut b).unwrap();
+            assert_eq!(a, b);
+        }
+        base.render(2, SEC, &mut a).unwrap();
+        moved.render(2, SEC, &mut b).unwrap();
+        assert_ne!(a, b);
+        params.cameras[0].camera = "roof".into();
+        assert!(matches!(
+            World::from_name("onion_sorting", 1, params.clone()),
+            Err(SimError::UnknownCamera { .. })
+        ));
+        params.cameras[0].camera = "top".into();
+        params.cameras[0].hfov_deg = Some(0.0);
+        assert!(matches!(
+            World::from_name("onion_sorting", 1, params),
+            Err(SimError::Param { .. })
+        ));
+    }
+
+    const SEC: i64 = 1_000_000_000;
 
     #[test]
     fn degradations_apply_from_their_time() {

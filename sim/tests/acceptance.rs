@@ -1,4 +1,6 @@
 //! Acceptance tests of issue 3: determinism, label consistency, occlusion, dataset round trip.
+// Helpers outside #[test] functions are not covered by clippy.toml's allow-unwrap-in-tests.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::Path;
 

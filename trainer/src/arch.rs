@@ -184,12 +184,22 @@ impl Arch {
         }
     }
 
-    fn conv(&self, spec: &ConvSpec, map: [usize; 2], stage: &'static str) -> Result<[usize; 2], ArchError> {
+    fn conv(
+        &self,
+        spec: &ConvSpec,
+        map: [usize; 2],
+        stage: &'static str,
+    ) -> Result<[usize; 2], ArchError> {
         spec.out(map)
             .ok_or_else(|| self.too_small(stage, spec.kernel[0].max(spec.kernel[1]), map))
     }
 
-    fn pool(&self, spec: &PoolSpec, map: [usize; 2], stage: &'static str) -> Result<[usize; 2], ArchError> {
+    fn pool(
+        &self,
+        spec: &PoolSpec,
+        map: [usize; 2],
+        stage: &'static str,
+    ) -> Result<[usize; 2], ArchError> {
         spec.out(map)
             .ok_or_else(|| self.too_small(stage, spec.kernel[0].max(spec.kernel[1]), map))
     }
@@ -216,7 +226,7 @@ impl Arch {
         let c = self.filters;
         let mut state_layers = Vec::new();
         let mut map = self.input;
-        let mut push = |name: &str, map: [usize; 2], layers: &mut Vec<(String, [usize; 3])>| {
+        let push = |name: &str, map: [usize; 2], layers: &mut Vec<(String, [usize; 3])>| {
             layers.push((name.to_owned(), [c, map[0], map[1]]));
         };
         let stages: [(&'static str, Option<usize>, Option<usize>); 8] = [

@@ -91,7 +91,10 @@ pub fn graph_io(cfg: &NetConfig, views: &[String], vars: &[String], batch: usize
 
     let mut state_out = features.clone();
     for (var, classes) in vars.iter().zip(&cfg.state_classes) {
-        state_out.push(TensorSpec::f32(format!("state_logits_{var}"), &[batch, lv, *classes]));
+        state_out.push(TensorSpec::f32(
+            format!("state_logits_{var}"),
+            &[batch, lv, *classes],
+        ));
     }
     if cfg.has_gating() {
         state_out.push(TensorSpec::f32("state_gating_logits", &[batch, nv]));
@@ -174,7 +177,10 @@ pub fn rename_io(
     }
     let mut map: HashMap<String, String> = HashMap::new();
     for (vi, new) in g.input.iter_mut().zip(inputs) {
-        map.insert(std::mem::replace(&mut vi.name, (*new).to_owned()), (*new).to_owned());
+        map.insert(
+            std::mem::replace(&mut vi.name, (*new).to_owned()),
+            (*new).to_owned(),
+        );
     }
     for (vi, new) in g.output.iter_mut().zip(outputs) {
         // A graph output that is also a graph input keeps one name; the exporter never emits
@@ -229,7 +235,11 @@ pub fn export_graphs(
     let state = exporter
         .export(&net.state, (frames(), mask()), |m: &StateNet, (x, mask)| {
             let out = m.forward(x, mask);
-            (out.features, out.logits, out.gating.into_iter().collect::<Vec<_>>())
+            (
+                out.features,
+                out.logits,
+                out.gating.into_iter().collect::<Vec<_>>(),
+            )
         })
         .map_err(|source| ExportError::Onnx {
             graph: "state",
@@ -249,7 +259,9 @@ pub fn export_graphs(
         .collect();
     let f = cfg.arch.shapes().map(|s| s.state_features).unwrap_or(0);
     let features: Vec<Tensor<2>> = if cfg.state_to_action {
-        (0..nv).map(|_| Tensor::zeros([batch, f], &device)).collect()
+        (0..nv)
+            .map(|_| Tensor::zeros([batch, f], &device))
+            .collect()
     } else {
         Vec::new()
     };

@@ -93,7 +93,13 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(input: usize, hidden: [usize; 2], outputs: &[usize], slope: f64, device: &Device) -> Self {
+    pub fn new(
+        input: usize,
+        hidden: [usize; 2],
+        outputs: &[usize],
+        slope: f64,
+        device: &Device,
+    ) -> Self {
         Self {
             fc1: LinearConfig::new(input, hidden[0]).init(device),
             bn1: BatchNormConfig::new(hidden[0]).init(device),
@@ -131,7 +137,14 @@ impl StateBranch {
             .state_convs
             .iter()
             .enumerate()
-            .map(|(i, spec)| conv(spec, [if i == 0 { arch.in_channels } else { f }, f], true, device))
+            .map(|(i, spec)| {
+                conv(
+                    spec,
+                    [if i == 0 { arch.in_channels } else { f }, f],
+                    true,
+                    device,
+                )
+            })
             .collect();
         Self {
             convs,
@@ -193,16 +206,38 @@ impl StateNet {
     pub fn new(cfg: &NetConfig, device: &Device) -> Self {
         let arch = &cfg.arch;
         let features = arch.shapes().map(|s| s.state_features).unwrap_or(0);
-        let branches = (0..cfg.views).map(|_| StateBranch::new(arch, device)).collect();
+        let branches = (0..cfg.views)
+            .map(|_| StateBranch::new(arch, device))
+            .collect();
         let (classifiers, gating) = match cfg.fusion {
             Fusion::Gated => (
                 (0..cfg.views)
-                    .map(|_| Mlp::new(features, arch.hidden, &cfg.state_classes, arch.leaky_slope, device))
+                    .map(|_| {
+                        Mlp::new(
+                            features,
+                            arch.hidden,
+                            &cfg.state_classes,
+                            arch.leaky_slope,
+                            device,
+                        )
+                    })
                     .collect(),
-                Some(Mlp::new(features * cfg.views, arch.hidden, &[cfg.views], arch.leaky_slope, device)),
+                Some(Mlp::new(
+                    features * cfg.views,
+                    arch.hidden,
+                    &[cfg.views],
+                    arch.leaky_slope,
+                    device,
+                )),
             ),
             Fusion::Concat => (
-                vec![Mlp::new(features * cfg.views, arch.hidden, &cfg.state_classes, arch.leaky_slope, device)],
+                vec![Mlp::new(
+                    features * cfg.views,
+                    arch.hidden,
+                    &cfg.state_classes,
+                    arch.leaky_slope,
+                    device,
+                )],
                 None,
             ),
         };
@@ -246,7 +281,10 @@ impl StateNet {
             }
             None => {
                 let heads = self.classifiers[0].forward(masked());
-                (heads.into_iter().map(|h| stack_views(vec![h])).collect(), None)
+                (
+                    heads.into_iter().map(|h| stack_views(vec![h])).collect(),
+                    None,
+                )
             }
         };
         StateOut {
@@ -400,16 +438,32 @@ impl ActionNet {
                 (0..cfg.views)
                     .map(|_| Mlp::new(per_view, arch.hidden, &classes, slope, device))
                     .collect(),
-                Some(Mlp::new(per_view * cfg.views, arch.hidden, &[cfg.views], slope, device)),
+                Some(Mlp::new(
+                    per_view * cfg.views,
+                    arch.hidden,
+                    &[cfg.views],
+                    slope,
+                    device,
+                )),
             ),
             Fusion::Concat => (
-                vec![Mlp::new(per_view * cfg.views, arch.hidden, &classes, slope, device)],
+                vec![Mlp::new(
+                    per_view * cfg.views,
+                    arch.hidden,
+                    &classes,
+                    slope,
+                    device,
+                )],
                 None,
             ),
         };
         Self {
-            encoders: (0..cfg.views).map(|_| FrameEncoder::new(arch, device)).collect(),
-            temporal: (0..cfg.views).map(|_| TemporalHead::new(arch, device)).collect(),
+            encoders: (0..cfg.views)
+                .map(|_| FrameEncoder::new(arch, device))
+                .collect(),
+            temporal: (0..cfg.views)
+                .map(|_| TemporalHead::new(arch, device))
+                .collect(),
             classifiers,
             gating,
             state_to_action: cfg.state_to_action,

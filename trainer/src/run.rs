@@ -18,13 +18,22 @@ pub struct RunOut {
 
 /// `frames[n]`: `[L, C, H, W]` of view n, consecutive; `mask`: `[L - window + 1, views]` for
 /// the samples (frames `window-1..L`). Returns the outputs of those samples.
-pub fn forward_run(net: &MvsaNet, frames: Vec<Tensor<4>>, mask: Tensor<2>, window: usize) -> RunOut {
+pub fn forward_run(
+    net: &MvsaNet,
+    frames: Vec<Tensor<4>>,
+    mask: Tensor<2>,
+    window: usize,
+) -> RunOut {
     let len = frames.first().map(|f| f.dims()[0]).unwrap_or(0);
     let samples = (len + 1).saturating_sub(window);
     let encodings = net.action.encode(frames.clone());
     let windows: Vec<Vec<Tensor<4>>> = encodings
         .into_iter()
-        .map(|e| (0..window).map(|k| e.clone().narrow(0, k, samples)).collect())
+        .map(|e| {
+            (0..window)
+                .map(|k| e.clone().narrow(0, k, samples))
+                .collect()
+        })
         .collect();
     let latest: Vec<Tensor<4>> = frames
         .into_iter()

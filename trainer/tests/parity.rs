@@ -2,6 +2,9 @@
 //! norm statistics have moved), burn's forward pass and ONNX Runtime on the exported graphs agree
 //! within 1e-4 with identical argmax, for every graph, with graph optimisation off and fully on.
 
+// Helpers outside `#[test]` functions panic on failure just like the tests that call them.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::collections::BTreeMap;
 
 use burn::module::Module;
@@ -15,6 +18,11 @@ use mvsa_trainer::arch::Arch;
 use mvsa_trainer::export::{ExportInfo, export_model_dir, split_window};
 use mvsa_trainer::nets::{Fusion, MvsaNet, NetConfig};
 use mvsa_trainer::run::{forward_run, fused_nll};
+
+/// A named graph input: name, shape, values.
+type Input = (String, Vec<usize>, Vec<f32>);
+/// Output values by name.
+type Outputs = BTreeMap<String, Vec<f32>>;
 
 const TOLERANCE: f32 = 1e-4;
 const BATCH: usize = 2;
@@ -79,7 +87,9 @@ fn train_a_little(cfg: &NetConfig, rng: &mut Lcg) -> MvsaNet {
         let mask = tensor(&mask, [samples, cfg.views], &device);
         let out = forward_run(&net, frames, mask.clone(), window);
         let target = |classes: usize, salt: usize| -> Tensor<1, Int> {
-            let t: Vec<i64> = (0..samples).map(|i| ((i + salt) % classes) as i64).collect();
+            let t: Vec<i64> = (0..samples)
+                .map(|i| ((i + salt) % classes) as i64)
+                .collect();
             Tensor::from_data(TensorData::new(t, [samples]), &device)
         };
         let mut loss = fused_nll(
@@ -97,7 +107,7 @@ fn train_a_little(cfg: &NetConfig, rng: &mut Lcg) -> MvsaNet {
                     target(cfg.state_classes[v], v),
                 );
         }
-        let value: f32 = loss.clone().into_data().to_vec::<f32>().unwrap()[0];
+        let value: f32 = loss.clone().into_data().try_to_vec::<f32>().unwrap()[0];
         assert!(value.is_finite(), "loss {value} at step {step}");
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         net = optim.step(1e-3, net, grads);
@@ -119,6 +129,16 @@ fn compare(name: &str, burn: &[f32], ort: &[f32], last_axis: usize) -> Compared 
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     assert!(max_diff <= TOLERANCE, "{name}: max abs diff {max_diff}");
+    // The comparison has teeth only if the output actually varies.
+    let (lo, hi) = burn
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(*v), hi.max(*v))
+        });
+    assert!(
+        hi - lo > 1e-3,
+        "{name}: output is (nearly) constant: {lo}..{hi}"
+    );
     if name.contains("logits") {
         for (a, b) in burn.chunks(last_axis).zip(ort.chunks(last_axis)) {
             assert_eq!(
@@ -135,11 +155,11 @@ fn compare(name: &str, burn: &[f32], ort: &[f32], last_axis: usize) -> Compared 
 }
 
 fn values(t: Tensor<2>) -> Vec<f32> {
-    t.into_data().to_vec::<f32>().unwrap()
+    t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 fn values3(t: Tensor<3>) -> Vec<f32> {
-    t.into_data().to_vec::<f32>().unwrap()
+    t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 fn run_session(
@@ -194,9 +214,13 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
     let nv = views.len();
     let frame_len = BATCH * 4 * h * w;
     let frames: Vec<Vec<f32>> = (0..nv).map(|_| rng.vec(frame_len)).collect();
-    let mask: Vec<f32> = (0..BATCH * nv).map(|i| if i == 1 { 0.0 } else { 1.0 }).collect();
+    let mask: Vec<f32> = (0..BATCH * nv)
+        .map(|i| if i == 1 { 0.0 } else { 1.0 })
+        .collect();
     let to_frames = |fs: &[Vec<f32>]| -> Vec<Tensor<4>> {
-        fs.iter().map(|f| tensor(f, [BATCH, 4, h, w], &device)).collect()
+        fs.iter()
+            .map(|f| tensor(f, [BATCH, 4, h, w], &device))
+            .collect()
     };
     let mask_t = tensor(&mask, [BATCH, nv], &device);
     let state = net.state.forward(to_frames(&frames), mask_t.clone());
@@ -209,10 +233,12 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
         .collect();
     let windows: Vec<Vec<Tensor<4>>> = window_data
         .iter()
-        .map(|d| split_window(Tensor::from_data(
-            TensorData::new(d.clone(), [BATCH, window, ec, eh, ew]),
-            &device,
-        )))
+        .map(|d| {
+            split_window(Tensor::from_data(
+                TensorData::new(d.clone(), [BATCH, window, ec, eh, ew]),
+                &device,
+            ))
+        })
         .collect();
     let feats: Vec<Vec<f32>> = state.features.iter().map(|f| values(f.clone())).collect();
     let action = net.action.head(
@@ -237,7 +263,10 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
     }
     let mut burn_encoder = BTreeMap::new();
     for (v, e) in views.iter().zip(encodings) {
-        burn_encoder.insert(format!("encoding_{v}"), e.into_data().to_vec::<f32>().unwrap());
+        burn_encoder.insert(
+            format!("encoding_{v}"),
+            e.into_data().try_to_vec::<f32>().unwrap(),
+        );
     }
     let mut burn_head = BTreeMap::new();
     burn_head.insert("action_logits".to_owned(), values3(action.logits.clone()));
@@ -245,7 +274,7 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
         burn_head.insert("action_gating_logits".to_owned(), values(g.clone()));
     }
 
-    let mut frame_inputs: Vec<(String, Vec<usize>, Vec<f32>)> = views
+    let frame_inputs: Vec<(String, Vec<usize>, Vec<f32>)> = views
         .iter()
         .zip(&frames)
         .map(|(v, f)| (format!("rgbd_{v}"), vec![BATCH, 4, h, w], f.clone()))
@@ -256,11 +285,21 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
     let mut head_inputs: Vec<(String, Vec<usize>, Vec<f32>)> = views
         .iter()
         .zip(&window_data)
-        .map(|(v, d)| (format!("encodings_{v}"), vec![BATCH, window, ec, eh, ew], d.clone()))
+        .map(|(v, d)| {
+            (
+                format!("encodings_{v}"),
+                vec![BATCH, window, ec, eh, ew],
+                d.clone(),
+            )
+        })
         .collect();
     if state_to_action {
         for (v, f) in views.iter().zip(&feats) {
-            head_inputs.push((format!("state_features_{v}"), vec![BATCH, f.len() / BATCH], f.clone()));
+            head_inputs.push((
+                format!("state_features_{v}"),
+                vec![BATCH, f.len() / BATCH],
+                f.clone(),
+            ));
         }
     }
     head_inputs.push(mask_input);
@@ -272,7 +311,7 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
             optimization,
             intra_threads: 1,
         };
-        let cases: [(GraphRole, &Vec<(String, Vec<usize>, Vec<f32>)>, &BTreeMap<String, Vec<f32>>); 3] = [
+        let cases: [(GraphRole, &[Input], &Outputs); 3] = [
             (GraphRole::State, &state_inputs, &burn_state),
             (GraphRole::ActionEncoder, &frame_inputs, &burn_encoder),
             (GraphRole::ActionHead, &head_inputs, &burn_head),
@@ -289,7 +328,10 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
                 "{role} outputs"
             );
             for (name, want) in expected {
-                let last = entry.output(name).and_then(|o| o.shape.last().copied()).unwrap();
+                let last = entry
+                    .output(name)
+                    .and_then(|o| o.shape.last().copied())
+                    .unwrap();
                 let mut c = compare(name, want, &got[name], last);
                 c.name = format!("{role} {name} ({optimization:?})");
                 compared.push(c);
@@ -320,7 +362,6 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
                 assert_eq!(decide(expected), decide(&got));
             }
         }
-        frame_inputs.truncate(nv);
     }
     compared
 }

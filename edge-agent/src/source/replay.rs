@@ -2,10 +2,10 @@
 
 use std::path::Path;
 
-use mvsa_domain::dataset::{Dataset, FrameEntry, RgbdFrame};
+use mvsa_domain::dataset::{Dataset, DatasetError, FrameEntry, RgbdFrame};
 use mvsa_proto::{CameraId, Intrinsics};
 
-use super::{Captured, Source, SourceError, SourceInfo, check_size};
+use super::{Captured, Source, SourceError, SourceInfo};
 
 #[derive(Debug)]
 pub struct ReplaySource {
@@ -124,16 +124,21 @@ impl Source for ReplaySource {
         let entry = self.entry(at).clone();
         match self.dataset.load_frame(&entry, self.camera_index) {
             Ok(loaded) => {
-                if let Some(skip) = check_size(&self.info, &loaded, &entry.rgb) {
-                    return Ok(skip);
-                }
                 *frame = loaded;
                 Ok(Captured::Frame { capture_ns })
             }
-            Err(e) => Ok(Captured::Skipped {
-                cause: "bad_file",
-                detail: e.to_string(),
-            }),
+            Err(e) => {
+                // The reader checks each image against the camera's declared size.
+                let cause = match &e {
+                    DatasetError::Invalid { .. } => "size_change",
+                    DatasetError::Io { .. } => "missing_file",
+                    _ => "bad_file",
+                };
+                Ok(Captured::Skipped {
+                    cause,
+                    detail: e.to_string(),
+                })
+            }
         }
     }
 }

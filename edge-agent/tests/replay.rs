@@ -1,0 +1,220 @@
+//! Replaying recorded folders (the project's dataset format and TUM RGB-D), including broken ones.
+
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use clap::Parser as _;
+use mvsa_domain::dataset::Dataset;
+use mvsa_edge_agent::encode::decode_pixels;
+use mvsa_edge_agent::{Args, Config, run};
+use mvsa_proto::keys::CamPrefix;
+use mvsa_proto::{DecodeLimits, Frame, decode_frame};
+use mvsa_sim::generate::{GenerateConfig, generate};
+use mvsa_sim::{World, WorldParams};
+use mvsa_tests::{STEP_TIMEOUT, TestRouter, close_session, eventually, init_tracing, within};
+
+fn make_dataset(dir: &Path) -> Dataset {
+    let params = WorldParams {
+        width: 64,
+        height: 40,
+        episode_s: Some(5.0),
+        ..WorldParams::default()
+    };
+    let world = World::from_name("onion_sorting", 3, params).unwrap();
+    generate(&world, dir, &GenerateConfig::default()).unwrap();
+    Dataset::open(dir).unwrap()
+}
+
+fn replay_args(router: &TestRouter, dataset: &Path, extra: &[&str]) -> Args {
+    let mut argv = vec![
+        "edge-agent",
+        "-m",
+        "client",
+        "-e",
+        router.endpoint(),
+        "--no-multicast-scouting",
+        "--source",
+        "replay",
+        "--dataset",
+        dataset.to_str().unwrap(),
+        "--camera",
+        "front",
+        "--fps",
+        "40",
+        "--rgb-encoding",
+        "png",
+    ];
+    argv.extend_from_slice(extra);
+    Args::try_parse_from(argv).unwrap()
+}
+
+async fn replay(router: &TestRouter, args: Args) -> anyhow::Result<(mvsa_edge_agent::Snapshot, Vec<Frame>)> {
+    let receiver = router.client().await?;
+    let frames = Arc::new(Mutex::new(Vec::new()));
+    let sink = frames.clone();
+    let sub = receiver
+        .declare_subscriber(CamPrefix::default().all())
+        .callback(move |s| {
+            sink.lock()
+                .unwrap()
+                .push(decode_frame(&s.payload().to_bytes(), &DecodeLimits::default()).unwrap());
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let config = Config::from_args(&args)?;
+    let summary = within(Duration::from_secs(60), "replay", run(config, std::future::pending())).await??;
+    eventually(STEP_TIMEOUT, "replayed frames", || {
+        (frames.lock().unwrap().len() as u64 >= summary.published).then_some(())
+    })
+    .await?;
+    drop(sub);
+    close_session(receiver).await?;
+    let frames = frames.lock().unwrap().clone();
+    Ok((summary, frames))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replays_a_dataset_exactly_and_skips_what_is_broken() -> anyhow::Result<()> {
+    init_tracing();
+    let dir = tempfile::tempdir()?;
+    let root = dir.path().join("ds");
+    let dataset = make_dataset(&root);
+    let entries = dataset.episodes()[0].frames[0].clone();
+    let n = entries.len() as u64;
+    assert!(n >= 10, "{n} frames");
+    let router = TestRouter::start().await?;
+
+    // Intact: every frame, in order, with the recorded pixels.
+    let (summary, frames) = replay(&router, replay_args(&router, &root, &[])).await?;
+    assert_eq!(summary.captured, n);
+    assert_eq!(frames.len() as u64, n);
+    for (frame, entry) in frames.iter().zip(&entries) {
+        assert_eq!(decode_pixels(frame)?, dataset.load_frame(entry, 0)?);
+    }
+
+    // A corrupt image and one of another size are skipped and counted; the rest still flows.
+    std::fs::write(&entries[2].rgb, b"\x89PNG\r\n\x1a\nbroken")?;
+    image::RgbImage::new(10, 10).save(&entries[5].rgb)?;
+    let (summary, frames) = replay(&router, replay_args(&router, &root, &[])).await?;
+    assert_eq!(summary.skipped.get("bad_file"), Some(&1), "{summary:?}");
+    assert_eq!(summary.skipped.get("size_change"), Some(&1), "{summary:?}");
+    assert_eq!(frames.len() as u64, n - 2);
+    // Skipped frames still use up their sequence numbers, so receivers see the gaps.
+    let seqs: Vec<u64> = frames.iter().map(|f| f.seq).collect();
+    assert!(!seqs.contains(&2) && !seqs.contains(&5) && seqs.contains(&3));
+
+    router.close().await
+}
+
+#[test]
+fn a_broken_dataset_is_refused_at_start_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    let dataset = make_dataset(&root);
+    let open = |root: &Path| {
+        let args = Args::try_parse_from([
+            "edge-agent",
+            "--source",
+            "replay",
+            "--camera",
+            "front",
+            "--dataset",
+            root.to_str().unwrap(),
+        ])
+        .unwrap();
+        Config::from_args(&args).unwrap().open_source().map(|_| ()).unwrap_err().to_string()
+    };
+
+    // A missing depth file.
+    let depth = dataset.episodes()[0].frames[1][3].depth.clone().unwrap();
+    std::fs::remove_file(&depth).unwrap();
+    let err = open(&root);
+    assert!(err.contains(&depth.display().to_string()), "{err}");
+
+    // A broken index.
+    let index = depth.parent().unwrap().parent().unwrap().join("index.csv");
+    let text = std::fs::read_to_string(&index).unwrap();
+    std::fs::write(&index, format!("{text}not,a,valid\n")).unwrap();
+    let err = open(&root);
+    assert!(err.contains("index.csv"), "{err}");
+
+    // A camera the dataset does not have.
+    let args = Args::try_parse_from([
+        "edge-agent",
+        "--source",
+        "replay",
+        "--camera",
+        "nosuch",
+        "--dataset",
+        dir.path().join("nothing").to_str().unwrap(),
+    ])
+    .unwrap();
+    let err = Config::from_args(&args).unwrap().open_source().map(|_| ()).unwrap_err().to_string();
+    assert!(err.contains("nothing"), "{err}");
+}
+
+fn write_tum(dir: &Path, frames: usize) {
+    std::fs::create_dir_all(dir.join("rgb")).unwrap();
+    std::fs::create_dir_all(dir.join("depth")).unwrap();
+    let mut rgb_list = String::from("# color images\n# file: 'test'\n# timestamp filename\n");
+    let mut depth_list = String::from("# depth maps\n# file: 'test'\n# timestamp filename\n");
+    for i in 0..frames {
+        let t = 1305031102.175304 + i as f64 / 30.0;
+        let rgb = image::RgbImage::from_fn(32, 24, |x, y| image::Rgb([(x * 8) as u8, (y * 10) as u8, i as u8]));
+        let depth = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(32, 24, |x, y| {
+            image::Luma([5000 + (x + y * 32) as u16 + i as u16])
+        });
+        rgb.save(dir.join(format!("rgb/{t:.6}.png"))).unwrap();
+        // Depth is stamped a few ms off, as the Kinect's was.
+        depth.save(dir.join(format!("depth/{:.6}.png", t + 0.004))).unwrap();
+        rgb_list.push_str(&format!("{t:.6} rgb/{t:.6}.png\n"));
+        depth_list.push_str(&format!("{:.6} depth/{:.6}.png\n", t + 0.004, t + 0.004));
+    }
+    std::fs::write(dir.join("rgb.txt"), rgb_list).unwrap();
+    std::fs::write(dir.join("depth.txt"), depth_list).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replays_a_tum_folder_at_5000_units_per_metre() -> anyhow::Result<()> {
+    init_tracing();
+    let dir = tempfile::tempdir()?;
+    write_tum(dir.path(), 8);
+    let router = TestRouter::start().await?;
+    let mut args = replay_args(&router, dir.path(), &[]);
+    args.source = mvsa_edge_agent::SourceKind::Tum;
+    args.fps = None; // The recorded 30 FPS.
+    let (summary, frames) = replay(&router, args).await?;
+    assert_eq!(summary.captured, 8);
+    assert_eq!(frames.len(), 8);
+    for (i, frame) in frames.iter().enumerate() {
+        let depth = frame.depth.as_ref().unwrap();
+        assert_eq!(depth.units_per_m, 5000.0);
+        let px = decode_pixels(frame)?;
+        assert_eq!(px.depth[33], 5000 + 33 + i as u16);
+        assert_eq!(&px.rgb[..3], &[0, 0, i as u8]);
+    }
+    router.close().await
+}
+
+#[test]
+fn a_broken_tum_list_is_refused_naming_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    write_tum(dir.path(), 2);
+    let list = dir.path().join("rgb.txt");
+    let text = std::fs::read_to_string(&list).unwrap();
+    std::fs::write(&list, format!("{text}123.0\n")).unwrap();
+    let args = Args::try_parse_from([
+        "edge-agent",
+        "--source",
+        "tum",
+        "--camera",
+        "kinect",
+        "--dataset",
+        dir.path().to_str().unwrap(),
+    ])
+    .unwrap();
+    let err = Config::from_args(&args).unwrap().open_source().map(|_| ()).unwrap_err().to_string();
+    assert!(err.contains("line 6") && err.contains("rgb.txt"), "{err}");
+}
