@@ -99,6 +99,10 @@ pub struct Args {
     /// Start over when the replay ends.
     #[arg(long = "loop")]
     pub looping: bool,
+    /// Decode the whole replay into memory first (replay source; at most 2 GiB), so capture
+    /// costs a copy, as a camera driver's would.
+    #[arg(long)]
+    pub preload: bool,
 
     #[arg(long, value_enum, default_value = "jpeg")]
     pub rgb_encoding: RgbCodec,
@@ -144,6 +148,7 @@ pub enum SourceConfig {
         dataset: PathBuf,
         episode: Option<String>,
         looping: bool,
+        preload: bool,
     },
     Tum {
         dataset: PathBuf,
@@ -203,6 +208,7 @@ impl Config {
                 dataset: dataset()?,
                 episode: args.episode.clone(),
                 looping: args.looping,
+                preload: args.preload,
             },
             SourceKind::Tum => SourceConfig::Tum {
                 dataset: dataset()?,
@@ -242,11 +248,13 @@ impl Config {
                 dataset,
                 episode,
                 looping,
+                preload,
             } => Box::new(source::replay::ReplaySource::open(
                 dataset,
                 &self.camera,
                 episode.as_deref(),
                 *looping,
+                *preload,
             )?),
             SourceConfig::Tum { dataset, looping } => Box::new(source::tum::TumSource::open(
                 dataset,

@@ -94,6 +94,13 @@ async fn replays_a_dataset_exactly_and_skips_what_is_broken() -> anyhow::Result<
         assert_eq!(decode_pixels(frame)?, dataset.load_frame(entry, 0)?);
     }
 
+    // Preloaded into memory: the same frames.
+    let (summary, frames) = replay(&router, replay_args(&router, &root, &["--preload"])).await?;
+    assert_eq!(summary.captured, n);
+    for (frame, entry) in frames.iter().zip(&entries) {
+        assert_eq!(decode_pixels(frame)?, dataset.load_frame(entry, 0)?);
+    }
+
     // A corrupt image and one of another size are skipped and counted; the rest still flows.
     std::fs::write(&entries[2].rgb, b"\x89PNG\r\n\x1a\nbroken")?;
     image::RgbImage::new(10, 10).save(&entries[5].rgb)?;

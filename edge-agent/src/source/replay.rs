@@ -16,7 +16,12 @@ pub struct ReplaySource {
     order: Vec<(usize, usize)>,
     next: usize,
     looping: bool,
+    /// Every frame decoded up front (`--preload`), in playback order.
+    preloaded: Option<Vec<RgbdFrame>>,
 }
+
+/// The most memory `--preload` may take.
+const MAX_PRELOAD_BYTES: u64 = 2 << 30;
 
 impl ReplaySource {
     /// Opens `root` (refusing a broken dataset with a message naming the file) and selects
@@ -77,14 +82,31 @@ impl ReplaySource {
             }),
             recorded_fps: recorded_fps(&stamps),
         };
-        Ok(Self {
+        let mut source = Self {
             info,
             dataset,
             camera_index,
             order,
             next: 0,
             looping,
-        })
+            preloaded: None,
+        };
+        if preload {
+            let bytes = source.order.len() as u64 * u64::from(meta.width) * u64::from(meta.height) * 5;
+            if bytes > MAX_PRELOAD_BYTES {
+                return Err(SourceError::Setup(format!(
+                    "--preload would take {} MiB (limit {} MiB); replay from disk instead: {}",
+                    bytes >> 20,
+                    MAX_PRELOAD_BYTES >> 20,
+                    root.display()
+                )));
+            }
+            let frames = (0..source.order.len())
+                .map(|at| source.dataset.load_frame(source.entry(at), camera_index))
+                .collect::<Result<Vec<_>, _>>()?;
+            source.preloaded = Some(frames);
+        }
+        Ok(source)
     }
 
     fn entry(&self, at: usize) -> &FrameEntry {
@@ -121,6 +143,10 @@ impl Source for ReplaySource {
         }
         let at = self.next;
         self.next += 1;
+        if let Some(frames) = &self.preloaded {
+            frame.clone_from(&frames[at]);
+            return Ok(Captured::Frame { capture_ns });
+        }
         let entry = self.entry(at).clone();
         match self.dataset.load_frame(&entry, self.camera_index) {
             Ok(loaded) => {

@@ -1,0 +1,406 @@
+//! Approximate-time synchronization of camera streams, with a maximum wait so that a late or
+//! dead camera never stalls the pipeline.
+//!
+//! The policy, for the cameras currently alive:
+//! - when every live camera has a pending frame, the *pivot* is the latest of their oldest
+//!   frames: no set containing an older frame of the pivot's camera exists any more. Each other
+//!   camera contributes its frame nearest the pivot, once a frame after the pivot has arrived
+//!   (so no later arrival could be nearer) or the wait has run out. A camera whose nearest frame
+//!   is more than the tolerance away is marked absent in that set.
+//! - when some live camera has nothing pending, the others wait until their oldest frame has
+//!   waited `max_wait`, then a set is emitted with that camera absent.
+//! - a set consumes its frames and every older frame of the same camera (counted unmatched),
+//!   so each frame is used at most once and sets come out in time order; a frame arriving older
+//!   than what has been emitted is counted late and dropped.
+//!
+//! Time is given by the caller (`now_ns`, the server's clock), so the policy is deterministic
+//! and tested without sleeping.
+
+use std::collections::VecDeque;
+
+/// Synchronizer settings. Defaults derive from the frame rate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SyncConfig {
+    /// Largest distance from the pivot at which a frame still joins a set.
+    pub tolerance_ns: u64,
+    /// How long a pending frame waits for the other cameras before a partial set goes out.
+    pub max_wait_ns: u64,
+    /// Pending frames kept per camera; beyond it the oldest is dropped (counted overflow).
+    pub queue_per_camera: usize,
+}
+
+impl SyncConfig {
+    /// Half a frame period of tolerance, two periods of wait, a second of queue.
+    pub fn for_rate(frame_rate_hz: f64) -> Self {
+        let period_ns = (1e9 / frame_rate_hz.max(1e-3)) as u64;
+        Self {
+            tolerance_ns: period_ns / 2,
+            max_wait_ns: period_ns * 2,
+            queue_per_camera: (frame_rate_hz.ceil() as usize).clamp(4, 120),
+        }
+    }
+}
+
+/// A synchronized set: one slot per camera, in the order the synchronizer was given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SyncSet<T> {
+    /// `Some((capture_ns, item))` for each camera present in the set.
+    pub frames: Vec<Option<(u64, T)>>,
+    /// The pivot's capture time: the set's time.
+    pub time_ns: u64,
+    /// Newest minus oldest capture time among the present frames.
+    pub span_ns: u64,
+    /// True when the set went out because the wait ran out, not because it was complete.
+    pub partial: bool,
+}
+
+impl<T> SyncSet<T> {
+    pub fn present(&self) -> Vec<bool> {
+        self.frames.iter().map(Option::is_some).collect()
+    }
+}
+
+/// Why a frame was not queued.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum PushError {
+    #[error("camera index {0} is not synchronized")]
+    UnknownCamera(usize),
+    #[error("frame at {capture_ns} ns is older than the last set emitted ({last_ns} ns)")]
+    Late { capture_ns: u64, last_ns: u64 },
+    #[error("frame at {capture_ns} ns is not after the previous frame of its camera ({previous_ns} ns)")]
+    OutOfOrder { capture_ns: u64, previous_ns: u64 },
+}
+
+/// Counters since creation.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SyncCounters {
+    pub sets: u64,
+    pub partial_sets: u64,
+    /// Frames dropped because a set passed them without using them.
+    pub unmatched: u64,
+    /// Frames that arrived older than a set already emitted.
+    pub late: u64,
+    pub out_of_order: u64,
+    /// Frames dropped because their camera's queue was full.
+    pub overflow: u64,
+}
+
+#[derive(Debug)]
+struct Pending<T> {
+    capture_ns: u64,
+    arrived_ns: u64,
+    item: T,
+}
+
+#[derive(Debug)]
+struct Stream<T> {
+    queue: VecDeque<Pending<T>>,
+    alive: bool,
+    last_pushed_ns: Option<u64>,
+}
+
+/// The synchronizer over a fixed list of cameras (by index).
+#[derive(Debug)]
+pub struct Synchronizer<T> {
+    config: SyncConfig,
+    streams: Vec<Stream<T>>,
+    last_set_ns: Option<u64>,
+    counters: SyncCounters,
+}
+
+impl<T> Synchronizer<T> {
+    /// A synchronizer of `cameras` streams, all initially alive.
+    pub fn new(cameras: usize, config: SyncConfig) -> Self {
+        Self {
+            config,
+            streams: (0..cameras)
+                .map(|_| Stream {
+                    queue: VecDeque::new(),
+                    alive: true,
+                    last_pushed_ns: None,
+                })
+                .collect(),
+            last_set_ns: None,
+            counters: SyncCounters::default(),
+        }
+    }
+
+    pub fn config(&self) -> &SyncConfig {
+        &self.config
+    }
+
+    pub fn counters(&self) -> SyncCounters {
+        self.counters
+    }
+
+    /// Frames pending per camera.
+    pub fn pending(&self) -> Vec<usize> {
+        self.streams.iter().map(|s| s.queue.len()).collect()
+    }
+
+    /// Marks a camera alive or gone (its liveliness token). A gone camera is absent from every
+    /// set until it is back, and is never waited for; its pending frames are still used.
+    pub fn set_alive(&mut self, camera: usize, alive: bool) {
+        if let Some(s) = self.streams.get_mut(camera) {
+            s.alive = alive;
+        }
+    }
+
+    /// Queues a frame of `camera` captured at `capture_ns`, received at `now_ns`.
+    pub fn push(&mut self, camera: usize, capture_ns: u64, now_ns: u64, item: T) -> Result<(), PushError> {
+        let tolerance = self.config.tolerance_ns;
+        let last_set = self.last_set_ns;
+        let stream = self.streams.get_mut(camera).ok_or(PushError::UnknownCamera(camera))?;
+        if let Some(previous_ns) = stream.last_pushed_ns
+            && capture_ns <= previous_ns
+        {
+            self.counters.out_of_order += 1;
+            return Err(PushError::OutOfOrder { capture_ns, previous_ns });
+        }
+        if let Some(last_ns) = last_set
+            && capture_ns.saturating_add(tolerance) < last_ns
+        {
+            self.counters.late += 1;
+            return Err(PushError::Late { capture_ns, last_ns });
+        }
+        stream.last_pushed_ns = Some(capture_ns);
+        // A frame arriving from a camera marked gone means it is back.
+        stream.alive = true;
+        if stream.queue.len() >= self.config.queue_per_camera {
+            stream.queue.pop_front();
+            self.counters.overflow += 1;
+        }
+        stream.queue.push_back(Pending {
+            capture_ns,
+            arrived_ns: now_ns,
+            item,
+        });
+        Ok(())
+    }
+
+    /// The next set, if one is due at `now_ns`. Call until it returns `None`.
+    pub fn poll(&mut self, now_ns: u64) -> Option<SyncSet<T>> {
+        let nonempty: Vec<usize> = (0..self.streams.len())
+            .filter(|&c| !self.streams[c].queue.is_empty())
+            .collect();
+        if nonempty.is_empty() {
+            return None;
+        }
+        let waited_out = nonempty.iter().any(|&c| {
+            let head = &self.streams[c].queue[0];
+            now_ns.saturating_sub(head.arrived_ns) >= self.config.max_wait_ns
+        });
+        let live_missing = self
+            .streams
+            .iter()
+            .any(|s| s.alive && s.queue.is_empty());
+        if live_missing && !waited_out {
+            return None;
+        }
+        let pivot_ns = nonempty
+            .iter()
+            .map(|&c| self.streams[c].queue[0].capture_ns)
+            .max()?;
+        // Each camera's frame nearest the pivot; wait while a later arrival could be nearer.
+        let mut chosen: Vec<Option<usize>> = vec![None; self.streams.len()];
+        for &c in &nonempty {
+            let queue = &self.streams[c].queue;
+            let (best, dist) = queue
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (i, p.capture_ns.abs_diff(pivot_ns)))
+                .min_by_key(|&(_, d)| d)?;
+            let could_improve = best + 1 == queue.len() && queue[best].capture_ns < pivot_ns;
+            if could_improve && self.streams[c].alive && !waited_out {
+                return None;
+            }
+            if dist <= self.config.tolerance_ns {
+                chosen[c] = Some(best);
+            }
+        }
+        let partial = chosen
+            .iter()
+            .zip(&self.streams)
+            .any(|(ch, _)| ch.is_none());
+        let mut frames = Vec::with_capacity(self.streams.len());
+        let (mut lo, mut hi) = (u64::MAX, 0u64);
+        for (c, stream) in self.streams.iter_mut().enumerate() {
+            match chosen[c] {
+                Some(i) => {
+                    // Everything older than the chosen frame can never be used.
+                    self.counters.unmatched += i as u64;
+                    stream.queue.drain(..i);
+                    let p = stream.queue.pop_front()?;
+                    lo = lo.min(p.capture_ns);
+                    hi = hi.max(p.capture_ns);
+                    frames.push(Some((p.capture_ns, p.item)));
+                }
+                None => {
+                    // Frames too old for any later pivot go; newer ones wait for the next set.
+                    let floor = pivot_ns.saturating_sub(self.config.tolerance_ns);
+                    while stream.queue.front().is_some_and(|p| p.capture_ns < floor) {
+                        stream.queue.pop_front();
+                        self.counters.unmatched += 1;
+                    }
+                    frames.push(None);
+                }
+            }
+        }
+        self.last_set_ns = Some(pivot_ns);
+        self.counters.sets += 1;
+        self.counters.partial_sets += u64::from(partial);
+        Some(SyncSet {
+            frames,
+            time_ns: pivot_ns,
+            span_ns: hi.saturating_sub(lo),
+            partial,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    fn sync(cameras: usize) -> Synchronizer<&'static str> {
+        Synchronizer::new(
+            cameras,
+            SyncConfig {
+                tolerance_ns: 20 * MS,
+                max_wait_ns: 200 * MS,
+                queue_per_camera: 8,
+            },
+        )
+    }
+
+    fn times<T>(set: &SyncSet<T>) -> Vec<Option<u64>> {
+        set.frames.iter().map(|f| f.as_ref().map(|(t, _)| t / MS)).collect()
+    }
+
+    #[test]
+    fn defaults_follow_the_frame_rate() {
+        let c = SyncConfig::for_rate(10.0);
+        assert_eq!((c.tolerance_ns, c.max_wait_ns), (50 * MS, 200 * MS));
+        assert_eq!(SyncConfig::for_rate(30.0).tolerance_ns, 16_666_666);
+    }
+
+    #[test]
+    fn complete_sets_pair_the_nearest_frames() {
+        let mut s = sync(3);
+        // Camera 1 runs 5 ms behind, camera 2 8 ms ahead.
+        for k in 0..4u64 {
+            let t = 100 * MS * (k + 1);
+            s.push(0, t, t, "a").unwrap();
+            s.push(1, t + 5 * MS, t, "b").unwrap();
+            s.push(2, t - 8 * MS, t, "c").unwrap();
+        }
+        let mut sets = Vec::new();
+        while let Some(set) = s.poll(400 * MS) {
+            sets.push(set);
+        }
+        // The last frames wait: a later arrival could still be nearer their pivot.
+        assert_eq!(sets.len(), 3);
+        assert_eq!(times(&sets[0]), vec![Some(100), Some(105), Some(92)]);
+        assert!(sets.iter().all(|set| !set.partial && set.span_ns == 13 * MS));
+        assert!(sets.windows(2).all(|w| w[0].time_ns < w[1].time_ns));
+        assert_eq!(s.counters().unmatched, 0);
+    }
+
+    #[test]
+    fn each_frame_is_used_once_and_unpaired_ones_are_counted() {
+        let mut s: Synchronizer<u64> = Synchronizer::new(2, *sync(2).config());
+        // Camera 0 at 30 FPS, camera 1 at 10 FPS, arriving in time order and polled as they
+        // arrive: two of every three fast frames go unmatched.
+        let mut arrivals: Vec<(u64, usize, u64)> = (0..30u64)
+            .map(|k| (k * 33 * MS + 1, 0, k))
+            .chain((0..10u64).map(|k| (k * 100 * MS + 2, 1, 100 + k)))
+            .collect();
+        arrivals.sort_unstable();
+        let mut used = std::collections::HashSet::new();
+        let mut n = 0;
+        for (t, camera, item) in arrivals {
+            s.push(camera, t, t, item).unwrap();
+            while let Some(set) = s.poll(t) {
+                for (_, item) in set.frames.iter().flatten() {
+                    assert!(used.insert(*item), "frame {item} used twice");
+                }
+                assert!(set.span_ns <= 20 * MS);
+                assert!(!set.partial, "{set:?}");
+                n += 1;
+            }
+        }
+        assert!(n >= 9, "{n} sets");
+        assert!(s.counters().unmatched >= 18, "{:?}", s.counters());
+    }
+
+    #[test]
+    fn a_silent_camera_is_waited_for_only_max_wait() {
+        let mut s = sync(2);
+        s.push(0, 100 * MS, 100 * MS, "a").unwrap();
+        assert!(s.poll(150 * MS).is_none(), "still within the wait");
+        let set = s.poll(300 * MS).expect("wait ran out");
+        assert!(set.partial);
+        assert_eq!(set.present(), vec![true, false]);
+        assert_eq!(s.counters().partial_sets, 1);
+    }
+
+    #[test]
+    fn a_dead_camera_is_not_waited_for_and_rejoins() {
+        let mut s = sync(2);
+        s.set_alive(1, false);
+        s.push(0, 100 * MS, 100 * MS, "a").unwrap();
+        let set = s.poll(100 * MS).expect("nobody to wait for");
+        assert_eq!(set.present(), vec![true, false]);
+        // It is back: sets are complete again.
+        s.push(1, 200 * MS, 200 * MS, "b").unwrap();
+        s.push(0, 201 * MS, 201 * MS, "a").unwrap();
+        s.push(0, 301 * MS, 301 * MS, "a").unwrap();
+        s.push(1, 300 * MS, 300 * MS, "b").unwrap();
+        let set = s.poll(301 * MS).unwrap();
+        assert_eq!(times(&set), vec![Some(201), Some(200)]);
+    }
+
+    #[test]
+    fn a_frame_far_from_the_pivot_is_absent_not_forced_in() {
+        let mut s = sync(2);
+        s.push(0, 100 * MS, 100 * MS, "a").unwrap();
+        s.push(1, 160 * MS, 160 * MS, "b").unwrap();
+        s.push(0, 200 * MS, 200 * MS, "a").unwrap();
+        let first = s.poll(200 * MS).unwrap();
+        // Pivot 160: camera 0's nearest (200, 40 ms away) is beyond tolerance.
+        assert_eq!(times(&first), vec![None, Some(160)]);
+        assert!(first.partial);
+        // Camera 0's 100 ms frame is now too old for any set.
+        assert_eq!(s.counters().unmatched, 1);
+    }
+
+    #[test]
+    fn late_and_out_of_order_frames_are_refused_and_counted() {
+        let mut s = sync(2);
+        s.push(0, 500 * MS, 500 * MS, "a").unwrap();
+        s.push(1, 500 * MS, 500 * MS, "b").unwrap();
+        s.push(0, 600 * MS, 600 * MS, "a").unwrap();
+        s.push(1, 600 * MS, 600 * MS, "b").unwrap();
+        assert!(s.poll(600 * MS).is_some());
+        assert!(matches!(s.push(1, 590 * MS, 610 * MS, "b"), Err(PushError::OutOfOrder { .. })));
+        let mut t = sync(2);
+        t.push(0, 500 * MS, 500 * MS, "a").unwrap();
+        t.set_alive(1, false);
+        assert!(t.poll(500 * MS).is_some());
+        assert!(matches!(t.push(1, 100 * MS, 600 * MS, "b"), Err(PushError::Late { .. })));
+        assert_eq!((t.counters().late, s.counters().out_of_order), (1, 1));
+        assert!(matches!(t.push(7, 1, 1, "x"), Err(PushError::UnknownCamera(7))));
+    }
+
+    #[test]
+    fn queues_are_bounded() {
+        let mut s = sync(2);
+        for k in 1..=20u64 {
+            s.push(0, k * MS, k * MS, "a").unwrap();
+        }
+        assert_eq!(s.pending()[0], 8);
+        assert_eq!(s.counters().overflow, 12);
+    }
+}
