@@ -1244,6 +1244,40 @@ mod tests {
     }
 
     #[test]
+    fn jpeg_rgb_round_trips_approximately() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = DomainSpec::builtin("patrol").unwrap();
+        let mut cams = cameras(&spec, 16, 16);
+        for c in &mut cams {
+            c.rgb_format = RgbFormat::Jpeg;
+        }
+        let w = DatasetWriter::create(dir.path(), &spec, cams, toml::Table::new(), "t").unwrap();
+        let mut ep = w.episode("e").unwrap();
+        let mut f = RgbdFrame::new(16, 16, 1000);
+        f.rgb
+            .iter_mut()
+            .enumerate()
+            .for_each(|(i, b)| *b = ((i / 48) * 16) as u8);
+        f.depth.iter_mut().for_each(|d| *d = 1234);
+        ep.write_frame("cam1", 0, 0, &f).unwrap();
+        ep.finish().unwrap();
+        w.finish().unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let entry = &ds.episodes()[0].frames[0][0];
+        assert!(entry.rgb.to_string_lossy().ends_with("rgb/000000.jpg"));
+        let g = ds.load_frame(entry, 0).unwrap();
+        assert_eq!(g.depth, f.depth);
+        let err: f64 = g
+            .rgb
+            .iter()
+            .zip(&f.rgb)
+            .map(|(a, b)| (f64::from(*a) - f64::from(*b)).abs())
+            .sum::<f64>()
+            / f.rgb.len() as f64;
+        assert!(err < 6.0, "{err}");
+    }
+
+    #[test]
     fn unlabelled_template_is_accepted() {
         let dir = tempfile::tempdir().unwrap();
         let spec = DomainSpec::builtin("patrol").unwrap();

@@ -54,6 +54,8 @@ pub mod flags {
     pub const BLEMISH_VISIBLE: &str = "blemish_visible";
     /// This camera's scheduled occluder is in the scene.
     pub const OCCLUDER: &str = "occluder";
+    /// An occluder is what the camera sees at the end-effector's centre.
+    pub const EEF_BEHIND_OCCLUDER: &str = "eef_behind_occluder";
 }
 
 fn camera_metas(world: &World, cfg: &GenerateConfig) -> Vec<CameraMeta> {
@@ -170,6 +172,8 @@ pub fn step_record(
                     flags::EEF_VISIBLE.into(),
                     cl.visible.first().copied().unwrap_or(false),
                 );
+                cs.flags
+                    .insert(flags::EEF_BEHIND_OCCLUDER.into(), cl.eef_behind_occluder);
                 if let Some(b) = cl.blemish_visible {
                     cs.flags.insert(flags::BLEMISH_VISIBLE.into(), b);
                 }
@@ -285,6 +289,8 @@ pub struct CameraStats {
     pub eef_occluded: usize,
     /// Frames where this camera's occluder is in the scene.
     pub occluder: usize,
+    /// Onion: frames where an occluder covers the end-effector.
+    pub eef_behind_occluder: usize,
     /// Frames where the target onion is blemished / its blemish shows.
     pub blemished_frames: usize,
     pub blemish_visible: usize,
@@ -299,6 +305,13 @@ pub struct DatasetStats {
     pub steps: usize,
     pub experts: Vec<String>,
     pub cameras: Vec<CameraStats>,
+    /// Steps by how many views see the end-effector (index = number of views).
+    pub eef_seen_by: Vec<usize>,
+    /// Steps with a blemished target / with its blemish visible in at least one view.
+    pub blemished_steps: usize,
+    pub blemish_seen_any: usize,
+    /// Patrol: per expert, steps where no view sees it.
+    pub expert_unseen: Vec<usize>,
 }
 
 /// Computes per-camera statistics from a dataset's labels (no image decoding).
@@ -315,9 +328,33 @@ pub fn stats(ds: &Dataset) -> DatasetStats {
         })
         .collect();
     let mut steps = 0;
+    let mut eef_seen_by = vec![0; cameras.len() + 1];
+    let (mut blemished_steps, mut blemish_seen_any) = (0, 0);
+    let mut expert_unseen = vec![0; spec.experts.names.len()];
     for ep in ds.episodes() {
         for rec in &ep.steps {
             steps += 1;
+            let flag_count = |name: &str| {
+                rec.cameras
+                    .values()
+                    .filter(|c| c.frame.is_some() && c.flags.get(name) == Some(&true))
+                    .count()
+            };
+            let has_flag = |name: &str| rec.cameras.values().any(|c| c.flags.contains_key(name));
+            if has_flag(flags::EEF_VISIBLE) {
+                eef_seen_by[flag_count(flags::EEF_VISIBLE).min(cameras.len())] += 1;
+            }
+            if has_flag(flags::BLEMISH_VISIBLE) {
+                blemished_steps += 1;
+                blemish_seen_any += usize::from(flag_count(flags::BLEMISH_VISIBLE) > 0);
+            }
+            for (i, e) in rec.experts.iter().enumerate() {
+                if !e.visible.values().any(|v| *v)
+                    && let Some(u) = expert_unseen.get_mut(i)
+                {
+                    *u += 1;
+                }
+            }
             for cs in cameras.iter_mut() {
                 cs.steps += 1;
                 let Some(c) = rec.cameras.get(&cs.camera) else {
@@ -335,6 +372,9 @@ pub fn stats(ds: &Dataset) -> DatasetStats {
                 }
                 if flag(flags::OCCLUDER) == Some(true) {
                     cs.occluder += 1;
+                }
+                if flag(flags::EEF_BEHIND_OCCLUDER) == Some(true) {
+                    cs.eef_behind_occluder += 1;
                 }
                 if let Some(b) = flag(flags::BLEMISH_VISIBLE) {
                     cs.blemished_frames += 1;
@@ -355,6 +395,14 @@ pub fn stats(ds: &Dataset) -> DatasetStats {
         steps,
         experts: spec.experts.names.clone(),
         cameras,
+        eef_seen_by: if spec.name == "onion_sorting" {
+            eef_seen_by
+        } else {
+            Vec::new()
+        },
+        blemished_steps,
+        blemish_seen_any,
+        expert_unseen,
     }
 }
 
@@ -378,13 +426,14 @@ impl std::fmt::Display for DatasetStats {
         if onion {
             let _ = writeln!(
                 s,
-                "{:<8} {:>9} {:>12} {:>12} {:>14} {:>10} {:>16}",
+                "{:<8} {:>9} {:>12} {:>12} {:>14} {:>10} {:>14} {:>16}",
                 "camera",
                 "delivered",
                 "eef_out_view",
                 "eef_occluded",
                 "eef_not_seen",
                 "occluder",
+                "eef_behind_occ",
                 "blemish_visible"
             );
         } else {
@@ -398,13 +447,14 @@ impl std::fmt::Display for DatasetStats {
             if onion {
                 let _ = writeln!(
                     s,
-                    "{:<8} {:>9} {:>12} {:>12} {:>14} {:>10} {:>16}",
+                    "{:<8} {:>9} {:>12} {:>12} {:>14} {:>10} {:>14} {:>16}",
                     c.camera,
                     pct(c.delivered, c.steps),
                     pct(c.eef_out_of_view, c.delivered),
                     pct(c.eef_occluded, c.delivered),
                     pct(c.eef_out_of_view + c.eef_occluded, c.delivered),
                     pct(c.occluder, c.delivered),
+                    pct(c.eef_behind_occluder, c.delivered),
                     pct(c.blemish_visible, c.blemished_frames),
                 );
             } else {
@@ -419,6 +469,24 @@ impl std::fmt::Display for DatasetStats {
                     let _ = write!(s, " {:>16}", pct(*v, c.delivered));
                 }
                 let _ = writeln!(s);
+            }
+        }
+        if onion {
+            let counts: Vec<String> = self
+                .eef_seen_by
+                .iter()
+                .enumerate()
+                .map(|(n, c)| format!("{n} views {}", pct(*c, self.steps)))
+                .collect();
+            let _ = writeln!(s, "end-effector seen by: {}", counts.join(", "));
+            let _ = writeln!(
+                s,
+                "blemish of a blemished target visible in at least one view: {}",
+                pct(self.blemish_seen_any, self.blemished_steps)
+            );
+        } else {
+            for (e, u) in self.experts.iter().zip(&self.expert_unseen) {
+                let _ = writeln!(s, "{e} seen by no view: {}", pct(*u, self.steps));
             }
         }
         write!(f, "{s}")

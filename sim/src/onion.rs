@@ -15,6 +15,9 @@ pub const STATUSES: [&str; 3] = ["blemished", "unblemished", "unknown"];
 /// Action classes in spec order.
 pub const ACTIONS: [&str; 4] = ["claim", "inspect", "place_in_bin", "place_on_conveyor"];
 
+/// Most onions on the belt in one episode.
+pub const MAX_ONIONS: usize = 9;
+
 pub const AT_HOME: usize = 0;
 pub const ON_CONVEYOR: usize = 1;
 pub const IN_FRONT: usize = 2;
@@ -144,7 +147,9 @@ pub struct OnionEpisode {
 pub struct OnionPose {
     pub hand: Vec3,
     pub body_x: f32,
-    pub onions: Vec<(Vec3, Mat3)>,
+    /// Position and rotation of each onion (the first `OnionEpisode::onions.len()` entries);
+    /// a fixed array so that rendering a frame does not allocate.
+    pub onions: [(Vec3, Mat3); MAX_ONIONS],
     pub action: usize,
     /// Index into `cycles` of the current cycle.
     pub cycle: usize,
@@ -172,7 +177,7 @@ impl OnionEpisode {
     pub fn generate(seed: u64, episode: u64, duration_s: f64) -> Self {
         let mut rng = Rng::new(&[seed, stream::EPISODE, episode]);
         let n_cycles = ((duration_s / 9.5).round() as usize).max(1);
-        let n_onions = (n_cycles + 1 + rng.below(2) as usize).min(9);
+        let n_onions = (n_cycles + 1 + rng.below(2) as usize).min(MAX_ONIONS);
         // Onions spread along the belt within reach.
         let mut onions = Vec::with_capacity(n_onions);
         let span = 1.15f32;
@@ -440,8 +445,10 @@ impl OnionEpisode {
     /// Poses of everything at episode time `t` seconds.
     pub fn pose_at(&self, t: f64) -> OnionPose {
         let (hand, action) = self.hand_at(t);
-        let mut onions: Vec<(Vec3, Mat3)> =
-            self.onions.iter().map(|o| (o.position, o.rot)).collect();
+        let mut onions = [(Vec3::ZERO, Mat3::IDENTITY); MAX_ONIONS];
+        for (slot, o) in onions.iter_mut().zip(&self.onions) {
+            *slot = (o.position, o.rot);
+        }
         for c in &self.cycles {
             if t < c.grasp_s {
                 continue;
@@ -491,8 +498,8 @@ impl OnionEpisode {
         ([onion_loc, eef_loc, status], pose.action, pose)
     }
 
-    /// Adds the world at `pose` to a scene; returns the object ids of the hand and each onion.
-    pub fn add_to_scene(&self, pose: &OnionPose, scene: &mut Scene) -> (u8, Vec<u8>) {
+    /// Adds the world at `pose` to a scene; returns the hand's object id.
+    pub fn add_to_scene(&self, pose: &OnionPose, scene: &mut Scene) -> u8 {
         scene.background = v3(0.55, 0.58, 0.62);
         scene.push(
             Shape::Plane {
@@ -618,7 +625,6 @@ impl OnionEpisode {
             hand_id,
         );
         // Onions.
-        let mut ids = Vec::with_capacity(self.onions.len());
         for (i, (o, (p, rot))) in self.onions.iter().zip(&pose.onions).enumerate() {
             let id = scene.object(ObjectKind::Onion {
                 index: i as u8,
@@ -635,9 +641,8 @@ impl OnionEpisode {
                 },
                 id,
             );
-            ids.push(id);
         }
-        (hand_id, ids)
+        hand_id
     }
 }
 

@@ -334,6 +334,8 @@ pub struct CameraLabels {
     pub blemish_visible: Option<bool>,
     /// Whether this camera's occluder is in the scene.
     pub occluder_active: bool,
+    /// Onion: an occluder (of any camera) is the surface seen at the end-effector's centre.
+    pub eef_behind_occluder: bool,
 }
 
 const MIN_VISIBLE_PX: u32 = 4;
@@ -459,10 +461,18 @@ impl World {
             Kind::Onion => 40.0,
             Kind::Patrol => 60.0,
         });
-        if !(5.0..=3600.0).contains(&episode_s) {
+        // An onion episode sorts at most MAX_ONIONS onions at about 9.5 s each; longer
+        // episodes would only slow the expert down.
+        let max_episode_s = match kind {
+            Kind::Onion => 90.0,
+            Kind::Patrol => 3600.0,
+        };
+        if !(5.0..=max_episode_s).contains(&episode_s) {
             return Err(SimError::Param {
                 name: "episode_s",
-                reason: format!("{episode_s} is not within 5..=3600 seconds"),
+                reason: format!(
+                    "{episode_s} is not within 5..={max_episode_s} seconds for this domain"
+                ),
             });
         }
         let (w, h) = (params.width, params.height);
@@ -857,6 +867,18 @@ impl World {
         let mut visible = Vec::new();
         let mut blemish_visible = None;
         let mut occluder_active = false;
+        let mut eef_behind_occluder = false;
+        if self.kind == Kind::Onion
+            && let Some((u, v, _)) = rig.camera.project(labels.experts[0].position)
+            && u >= 0.0
+            && v >= 0.0
+            && u < rig.camera.width as f32
+            && v < rig.camera.height as f32
+            && let Some((id, _)) = render::pick(&scene, &rig.camera, u, v)
+        {
+            eef_behind_occluder =
+                matches!(scene.objects()[id as usize], ObjectKind::Occluder { .. });
+        }
         let seen = |s: &render::ObjectStats| {
             s.visible_px >= MIN_VISIBLE_PX
                 && s.visible_px as f32 >= MIN_VISIBLE_FRACTION * s.covered_px as f32
@@ -919,6 +941,7 @@ impl World {
             visible,
             blemish_visible,
             occluder_active,
+            eef_behind_occluder,
         })
     }
 
@@ -1064,5 +1087,15 @@ mod tests {
         assert!(jit.iter().all(|j| j.abs() <= 30_000_000));
         assert!(jit.iter().any(|j| *j != 0));
         assert_eq!(w.capture(2, 5), w.capture(2, 5));
+    }
+}
+
+#[cfg(test)]
+mod send_sync {
+    /// Edge agents share one world across threads.
+    #[test]
+    fn world_is_send_and_sync() {
+        fn check<T: Send + Sync>() {}
+        check::<super::World>();
     }
 }

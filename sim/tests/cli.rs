@@ -1,0 +1,142 @@
+//! The `mvsa-sim` binary end to end: generate, preview, stats, and refusal of bad flags.
+// Helpers outside #[test] functions are not covered by clippy.toml's allow-unwrap-in-tests.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::process::{Command, Output};
+
+fn sim(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_mvsa-sim"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn generate_preview_stats() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    let ds_s = ds.to_str().unwrap();
+    let out = sim(&[
+        "generate",
+        "--domain",
+        "patrol",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--width",
+        "64",
+        "--height",
+        "40",
+        "--episode-s",
+        "5",
+        "--occlusion-rate",
+        "0.3",
+        "--degrade",
+        "cam1:dead@+2s",
+        "--degrade",
+        "cam2:noise=30@0s",
+        "--out",
+        ds_s,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let sheet = dir.path().join("sheet.png");
+    let out = sim(&[
+        "preview",
+        "--dataset",
+        ds_s,
+        "--rows",
+        "4",
+        "--episode",
+        "1",
+        "--out",
+        sheet.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let img = image::open(&sheet).unwrap();
+    assert!(img.width() >= 4 * 64 && img.height() > 4 * 40);
+    let out = sim(&["stats", "--dataset", ds_s]);
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        text.contains("domain patrol, 100 synchronized steps"),
+        "{text}"
+    );
+    // cam1 dies 2 s into each 5 s episode: it delivers 40 % of the frames.
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("cam1") && l.contains("40.0 %")),
+        "{text}"
+    );
+}
+
+#[test]
+fn bad_flags_fail_with_a_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("x");
+    let out = dir.path().join("x").to_str().unwrap().to_owned();
+    let cases: [(&[&str], &str); 4] = [
+        (
+            &["generate", "--domain", "juggling", "--out", &out],
+            "juggling",
+        ),
+        (
+            &[
+                "generate",
+                "--domain",
+                "onion_sorting",
+                "--degrade",
+                "front:melt@1s",
+                "--out",
+                &out,
+            ],
+            "--degrade",
+        ),
+        (
+            &[
+                "generate",
+                "--domain",
+                "onion_sorting",
+                "--degrade",
+                "back:dead",
+                "--out",
+                &out,
+            ],
+            "back",
+        ),
+        (
+            &[
+                "generate",
+                "--domain",
+                "onion_sorting",
+                "--occlusion-rate",
+                "2",
+                "--out",
+                &out,
+            ],
+            "occlusion_rate",
+        ),
+    ];
+    for (args, needle) in cases {
+        let o = sim(args);
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+    assert!(!out_dir.join("dataset.toml").exists());
+    let o = sim(&[
+        "stats",
+        "--dataset",
+        dir.path().join("missing").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("dataset.toml"));
+}
