@@ -49,29 +49,43 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     // The fusion server needs ONNX Runtime: fail now, with the fix, if it is not set up.
     mvsa_model::runtime::environment(None)?;
     let ort = mvsa_model::runtime::locate(None)?;
-    println!("onnx runtime {}: {}", mvsa_model::runtime::ORT_VERSION, ort.display());
+    println!(
+        "onnx runtime {}: {}",
+        mvsa_model::runtime::ORT_VERSION,
+        ort.display()
+    );
 
     let endpoint = match &args.listen {
         Some(e) => e.clone(),
         None => {
-            let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+            let port = std::net::TcpListener::bind("127.0.0.1:0")?
+                .local_addr()?
+                .port();
             format!("tcp/127.0.0.1:{port}")
         }
     };
-    let router = zenoh::open(mvsa_transport::router_config(std::slice::from_ref(&endpoint))?)
-        .await
-        .map_err(|e| anyhow!("router on {endpoint}: {e}"))?;
+    let router = zenoh::open(mvsa_transport::router_config(std::slice::from_ref(
+        &endpoint,
+    ))?)
+    .await
+    .map_err(|e| anyhow!("router on {endpoint}: {e}"))?;
     println!("zenoh router: {endpoint}");
 
     let params = WorldParams::default();
     let world = Arc::new(World::from_name(&args.domain, args.seed, params.clone())?);
     let spec = world.spec().clone();
-    let cameras: Vec<String> = world.camera_names().iter().map(|s| (*s).to_owned()).collect();
+    let cameras: Vec<String> = world
+        .camera_names()
+        .iter()
+        .map(|s| (*s).to_owned())
+        .collect();
 
     // The watcher: every frame of every camera, decoded and checked against the simulator.
-    let watcher = zenoh::open(mvsa_transport::ZenohArgs::client_of(std::slice::from_ref(&endpoint)).to_config()?)
-        .await
-        .map_err(|e| anyhow!("{e}"))?;
+    let watcher = zenoh::open(
+        mvsa_transport::ZenohArgs::client_of(std::slice::from_ref(&endpoint)).to_config()?,
+    )
+    .await
+    .map_err(|e| anyhow!("{e}"))?;
     let tallies: Arc<Mutex<BTreeMap<String, CameraTally>>> = Arc::default();
     let sink = tallies.clone();
     let checker = world.clone();
@@ -85,7 +99,8 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let check_thread = std::thread::spawn(move || {
         while let Ok(sample) = receiver.recv() {
             let received_ns = mvsa_edge_agent::unix_now_ns();
-            let Ok(frame) = decode_frame(&sample.payload().to_bytes(), &DecodeLimits::default()) else {
+            let Ok(frame) = decode_frame(&sample.payload().to_bytes(), &DecodeLimits::default())
+            else {
                 continue;
             };
             // Spot-check one frame in ten: lossless PNG must equal the simulator's rendering.
@@ -94,18 +109,23 @@ pub async fn run(args: DemoArgs) -> Result<()> {
                     let cam = checker.camera_index(frame.camera.as_str()).ok()?;
                     let got = decode_pixels(&frame).ok()?;
                     let mut want = checker.new_frame();
-                    checker.render(cam, frame.capture_ns as i64, &mut want).ok()?;
+                    checker
+                        .render(cam, frame.capture_ns as i64, &mut want)
+                        .ok()?;
                     Some(got != want)
                 })
                 .flatten();
-            let mut tallies = sink.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            let mut tallies = sink
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
             let t = tallies.entry(frame.camera.to_string()).or_default();
             t.received += 1;
             if let Some(last) = t.last_seq {
                 t.gaps += frame.seq.saturating_sub(last + 1);
             }
             t.last_seq = Some(frame.seq);
-            t.latencies_us.push(received_ns.saturating_sub(frame.capture_ns) / 1000);
+            t.latencies_us
+                .push(received_ns.saturating_sub(frame.capture_ns) / 1000);
             if let Some(mismatch) = mismatch {
                 t.checked += 1;
                 t.mismatched += u64::from(mismatch);
@@ -138,8 +158,12 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             &endpoint,
             "--no-multicast-scouting",
         ];
-        let config = mvsa_edge_agent::Config::from_args(&mvsa_edge_agent::Args::try_parse_from(argv)?)?;
-        agents.push(tokio::spawn(mvsa_edge_agent::run(config, std::future::pending())));
+        let config =
+            mvsa_edge_agent::Config::from_args(&mvsa_edge_agent::Args::try_parse_from(argv)?)?;
+        agents.push(tokio::spawn(mvsa_edge_agent::run(
+            config,
+            std::future::pending(),
+        )));
     }
     println!(
         "{} edge agents ({}) publishing {}x{} RGB-D at {} FPS for {} s\n",
@@ -164,19 +188,35 @@ pub async fn run(args: DemoArgs) -> Result<()> {
                 .state
                 .iter()
                 .zip(&truth.state)
-                .map(|(var, &c)| format!("{}={}", var.name, var.classes.get(c).map_or("?", String::as_str)))
+                .map(|(var, &c)| {
+                    format!(
+                        "{}={}",
+                        var.name,
+                        var.classes.get(c).map_or("?", String::as_str)
+                    )
+                })
                 .collect();
-            let action = spec.action.classes.get(truth.action).map_or("?", String::as_str);
+            let action = spec
+                .action
+                .classes
+                .get(truth.action)
+                .map_or("?", String::as_str);
             line.push_str(&format!("{expert}: {} action={action}  ", states.join(" ")));
         }
         let counts: Vec<String> = {
-            let tallies = tallies.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            let tallies = tallies
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
             cameras
                 .iter()
                 .map(|c| format!("{c} {}", tallies.get(c).map_or(0, |t| t.received)))
                 .collect()
         };
-        println!("[{:5.1}s] {line}| frames: {}", started.elapsed().as_secs_f64(), counts.join(", "));
+        println!(
+            "[{:5.1}s] {line}| frames: {}",
+            started.elapsed().as_secs_f64(),
+            counts.join(", ")
+        );
     }
 
     for agent in agents {
@@ -190,7 +230,9 @@ pub async fn run(args: DemoArgs) -> Result<()> {
 
     println!("\ncamera   frames  lost  p50 ms  p99 ms  pixel-checked  mismatched");
     let mut failures = 0;
-    let tallies = tallies.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let tallies = tallies
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     for camera in &cameras {
         let Some(t) = tallies.get(camera) else {
             println!("{camera:<8} no frames");
@@ -199,7 +241,10 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         };
         let mut lat = t.latencies_us.clone();
         lat.sort_unstable();
-        let pct = |p: f64| lat.get(((lat.len() as f64 - 1.0) * p).round() as usize).map_or(0.0, |v| *v as f64 / 1e3);
+        let pct = |p: f64| {
+            lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
+                .map_or(0.0, |v| *v as f64 / 1e3)
+        };
         println!(
             "{camera:<8} {:>6}  {:>4}  {:>6.2}  {:>6.2}  {:>13}  {:>10}",
             t.received,

@@ -16,7 +16,12 @@ pub struct GetArgs {
     #[arg(short = 'p', long = "payload")]
     pub payload: Option<String>,
     /// The target queryables of the query.
-    #[arg(short = 't', long = "target", value_enum, default_value = "best-matching")]
+    #[arg(
+        short = 't',
+        long = "target",
+        value_enum,
+        default_value = "best-matching"
+    )]
     pub target: Target,
     /// The query timeout in milliseconds.
     #[arg(short = 'o', long = "timeout", default_value_t = 10_000)]
@@ -35,7 +40,9 @@ pub enum Target {
 /// Sends the query and prints each reply as z_get does; fails if no reply came.
 pub async fn run(args: GetArgs) -> Result<()> {
     let config = args.zenoh.to_config()?;
-    let session = zenoh::open(config).await.map_err(|e| anyhow!("zenoh: {e}"))?;
+    let session = zenoh::open(config)
+        .await
+        .map_err(|e| anyhow!("zenoh: {e}"))?;
     let target = match args.target {
         Target::BestMatching => QueryTarget::BestMatching,
         Target::All => QueryTarget::All,
@@ -48,7 +55,9 @@ pub async fn run(args: GetArgs) -> Result<()> {
     if let Some(payload) = &args.payload {
         query = query.payload(payload.as_str());
     }
-    let replies = query.await.map_err(|e| anyhow!("query {}: {e}", args.selector))?;
+    let replies = query
+        .await
+        .map_err(|e| anyhow!("query {}: {e}", args.selector))?;
     let mut got = 0usize;
     while let Ok(reply) = replies.recv_async().await {
         got += 1;
@@ -71,8 +80,12 @@ pub async fn run(args: GetArgs) -> Result<()> {
     }
     session.close().await.map_err(|e| anyhow!("zenoh: {e}"))?;
     if got == 0 {
-        return Err(anyhow!("no reply to {} within {} ms", args.selector, args.timeout_ms))
-            .context("is the fusion server running and reachable (-e tcp/<host>:7447)?");
+        return Err(anyhow!(
+            "no reply to {} within {} ms",
+            args.selector,
+            args.timeout_ms
+        ))
+        .context("is the fusion server running and reachable (-e tcp/<host>:7447)?");
     }
     Ok(())
 }

@@ -1,17 +1,21 @@
-//! `mvsa`: the end-to-end demo and a z_get for MVSA's queryables.
-
-mod demo;
-mod get;
+//! `mvsa`: the end-to-end demo, the recorder and a z_get for MVSA's queryables.
 
 use std::process::ExitCode;
 
 use clap::Parser;
+use mvsa_cli::{demo, get, record};
 
 #[derive(Debug, Parser)]
-#[command(name = "mvsa", version, about = "MVSA: multi-view state-action recognition over Zenoh")]
+#[command(
+    name = "mvsa",
+    version,
+    about = "MVSA: multi-view state-action recognition over Zenoh"
+)]
 enum Command {
     /// Run the whole pipeline on a simulated world, in one process.
     Demo(demo::DemoArgs),
+    /// Record every camera of a domain into a dataset with an empty labels template.
+    Record(record::RecordArgs),
     /// Query a key expression and print the replies, like zenoh's z_get.
     Get(get::GetArgs),
 }
@@ -26,6 +30,16 @@ async fn main() -> ExitCode {
     let result = match Command::parse() {
         Command::Demo(args) => demo::run(args).await,
         Command::Get(args) => get::run(args).await,
+        Command::Record(args) => record::run(args, async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await
+        .map(|s| {
+            println!(
+                "recorded {} steps ({} partial); frames {:?}; rejected {:?}",
+                s.steps, s.partial_steps, s.frames, s.rejected
+            );
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -5,6 +5,9 @@
 //! Capture is a preloaded replay (a memory copy, like a camera driver's), so the figures are
 //! the agent's own cost, not the simulator's rendering.
 
+// Outside #[test] functions too, a test or benchmark should stop loudly at the first surprise.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -38,7 +41,12 @@ fn cpu_s(pid: u32, ticks: f64) -> f64 {
     // Fields after the parenthesised command name; utime and stime are the 12th and 13th.
     let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
     let fields: Vec<&str> = rest.split_whitespace().collect();
-    let field = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    let field = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
     (field(11) + field(12)) / ticks
 }
 
@@ -53,14 +61,36 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 async fn main() -> anyhow::Result<()> {
     let ticks = clock_ticks_per_s();
     let cases = [
-        Case { width: 640, height: 480, fps: 30, rgb: "jpeg" },
-        Case { width: 640, height: 480, fps: 30, rgb: "png" },
-        Case { width: 160, height: 96, fps: 30, rgb: "jpeg" },
-        Case { width: 160, height: 96, fps: 30, rgb: "png" },
+        Case {
+            width: 640,
+            height: 480,
+            fps: 30,
+            rgb: "jpeg",
+        },
+        Case {
+            width: 640,
+            height: 480,
+            fps: 30,
+            rgb: "png",
+        },
+        Case {
+            width: 160,
+            height: 96,
+            fps: 30,
+            rgb: "jpeg",
+        },
+        Case {
+            width: 160,
+            height: 96,
+            fps: 30,
+            rgb: "png",
+        },
     ];
     let warmup = Duration::from_secs(3);
     let measure = Duration::from_secs(12);
-    println!("| resolution | rgb / depth | FPS | CPU (% of one core) | CPU ms / frame | frames received / expected | latency p50 ms | p99 ms |");
+    println!(
+        "| resolution | rgb / depth | FPS | CPU (% of one core) | CPU ms / frame | frames received / expected | latency p50 ms | p99 ms |"
+    );
     println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for case in &cases {
         let dir = tempfile::tempdir()?;
@@ -71,7 +101,11 @@ async fn main() -> anyhow::Result<()> {
             episode_s: Some(5.0),
             ..WorldParams::default()
         };
-        generate(&World::from_name("onion_sorting", 1, params)?, &root, &GenerateConfig::default())?;
+        generate(
+            &World::from_name("onion_sorting", 1, params)?,
+            &root,
+            &GenerateConfig::default(),
+        )?;
 
         let router = TestRouter::start_tcp().await?;
         let receiver = router.client().await?;
@@ -85,16 +119,38 @@ async fn main() -> anyhow::Result<()> {
                 if let Ok(f) = decode_frame(&s.payload().to_bytes(), &DecodeLimits::default())
                     && on.load(std::sync::atomic::Ordering::Relaxed)
                 {
-                    sink.lock().unwrap().push(now.saturating_sub(f.capture_ns) as f64 / 1e6);
+                    sink.lock()
+                        .unwrap()
+                        .push(now.saturating_sub(f.capture_ns) as f64 / 1e6);
                 }
             })
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let mut agent = Command::new(env!("CARGO_BIN_EXE_edge-agent"))
-            .args(["--camera", "front", "--source", "replay", "--preload", "--loop"])
+            .args([
+                "--camera",
+                "front",
+                "--source",
+                "replay",
+                "--preload",
+                "--loop",
+            ])
             .args(["--dataset", root.to_str().unwrap_or_default()])
-            .args(["--fps", &case.fps.to_string(), "--rgb-encoding", case.rgb, "--stats-interval-s", "0"])
-            .args(["-m", "client", "-e", router.endpoint(), "--no-multicast-scouting"])
+            .args([
+                "--fps",
+                &case.fps.to_string(),
+                "--rgb-encoding",
+                case.rgb,
+                "--stats-interval-s",
+                "0",
+            ])
+            .args([
+                "-m",
+                "client",
+                "-e",
+                router.endpoint(),
+                "--no-multicast-scouting",
+            ])
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
             .spawn()?;

@@ -1,5 +1,8 @@
 //! The edge agent against a real Zenoh router on loopback.
 
+// Outside #[test] functions too, a test or benchmark should stop loudly at the first surprise.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::collections::BTreeMap;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};

@@ -1,5 +1,8 @@
 //! Replaying recorded folders (the project's dataset format and TUM RGB-D), including broken ones.
 
+// Outside #[test] functions too, a test or benchmark should stop loudly at the first surprise.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -49,7 +52,10 @@ fn replay_args(router: &TestRouter, dataset: &Path, extra: &[&str]) -> Args {
     Args::try_parse_from(argv).unwrap()
 }
 
-async fn replay(router: &TestRouter, args: Args) -> anyhow::Result<(mvsa_edge_agent::Snapshot, Vec<Frame>)> {
+async fn replay(
+    router: &TestRouter,
+    args: Args,
+) -> anyhow::Result<(mvsa_edge_agent::Snapshot, Vec<Frame>)> {
     let receiver = router.client().await?;
     let frames = Arc::new(Mutex::new(Vec::new()));
     let sink = frames.clone();
@@ -64,7 +70,12 @@ async fn replay(router: &TestRouter, args: Args) -> anyhow::Result<(mvsa_edge_ag
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let config = Config::from_args(&args)?;
-    let summary = within(Duration::from_secs(60), "replay", run(config, std::future::pending())).await??;
+    let summary = within(
+        Duration::from_secs(60),
+        "replay",
+        run(config, std::future::pending()),
+    )
+    .await??;
     eventually(STEP_TIMEOUT, "replayed frames", || {
         (frames.lock().unwrap().len() as u64 >= summary.published).then_some(())
     })
@@ -131,7 +142,12 @@ fn a_broken_dataset_is_refused_at_start_naming_the_file() {
             root.to_str().unwrap(),
         ])
         .unwrap();
-        Config::from_args(&args).unwrap().open_source().map(|_| ()).unwrap_err().to_string()
+        Config::from_args(&args)
+            .unwrap()
+            .open_source()
+            .map(|_| ())
+            .unwrap_err()
+            .to_string()
     };
 
     // A missing depth file.
@@ -158,7 +174,12 @@ fn a_broken_dataset_is_refused_at_start_naming_the_file() {
         dir.path().join("nothing").to_str().unwrap(),
     ])
     .unwrap();
-    let err = Config::from_args(&args).unwrap().open_source().map(|_| ()).unwrap_err().to_string();
+    let err = Config::from_args(&args)
+        .unwrap()
+        .open_source()
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("nothing"), "{err}");
 }
 
@@ -169,13 +190,17 @@ fn write_tum(dir: &Path, frames: usize) {
     let mut depth_list = String::from("# depth maps\n# file: 'test'\n# timestamp filename\n");
     for i in 0..frames {
         let t = 1305031102.175304 + i as f64 / 30.0;
-        let rgb = image::RgbImage::from_fn(32, 24, |x, y| image::Rgb([(x * 8) as u8, (y * 10) as u8, i as u8]));
+        let rgb = image::RgbImage::from_fn(32, 24, |x, y| {
+            image::Rgb([(x * 8) as u8, (y * 10) as u8, i as u8])
+        });
         let depth = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(32, 24, |x, y| {
             image::Luma([5000 + (x + y * 32) as u16 + i as u16])
         });
         rgb.save(dir.join(format!("rgb/{t:.6}.png"))).unwrap();
         // Depth is stamped a few ms off, as the Kinect's was.
-        depth.save(dir.join(format!("depth/{:.6}.png", t + 0.004))).unwrap();
+        depth
+            .save(dir.join(format!("depth/{:.6}.png", t + 0.004)))
+            .unwrap();
         rgb_list.push_str(&format!("{t:.6} rgb/{t:.6}.png\n"));
         depth_list.push_str(&format!("{:.6} depth/{:.6}.png\n", t + 0.004, t + 0.004));
     }
@@ -222,6 +247,11 @@ fn a_broken_tum_list_is_refused_naming_file_and_line() {
         dir.path().to_str().unwrap(),
     ])
     .unwrap();
-    let err = Config::from_args(&args).unwrap().open_source().map(|_| ()).unwrap_err().to_string();
+    let err = Config::from_args(&args)
+        .unwrap()
+        .open_source()
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("line 6") && err.contains("rgb.txt"), "{err}");
 }

@@ -67,7 +67,9 @@ pub enum PushError {
     UnknownCamera(usize),
     #[error("frame at {capture_ns} ns is older than the last set emitted ({last_ns} ns)")]
     Late { capture_ns: u64, last_ns: u64 },
-    #[error("frame at {capture_ns} ns is not after the previous frame of its camera ({previous_ns} ns)")]
+    #[error(
+        "frame at {capture_ns} ns is not after the previous frame of its camera ({previous_ns} ns)"
+    )]
     OutOfOrder { capture_ns: u64, previous_ns: u64 },
 }
 
@@ -147,21 +149,36 @@ impl<T> Synchronizer<T> {
     }
 
     /// Queues a frame of `camera` captured at `capture_ns`, received at `now_ns`.
-    pub fn push(&mut self, camera: usize, capture_ns: u64, now_ns: u64, item: T) -> Result<(), PushError> {
+    pub fn push(
+        &mut self,
+        camera: usize,
+        capture_ns: u64,
+        now_ns: u64,
+        item: T,
+    ) -> Result<(), PushError> {
         let tolerance = self.config.tolerance_ns;
         let last_set = self.last_set_ns;
-        let stream = self.streams.get_mut(camera).ok_or(PushError::UnknownCamera(camera))?;
+        let stream = self
+            .streams
+            .get_mut(camera)
+            .ok_or(PushError::UnknownCamera(camera))?;
         if let Some(previous_ns) = stream.last_pushed_ns
             && capture_ns <= previous_ns
         {
             self.counters.out_of_order += 1;
-            return Err(PushError::OutOfOrder { capture_ns, previous_ns });
+            return Err(PushError::OutOfOrder {
+                capture_ns,
+                previous_ns,
+            });
         }
         if let Some(last_ns) = last_set
             && capture_ns.saturating_add(tolerance) < last_ns
         {
             self.counters.late += 1;
-            return Err(PushError::Late { capture_ns, last_ns });
+            return Err(PushError::Late {
+                capture_ns,
+                last_ns,
+            });
         }
         stream.last_pushed_ns = Some(capture_ns);
         // A frame arriving from a camera marked gone means it is back.
@@ -190,10 +207,7 @@ impl<T> Synchronizer<T> {
             let head = &self.streams[c].queue[0];
             now_ns.saturating_sub(head.arrived_ns) >= self.config.max_wait_ns
         });
-        let live_missing = self
-            .streams
-            .iter()
-            .any(|s| s.alive && s.queue.is_empty());
+        let live_missing = self.streams.iter().any(|s| s.alive && s.queue.is_empty());
         if live_missing && !waited_out {
             return None;
         }
@@ -218,10 +232,7 @@ impl<T> Synchronizer<T> {
                 chosen[c] = Some(best);
             }
         }
-        let partial = chosen
-            .iter()
-            .zip(&self.streams)
-            .any(|(ch, _)| ch.is_none());
+        let partial = chosen.iter().zip(&self.streams).any(|(ch, _)| ch.is_none());
         let mut frames = Vec::with_capacity(self.streams.len());
         let (mut lo, mut hi) = (u64::MAX, 0u64);
         for (c, stream) in self.streams.iter_mut().enumerate() {
@@ -276,7 +287,10 @@ mod tests {
     }
 
     fn times<T>(set: &SyncSet<T>) -> Vec<Option<u64>> {
-        set.frames.iter().map(|f| f.as_ref().map(|(t, _)| t / MS)).collect()
+        set.frames
+            .iter()
+            .map(|f| f.as_ref().map(|(t, _)| t / MS))
+            .collect()
     }
 
     #[test]
@@ -303,7 +317,10 @@ mod tests {
         // The last frames wait: a later arrival could still be nearer their pivot.
         assert_eq!(sets.len(), 3);
         assert_eq!(times(&sets[0]), vec![Some(100), Some(105), Some(92)]);
-        assert!(sets.iter().all(|set| !set.partial && set.span_ns == 13 * MS));
+        assert!(
+            sets.iter()
+                .all(|set| !set.partial && set.span_ns == 13 * MS)
+        );
         assert!(sets.windows(2).all(|w| w[0].time_ns < w[1].time_ns));
         assert_eq!(s.counters().unmatched, 0);
     }
@@ -384,14 +401,23 @@ mod tests {
         s.push(0, 600 * MS, 600 * MS, "a").unwrap();
         s.push(1, 600 * MS, 600 * MS, "b").unwrap();
         assert!(s.poll(600 * MS).is_some());
-        assert!(matches!(s.push(1, 590 * MS, 610 * MS, "b"), Err(PushError::OutOfOrder { .. })));
+        assert!(matches!(
+            s.push(1, 590 * MS, 610 * MS, "b"),
+            Err(PushError::OutOfOrder { .. })
+        ));
         let mut t = sync(2);
         t.push(0, 500 * MS, 500 * MS, "a").unwrap();
         t.set_alive(1, false);
         assert!(t.poll(500 * MS).is_some());
-        assert!(matches!(t.push(1, 100 * MS, 600 * MS, "b"), Err(PushError::Late { .. })));
+        assert!(matches!(
+            t.push(1, 100 * MS, 600 * MS, "b"),
+            Err(PushError::Late { .. })
+        ));
         assert_eq!((t.counters().late, s.counters().out_of_order), (1, 1));
-        assert!(matches!(t.push(7, 1, 1, "x"), Err(PushError::UnknownCamera(7))));
+        assert!(matches!(
+            t.push(7, 1, 1, "x"),
+            Err(PushError::UnknownCamera(7))
+        ));
     }
 
     #[test]

@@ -363,6 +363,12 @@ pub struct Preprocessing {
     pub rgb_scale: f32,
     pub depth_scale: f32,
     pub depth_clip_m: f32,
+    /// The masking paradigm (domains with several experts): each expert gets its own input,
+    /// the frame with everything outside that expert's box (grown by this many pixels, in
+    /// camera pixels) zeroed; an expert without a box in a view makes that view absent for it.
+    /// `None` for single-expert domains.
+    #[serde(default)]
+    pub expert_mask_margin_px: Option<u32>,
 }
 
 impl Preprocessing {
@@ -381,6 +387,7 @@ impl Preprocessing {
             rgb_scale: 1.0 / 255.0,
             depth_scale: 1.0 / spec.depth_units_per_m as f32,
             depth_clip_m,
+            expert_mask_margin_px: (spec.n_experts() > 1).then_some(EXPERT_MASK_MARGIN_PX),
         }
     }
 }
@@ -394,6 +401,17 @@ impl Preprocessing {
     /// Writes one frame's network input (CHW) into `out` (`frame_len()` values). A frame with
     /// no pixels or inconsistent buffers gives zeros, as for an absent view.
     pub fn apply(&self, frame: &mvsa_domain::RgbdFrame, out: &mut [f32]) {
+        self.apply_masked(frame, None, out);
+    }
+
+    /// [`Preprocessing::apply`] keeping only the camera pixels inside `expert_box`
+    /// (`[x0, y0, x1, y1)`, grown by `expert_mask_margin_px`); `None` keeps everything.
+    pub fn apply_masked(
+        &self,
+        frame: &mvsa_domain::RgbdFrame,
+        expert_box: Option<[u32; 4]>,
+        out: &mut [f32],
+    ) {
         out.fill(0.0);
         let (sw, sh) = (frame.width as usize, frame.height as usize);
         let (dw, dh) = (self.width as usize, self.height as usize);
@@ -411,6 +429,16 @@ impl Preprocessing {
         } else {
             self.depth_scale
         };
+        let margin = self.expert_mask_margin_px.unwrap_or(0) as usize;
+        let keep = |x: usize, y: usize| match expert_box {
+            None => true,
+            Some([x0, y0, x1, y1]) => {
+                x + margin >= x0 as usize
+                    && x < x1 as usize + margin
+                    && y + margin >= y0 as usize
+                    && y < y1 as usize + margin
+            }
+        };
         let clip = if self.depth_clip_m > 0.0 {
             self.depth_clip_m
         } else {
@@ -422,6 +450,9 @@ impl Preprocessing {
                 let sx = ((2 * x + 1) * sw / (2 * dw)).min(sw - 1);
                 let si = sy * sw + sx;
                 let di = y * dw + x;
+                if !keep(sx, sy) {
+                    continue;
+                }
                 for (c, ch) in self.channels.iter().enumerate() {
                     out[c * plane + di] = match ch {
                         Channel::R => f32::from(frame.rgb[si * 3]) * self.rgb_scale,
@@ -441,6 +472,9 @@ impl Preprocessing {
         }
     }
 }
+
+/// Default growth of an expert's box in the masking paradigm, in camera pixels.
+pub const EXPERT_MASK_MARGIN_PX: u32 = 2;
 
 /// Where the training data came from and how training went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -981,5 +1015,28 @@ mod tests {
         assert!(out.iter().all(|v| *v == 0.0));
         let rgb_only = Preprocessing::for_spec(&spec, false, 2.0);
         assert_eq!(rgb_only.channels.len(), 3);
+    }
+
+    #[test]
+    fn expert_masking_keeps_only_the_box() {
+        let patrol = DomainSpec::builtin("patrol").unwrap();
+        let mut p = Preprocessing::for_spec(&patrol, true, 4.0);
+        assert_eq!(p.expert_mask_margin_px, Some(EXPERT_MASK_MARGIN_PX));
+        p.expert_mask_margin_px = Some(0);
+        p.height = 4;
+        p.width = 4;
+        let mut frame = mvsa_domain::RgbdFrame::new(4, 4, 1000);
+        frame.rgb.fill(255);
+        let mut out = vec![0.0; p.frame_len()];
+        p.apply_masked(&frame, Some([1, 1, 3, 2]), &mut out);
+        let red: Vec<f32> = out[..16].to_vec();
+        let kept: Vec<usize> = (0..16).filter(|&i| red[i] > 0.0).collect();
+        assert_eq!(kept, vec![5, 6]);
+        p.apply(&frame, &mut out);
+        assert!(out[..16].iter().all(|v| *v == 1.0));
+        assert_eq!(
+            Preprocessing::for_spec(&spec(), true, 4.0).expert_mask_margin_px,
+            None
+        );
     }
 }

@@ -1,5 +1,8 @@
 //! ONNX Runtime through `ort`: locating the library and running a model the project wrote.
 
+// Outside #[test] functions too, a test or benchmark should stop loudly at the first surprise.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use mvsa_model::onnx_writer::tiny_mlp;

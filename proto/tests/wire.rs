@@ -1,5 +1,8 @@
 //! The frame wire format: golden bytes, round trips, and decoding of hostile input.
 
+// Outside #[test] functions too, a test or benchmark should stop loudly at the first surprise.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use mvsa_proto::{
     CameraId, DecodeLimits, Depth, DepthEncoding, Frame, Intrinsics, RgbEncoding, WireError,
     decode_frame, encode_frame,

@@ -132,7 +132,7 @@ impl TestRouter {
 
     /// Flags for a client of this router, as a binary under test would be given them.
     pub fn client_args(&self) -> ZenohArgs {
-        ZenohArgs::client_of(&[self.endpoint.clone()])
+        ZenohArgs::client_of(std::slice::from_ref(&self.endpoint))
     }
 
     /// A client session connected to this router.

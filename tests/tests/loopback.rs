@@ -1,5 +1,8 @@
 //! The test support itself, and the wire format over a real Zenoh router on loopback.
 
+// Outside #[test] functions too, a test or benchmark should stop loudly at the first surprise.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::time::Duration;
 
 use mvsa_proto::keys::CamPrefix;

@@ -31,6 +31,7 @@ impl ReplaySource {
         camera: &CameraId,
         episode: Option<&str>,
         looping: bool,
+        preload: bool,
     ) -> Result<Self, SourceError> {
         let dataset = Dataset::open(root)?;
         let cameras = &dataset.meta().cameras;
@@ -92,7 +93,8 @@ impl ReplaySource {
             preloaded: None,
         };
         if preload {
-            let bytes = source.order.len() as u64 * u64::from(meta.width) * u64::from(meta.height) * 5;
+            let bytes =
+                source.order.len() as u64 * u64::from(meta.width) * u64::from(meta.height) * 5;
             if bytes > MAX_PRELOAD_BYTES {
                 return Err(SourceError::Setup(format!(
                     "--preload would take {} MiB (limit {} MiB); replay from disk instead: {}",

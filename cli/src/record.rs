@@ -1,0 +1,238 @@
+//! `mvsa record`: the first step of learning from observation (record, annotate, train).
+//! Subscribes to every camera of a domain, synchronizes their frames with the fusion server's
+//! synchronizer and writes the sets as a dataset in the project's format, with an empty labels
+//! template for annotators; the trainer reads it back as it reads simulated datasets.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow, bail};
+use mvsa_domain::DomainSpec;
+use mvsa_domain::dataset::{
+    CameraMeta, CameraStep, DatasetWriter, RgbFormat, StepRecord, unlabelled_experts,
+};
+use mvsa_edge_agent::encode::decode_pixels;
+use mvsa_fusion_server::sync::{SyncConfig, Synchronizer};
+use mvsa_proto::keys::CamPrefix;
+use mvsa_proto::{DecodeLimits, Frame, decode_frame};
+use mvsa_transport::ZenohArgs;
+
+/// Flags of `mvsa record`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RecordArgs {
+    /// The domain whose views to record: a built-in name or a spec file.
+    #[arg(long, default_value = "onion_sorting")]
+    pub domain: String,
+    /// The new dataset folder (must not exist or be empty).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Stop after this many seconds (default: until Ctrl-C).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// How long to wait for the first frame of every camera.
+    #[arg(long, default_value_t = 10.0)]
+    pub wait_s: f64,
+    /// Store RGB as JPEG (quality 90) instead of lossless PNG.
+    #[arg(long)]
+    pub jpeg: bool,
+    #[arg(long, default_value = "cams")]
+    pub cams_prefix: String,
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+}
+
+/// What a recording wrote.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RecordSummary {
+    pub steps: u64,
+    pub partial_steps: u64,
+    /// Frames written, by camera.
+    pub frames: BTreeMap<String, u64>,
+    /// Frames refused (undecodable, unknown camera, wrong size, out of order), by cause.
+    pub rejected: BTreeMap<String, u64>,
+}
+
+/// Records until `stop` resolves or `--seconds` pass.
+pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<RecordSummary> {
+    let spec = DomainSpec::builtin_or_path(&args.domain)
+        .with_context(|| format!("--domain {}", args.domain))?;
+    let prefix = CamPrefix::new(&args.cams_prefix).context("--cams-prefix")?;
+    let cameras: Vec<String> = spec.views.iter().map(|v| v.camera.clone()).collect();
+    let session = zenoh::open(args.zenoh.to_config()?)
+        .await
+        .map_err(|e| anyhow!("zenoh: {e}"))?;
+    let sub = session
+        .declare_subscriber(prefix.all())
+        .await
+        .map_err(|e| anyhow!("zenoh: {e}"))?;
+    let mut summary = RecordSummary::default();
+    let limits = DecodeLimits::default();
+
+    // The dataset declares each camera's size: learn it from the first frame of each.
+    let mut first: BTreeMap<usize, Frame> = BTreeMap::new();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(args.wait_s.max(0.0));
+    while first.len() < cameras.len() {
+        let sample = match tokio::time::timeout_at(deadline, sub.recv_async()).await {
+            Ok(Ok(s)) => s,
+            Ok(Err(e)) => bail!("zenoh: {e}"),
+            Err(_) => {
+                let missing: Vec<&str> = (0..cameras.len())
+                    .filter(|i| !first.contains_key(i))
+                    .map(|i| cameras[i].as_str())
+                    .collect();
+                bail!(
+                    "no frames from camera(s) {} within {} s on {}",
+                    missing.join(", "),
+                    args.wait_s,
+                    prefix.all()
+                );
+            }
+        };
+        match classify(&prefix, &cameras, &sample, &limits) {
+            Ok((view, frame)) => {
+                first.entry(view).or_insert(frame);
+            }
+            Err(cause) => reject(&mut summary, cause),
+        }
+    }
+    let metas: Vec<CameraMeta> = spec
+        .views
+        .iter()
+        .enumerate()
+        .map(|(i, view)| {
+            let f = &first[&i];
+            CameraMeta {
+                view: view.name.clone(),
+                camera: view.camera.clone(),
+                width: f.width,
+                height: f.height,
+                depth_units_per_m: f
+                    .depth
+                    .as_ref()
+                    .map_or(spec.depth_units_per_m, |d| d.units_per_m.round() as u32),
+                rgb_format: if args.jpeg {
+                    RgbFormat::Jpeg
+                } else {
+                    RgbFormat::Png
+                },
+                intrinsics: f.intrinsics.map(|k| mvsa_domain::dataset::Intrinsics {
+                    fx: f64::from(k.fx),
+                    fy: f64::from(k.fy),
+                    cx: f64::from(k.cx),
+                    cy: f64::from(k.cy),
+                }),
+                world_from_cam: None,
+            }
+        })
+        .collect();
+    let mut generator = toml::Table::new();
+    generator.insert(
+        "source".into(),
+        toml::Value::String(format!("zenoh {}", prefix.all())),
+    );
+    let writer = DatasetWriter::create(
+        &args.out,
+        &spec,
+        metas.clone(),
+        generator,
+        concat!("mvsa record ", env!("CARGO_PKG_VERSION")),
+    )?;
+    let mut episode = writer.episode("ep000000")?;
+
+    let mut sync = Synchronizer::new(cameras.len(), SyncConfig::for_rate(spec.frame_rate_hz));
+    let now_ns = mvsa_edge_agent::unix_now_ns;
+    for (view, frame) in std::mem::take(&mut first) {
+        let t = frame.capture_ns;
+        // The first frames are in order per camera by construction.
+        let _ = sync.push(view, t, now_ns(), frame);
+    }
+    let until = args
+        .seconds
+        .map(|s| tokio::time::Instant::now() + Duration::from_secs_f64(s.max(0.0)));
+    tokio::pin!(stop);
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    let mut step = 0u64;
+    let mut epoch_ns: Option<u64> = None;
+    loop {
+        tokio::select! {
+            () = &mut stop => break,
+            () = async { match until { Some(u) => tokio::time::sleep_until(u).await, None => std::future::pending().await } } => break,
+            sample = sub.recv_async() => {
+                let sample = sample.map_err(|e| anyhow!("zenoh: {e}"))?;
+                match classify(&prefix, &cameras, &sample, &limits) {
+                    Ok((view, frame)) if (frame.width, frame.height) != (metas[view].width, metas[view].height) => {
+                        drop(frame);
+                        reject(&mut summary, "size_change");
+                    }
+                    Ok((view, frame)) => {
+                        let t = frame.capture_ns;
+                        if sync.push(view, t, now_ns(), frame).is_err() {
+                            reject(&mut summary, "out_of_order_or_late");
+                        }
+                    }
+                    Err(cause) => reject(&mut summary, cause),
+                }
+            }
+            _ = tick.tick() => {}
+        }
+        while let Some(set) = sync.poll(now_ns()) {
+            let epoch = *epoch_ns.get_or_insert(set.time_ns);
+            let mut cams = BTreeMap::new();
+            for (view, slot) in set.frames.iter().enumerate() {
+                let mut cs = CameraStep::default();
+                if let Some((t, frame)) = slot {
+                    match decode_pixels(frame) {
+                        Ok(pixels) => {
+                            episode.write_frame(&cameras[view], frame.seq, *t as i64, &pixels)?;
+                            cs.frame = Some(frame.seq);
+                            cs.capture_ns = Some(*t as i64);
+                            *summary.frames.entry(cameras[view].clone()).or_default() += 1;
+                        }
+                        Err(_) => reject(&mut summary, "bad_image"),
+                    }
+                }
+                cams.insert(cameras[view].clone(), cs);
+            }
+            episode.write_step(&StepRecord {
+                step,
+                t_ns: set.time_ns.saturating_sub(epoch) as i64,
+                cameras: cams,
+                experts: unlabelled_experts(&spec),
+            })?;
+            step += 1;
+            summary.partial_steps += u64::from(set.partial);
+        }
+    }
+    summary.steps = step;
+    episode.finish()?;
+    writer.finish()?;
+    drop(sub);
+    session.close().await.map_err(|e| anyhow!("zenoh: {e}"))?;
+    Ok(summary)
+}
+
+fn reject(summary: &mut RecordSummary, cause: &str) {
+    *summary.rejected.entry(cause.to_owned()).or_default() += 1;
+}
+
+/// The view and decoded frame of a sample, or why it is refused.
+fn classify(
+    prefix: &CamPrefix,
+    cameras: &[String],
+    sample: &zenoh::sample::Sample,
+    limits: &DecodeLimits,
+) -> Result<(usize, Frame), &'static str> {
+    let camera = prefix
+        .parse_frame(sample.key_expr().as_str())
+        .map_err(|_| "foreign_key")?;
+    let view = cameras
+        .iter()
+        .position(|c| c == camera.as_str())
+        .ok_or("unknown_camera")?;
+    let frame = decode_frame(&sample.payload().to_bytes(), limits).map_err(|e| e.cause())?;
+    if frame.camera != camera {
+        return Err("camera_mismatch");
+    }
+    Ok((view, frame))
+}

@@ -1,0 +1,141 @@
+//! `mvsa record` against real edge agents through a real router: the dataset it writes reads
+//! back with the simulator's exact pixels and an empty labels template.
+
+// Outside #[test] functions too, a test should stop loudly at the first surprise.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::time::Duration;
+
+use clap::Parser as _;
+use mvsa_cli::record::{RecordArgs, run};
+use mvsa_domain::dataset::Dataset;
+use mvsa_sim::{World, WorldParams};
+use mvsa_tests::{TestRouter, init_tracing, within};
+
+#[derive(clap::Parser)]
+struct Cli {
+    #[command(flatten)]
+    record: RecordArgs,
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    let args = Cli::try_parse_from([
+        "record",
+        "--domain",
+        "onion_sorting",
+        "--out",
+        out.to_str().unwrap(),
+        "--seconds",
+        "3",
+        "-m",
+        "client",
+        "-e",
+        router.endpoint(),
+        "--no-multicast-scouting",
+    ])?
+    .record;
+    let recorder = tokio::spawn(run(args, std::future::pending()));
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    let mut agents = Vec::new();
+    for camera in ["front", "side", "top"] {
+        let argv = [
+            "edge-agent",
+            "--camera",
+            camera,
+            "--seed",
+            "9",
+            "--fps",
+            "10",
+            "--max-frames",
+            "45",
+            "--rgb-encoding",
+            "png",
+            "-m",
+            "client",
+            "-e",
+            router.endpoint(),
+            "--no-multicast-scouting",
+        ];
+        let config =
+            mvsa_edge_agent::Config::from_args(&mvsa_edge_agent::Args::try_parse_from(argv)?)?;
+        agents.push(tokio::spawn(mvsa_edge_agent::run(
+            config,
+            std::future::pending(),
+        )));
+    }
+    let summary = within(Duration::from_secs(30), "recording", recorder).await???;
+    for agent in agents {
+        agent.await??;
+    }
+    assert!(summary.steps >= 25, "{summary:?}");
+    assert!(summary.rejected.is_empty(), "{summary:?}");
+
+    let dataset = Dataset::open(&out)?;
+    assert_eq!(dataset.n_steps() as u64, summary.steps);
+    let world = World::from_name("onion_sorting", 9, WorldParams::default())?;
+    let mut expected = world.new_frame();
+    let (mut complete, mut checked) = (0, 0);
+    let mut last_t = None;
+    for step in dataset.steps(0) {
+        let step = step?;
+        assert!(
+            step.record
+                .experts
+                .iter()
+                .all(|e| e.action.is_none() && e.state.is_empty())
+        );
+        assert!(last_t < Some(step.record.t_ns), "steps in time order");
+        last_t = Some(step.record.t_ns);
+        complete += usize::from(step.frames.iter().all(Option::is_some));
+        for (view, frame) in step.frames.iter().enumerate() {
+            let camera = &dataset.meta().cameras[view].camera;
+            let Some(frame) = frame else { continue };
+            let capture_ns = step.record.cameras[camera].capture_ns.unwrap();
+            world.render(world.camera_index(camera)?, capture_ns, &mut expected)?;
+            assert_eq!(frame, &expected, "{camera} at step {}", step.record.step);
+            checked += 1;
+        }
+    }
+    // Three agents at 10 FPS each: nearly every set is complete.
+    assert!(
+        complete as u64 * 10 >= summary.steps * 9,
+        "{complete} of {} complete",
+        summary.steps
+    );
+    assert!(checked >= 75);
+    router.close().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn names_the_cameras_it_never_heard_from() {
+    let router = TestRouter::start().await.unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let args = Cli::try_parse_from([
+        "record",
+        "--domain",
+        "patrol",
+        "--out",
+        dir.path().join("r").to_str().unwrap(),
+        "--wait-s",
+        "0.5",
+        "-m",
+        "client",
+        "-e",
+        router.endpoint(),
+        "--no-multicast-scouting",
+    ])
+    .unwrap()
+    .record;
+    let err = run(args, std::future::pending())
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("cam1, cam2"), "{err}");
+    router.close().await.unwrap();
+}
