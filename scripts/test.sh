@@ -14,8 +14,8 @@ step "format"
 cargo fmt --all --check
 
 step "proto has no async, zenoh or onnx runtime dependency"
-forbidden=$(cargo tree --locked -p mvsa-proto -e normal,build --prefix none \
-  | grep -E '^(tokio|zenoh|ort|ort-sys|async-std|mio) ' || true)
+tree=$(cargo tree --locked -p mvsa-proto -e normal,build --prefix none)
+forbidden=$(grep -E '^(tokio|zenoh|ort|ort-sys|async-std|mio) ' <<<"$tree" || true)
 if [ -n "$forbidden" ]; then
   echo "error: mvsa-proto must stay free of these dependencies:"
   echo "$forbidden"

@@ -110,14 +110,20 @@ impl Arch {
     /// The architecture for an input resolution.
     ///
     /// The rules: every convolution is zero-padded ('same'-like) instead of 'valid'; the first
-    /// state convolution strides `clamp(height / 120, 1, 3)` both ways (3 at 360x640, the paper's
-    /// value; 1 at the simulated domains' small inputs), convolutions 2-4 stride 1, the fifth
-    /// strides 2 (the paper's value) only if its input is at least 12x12; the pools are the
-    /// paper's. In the action branch the time-distributed convolutions keep the paper's 3x3/2
-    /// (padded) and pool 4x4/3; each ConvGRU input convolution strides 2 (the paper's value) only
-    /// if its input is at least 12x12, else 1.
+    /// state convolution strides 1 below 48 rows, 2 below 180 rows and 3 (the paper's value, e.g.
+    /// at 360x640) above, both ways; convolutions 2-4 stride 1; the fifth strides 2 (the
+    /// paper's value) only if its input is at least 12x12; the pools are the paper's 4x4/3,
+    /// 2x2/3, 2x2/2 except that the second strides 2 when its input is under 12 rows or columns.
+    /// The first convolution's stride is what training cost decides: at stride 1 on 60x100 it
+    /// alone costs more than the rest of the network. In the action branch the time-distributed
+    /// convolutions keep the paper's 3x3/2 (padded) and pool 4x4/3; each ConvGRU input
+    /// convolution strides 2 (the paper's value) only if its input is at least 12x12, else 1.
     pub fn for_input(height: usize, width: usize, in_channels: usize) -> Result<Self, ArchError> {
-        let s1 = (height / 120).clamp(1, 3);
+        let s1 = match height {
+            0..48 => 1,
+            48..180 => 2,
+            _ => 3,
+        };
         let conv = |stride: usize| ConvSpec {
             kernel: KERNEL_3X9,
             stride: [stride, stride],
@@ -159,6 +165,10 @@ impl Arch {
             window: 5,
         };
         // Decide the strides that depend on the map reaching them, then check the whole thing.
+        let before_pool2 = arch.state_map_before_pool2()?;
+        if before_pool2[0] < 12 || before_pool2[1] < 12 {
+            arch.state_pools[1].stride = [2, 2];
+        }
         let before_conv5 = arch.state_map_before_conv5()?;
         if before_conv5[0] >= 12 && before_conv5[1] >= 12 {
             arch.state_convs[4] = conv(2);
@@ -204,12 +214,16 @@ impl Arch {
             .ok_or_else(|| self.too_small(stage, spec.kernel[0].max(spec.kernel[1]), map))
     }
 
-    fn state_map_before_conv5(&self) -> Result<[usize; 2], ArchError> {
+    fn state_map_before_pool2(&self) -> Result<[usize; 2], ArchError> {
         let mut map = self.input;
         map = self.conv(&self.state_convs[0], map, "state conv 1")?;
         map = self.pool(&self.state_pools[0], map, "state pool 1")?;
         map = self.conv(&self.state_convs[1], map, "state conv 2")?;
-        map = self.conv(&self.state_convs[2], map, "state conv 3")?;
+        self.conv(&self.state_convs[2], map, "state conv 3")
+    }
+
+    fn state_map_before_conv5(&self) -> Result<[usize; 2], ArchError> {
+        let mut map = self.state_map_before_pool2()?;
         map = self.pool(&self.state_pools[1], map, "state pool 2")?;
         self.conv(&self.state_convs[3], map, "state conv 4")
     }
@@ -280,8 +294,10 @@ mod tests {
     fn default_resolution_keeps_a_spatial_map() {
         let arch = Arch::for_input(60, 100, 4).unwrap();
         let s = arch.shapes().unwrap();
-        assert_eq!(s.state_layers.last().unwrap().1, [32, 3, 5]);
-        assert_eq!(s.state_features, 480);
+        assert_eq!(arch.state_convs[0].stride, [2, 2]);
+        assert_eq!(arch.state_pools[1].stride, [2, 2]);
+        assert_eq!(s.state_layers.last().unwrap().1, [32, 2, 4]);
+        assert_eq!(s.state_features, 256);
         assert_eq!(s.encoding, [32, 4, 8]);
         assert_eq!(s.action_features, 32 * 4 * 8);
     }
@@ -290,6 +306,7 @@ mod tests {
     fn full_resolution_uses_the_papers_strides_where_they_fit() {
         let arch = Arch::for_input(360, 640, 4).unwrap();
         assert_eq!(arch.state_convs[0].stride, [3, 3]);
+        assert_eq!(arch.state_pools[1].stride, [3, 3]);
         assert_eq!(arch.state_convs[4].stride, [2, 2]);
         assert_eq!(arch.gru_convs[0].stride, [2, 2]);
         let s = arch.shapes().unwrap();

@@ -25,7 +25,7 @@ use mvsa_model::manifest::{
 };
 use onnx_ir::{Message, ModelProto};
 
-use crate::nets::{ActionNet, MvsaNet, NetConfig, StateNet};
+use crate::nets::{ActionHead, FrameEncoder, MvsaNet, NetConfig, StateNet, encode};
 
 /// Why an export failed.
 #[derive(Debug, thiserror::Error)]
@@ -246,7 +246,11 @@ pub fn export_graphs(
             source,
         })?;
     let encoder = exporter
-        .export(&net.action, frames(), |m: &ActionNet, x| m.encode(x))
+        .export(
+            &net.action.encoders,
+            frames(),
+            |m: &Vec<FrameEncoder>, x| encode(m, x),
+        )
         .map_err(|source| ExportError::Onnx {
             graph: "action encoder",
             source,
@@ -267,11 +271,11 @@ pub fn export_graphs(
     };
     let head = exporter
         .export(
-            &net.action,
+            &net.action.head,
             (encodings, features, mask()),
-            |m: &ActionNet, (enc, feats, mask)| {
+            |m: &ActionHead, (enc, feats, mask)| {
                 let windows = enc.into_iter().map(split_window).collect();
-                let out = m.head(windows, feats, mask);
+                let out = m.forward(windows, feats, mask);
                 (vec![out.logits], out.gating.into_iter().collect::<Vec<_>>())
             },
         )

@@ -2,6 +2,12 @@
 //! fusion server loads.
 
 pub mod arch;
+pub mod checkpoint;
+pub mod cli;
+pub mod cv;
+pub mod data;
 pub mod export;
 pub mod nets;
 pub mod run;
+pub mod train;
+pub mod variants;

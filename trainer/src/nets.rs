@@ -414,10 +414,16 @@ pub struct ActionOut {
     pub gating: Option<Tensor<2>>,
 }
 
-/// The action side: per-view encoders and temporal heads, classifiers, gating.
+/// The action side: per-view frame encoders and the action head.
 #[derive(Module, Debug)]
 pub struct ActionNet {
-    encoders: Vec<FrameEncoder>,
+    pub encoders: Vec<FrameEncoder>,
+    pub head: ActionHead,
+}
+
+/// The temporal part of the action side: per-view ConvGRU heads, classifiers, gating.
+#[derive(Module, Debug)]
+pub struct ActionHead {
     temporal: Vec<TemporalHead>,
     classifiers: Vec<Mlp>,
     gating: Option<Mlp>,
@@ -461,28 +467,47 @@ impl ActionNet {
             encoders: (0..cfg.views)
                 .map(|_| FrameEncoder::new(arch, device))
                 .collect(),
-            temporal: (0..cfg.views)
-                .map(|_| TemporalHead::new(arch, device))
-                .collect(),
-            classifiers,
-            gating,
-            state_to_action: cfg.state_to_action,
+            head: ActionHead {
+                temporal: (0..cfg.views)
+                    .map(|_| TemporalHead::new(arch, device))
+                    .collect(),
+                classifiers,
+                gating,
+                state_to_action: cfg.state_to_action,
+            },
         }
     }
 
     /// Encodes one frame per view.
     pub fn encode(&self, frames: Vec<Tensor<4>>) -> Vec<Tensor<4>> {
-        self.encoders
-            .iter()
-            .zip(frames)
-            .map(|(e, x)| e.forward(x))
-            .collect()
+        encode(&self.encoders, frames)
     }
 
-    /// `windows[n][k]`: encoding of view n at window position k, `[b, c, h, w]`;
-    /// `state_features[n]`: `f_n` of frame t (ignored without the state -> action connection);
-    /// `mask`: `[b, views]`.
+    /// See [`ActionHead::forward`].
     pub fn head(
+        &self,
+        windows: Vec<Vec<Tensor<4>>>,
+        state_features: Vec<Tensor<2>>,
+        mask: Tensor<2>,
+    ) -> ActionOut {
+        self.head.forward(windows, state_features, mask)
+    }
+}
+
+/// Encodes one frame per view with that view's encoder.
+pub fn encode(encoders: &[FrameEncoder], frames: Vec<Tensor<4>>) -> Vec<Tensor<4>> {
+    encoders
+        .iter()
+        .zip(frames)
+        .map(|(e, x)| e.forward(x))
+        .collect()
+}
+
+impl ActionHead {
+    /// `windows[n][k]`: encoding of view n at window position k, `[b, c, h, w]`;
+    /// `state_features[n]`: `f_n` of frame t (empty without the state -> action connection);
+    /// `mask`: `[b, views]`.
+    pub fn forward(
         &self,
         windows: Vec<Vec<Tensor<4>>>,
         state_features: Vec<Tensor<2>>,

@@ -83,3 +83,65 @@ pub fn per_view_nll(logits: Tensor<3>, mask: Tensor<2>, targets: Tensor<1, Int>)
     let present = mask.clone().sum().add_scalar(1e-6);
     (picked * mask).sum().neg() / present
 }
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Device, TensorData};
+    use mvsa_model::decision::fuse;
+
+    use super::*;
+
+    /// The loss optimises exactly what the decision module decides with: `exp(-nll)` of one
+    /// sample is the fused probability `decision::fuse` gives its target class.
+    #[test]
+    fn fused_nll_is_minus_log_of_the_decision_probability() {
+        let device = Device::default();
+        let (views, classes) = (3, 4);
+        let logits: Vec<f32> = (0..views * classes)
+            .map(|i| ((i * 37) % 11) as f32 * 0.7 - 3.0)
+            .collect();
+        let gating = [0.3f32, -1.2, 2.0];
+        for (mask, target) in [
+            ([1.0f32, 1.0, 1.0], 2usize),
+            ([1.0, 0.0, 1.0], 0),
+            ([0.0, 1.0, 0.0], 3),
+        ] {
+            let nll = fused_nll(
+                Tensor::from_data(
+                    TensorData::new(logits.clone(), [1, views, classes]),
+                    &device,
+                ),
+                Some(Tensor::from_data(
+                    TensorData::new(gating.to_vec(), [1, views]),
+                    &device,
+                )),
+                Tensor::from_data(TensorData::new(mask.to_vec(), [1, views]), &device),
+                Tensor::from_data(TensorData::new(vec![target as i64], [1]), &device),
+            );
+            let nll = nll.into_data().try_to_vec::<f32>().unwrap()[0];
+            let present: Vec<bool> = mask.iter().map(|m| *m > 0.5).collect();
+            let fused = fuse(&logits, classes, &gating, &present).unwrap();
+            let p = fused.probs[target];
+            assert!(
+                ((-nll).exp() - p).abs() < 1e-5,
+                "{mask:?}: exp(-nll) {} vs {p}",
+                (-nll).exp()
+            );
+        }
+    }
+
+    #[test]
+    fn without_gating_the_loss_is_plain_cross_entropy() {
+        let device = Device::default();
+        let logits = vec![1.0f32, 2.0, 0.5];
+        let nll = fused_nll(
+            Tensor::from_data(TensorData::new(logits.clone(), [1, 1, 3]), &device),
+            None,
+            Tensor::from_data(TensorData::new(vec![1.0f32, 0.0], [1, 2]), &device),
+            Tensor::from_data(TensorData::new(vec![1i64], [1]), &device),
+        );
+        let nll = nll.into_data().try_to_vec::<f32>().unwrap()[0];
+        let p = mvsa_model::decision::softmax(&logits)[1];
+        assert!((nll - -p.ln()).abs() < 1e-5);
+    }
+}

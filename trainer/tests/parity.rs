@@ -207,6 +207,15 @@ fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec
         batch: BATCH,
     };
     let model = export_model_dir(&trained, &cfg, &spec, &info, dir.path()).unwrap();
+    // Each graph carries only its own weights: the encoder is a few convolutions per view.
+    let encoder_bytes = std::fs::metadata(model.graph_path(GraphRole::ActionEncoder).unwrap())
+        .unwrap()
+        .len();
+    let params = views.len() * (4 * 9 * 32 + 32 * 9 * 32 + 2 * 32);
+    assert!(
+        encoder_bytes < (params * 4 + 64 * 1024) as u64,
+        "{encoder_bytes} bytes"
+    );
 
     // Burn's side, on the validation module, with one view absent in one sample.
     let device = Device::default();

@@ -1,0 +1,87 @@
+//! Trained weights on disk (burnpack) with what is needed to rebuild and re-export the network:
+//! `<path>.bpk` holds the tensors, `<path>.json` the configuration, variant and training record.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::store::{BurnpackStore, ModuleSnapshot as _};
+use burn::tensor::Device;
+use mvsa_model::manifest::{TrainingInfo, Variant};
+use serde::{Deserialize, Serialize};
+
+use crate::nets::{MvsaNet, NetConfig};
+
+/// Why a checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("cannot write the checkpoint: {reason}: {}", .path.display())]
+    Write { path: PathBuf, reason: String },
+    #[error("cannot read the checkpoint: {reason}: {}", .path.display())]
+    Read { path: PathBuf, reason: String },
+    #[error("checkpoint weights do not fit the network (missing {missing:?}, unused {unused:?}): {}", .path.display())]
+    Mismatch {
+        path: PathBuf,
+        missing: Vec<String>,
+        unused: Vec<String>,
+    },
+}
+
+/// The `.json` half of a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// Domain spec digest the network was trained for.
+    pub spec_digest: String,
+    pub config: NetConfig,
+    pub variant: Variant,
+    pub views: Vec<String>,
+    pub seed: u64,
+    pub depth_clip_m: f32,
+    pub training: TrainingInfo,
+    pub metrics: BTreeMap<String, f64>,
+}
+
+fn paths(path: &Path) -> (PathBuf, PathBuf) {
+    (path.with_extension("bpk"), path.with_extension("json"))
+}
+
+/// Writes `net` and `meta` to `<path>.bpk` and `<path>.json`.
+pub fn save(net: &MvsaNet, meta: &CheckpointMeta, path: &Path) -> Result<(), CheckpointError> {
+    let (weights, json) = paths(path);
+    let write_err = |path: &Path, reason: String| CheckpointError::Write {
+        path: path.to_owned(),
+        reason,
+    };
+    if let Some(dir) = weights.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e.to_string()))?;
+    }
+    let mut store = BurnpackStore::from_file(&weights).overwrite(true);
+    net.save_into(&mut store)
+        .map_err(|e| write_err(&weights, e.to_string()))?;
+    let text = serde_json::to_string_pretty(meta).map_err(|e| write_err(&json, e.to_string()))?;
+    std::fs::write(&json, text).map_err(|e| write_err(&json, e.to_string()))
+}
+
+/// Reads a checkpoint written by [`save`] into a fresh network on the default device.
+pub fn load(path: &Path) -> Result<(MvsaNet, CheckpointMeta), CheckpointError> {
+    let (weights, json) = paths(path);
+    let read_err = |path: &Path, reason: String| CheckpointError::Read {
+        path: path.to_owned(),
+        reason,
+    };
+    let text = std::fs::read_to_string(&json).map_err(|e| read_err(&json, e.to_string()))?;
+    let meta: CheckpointMeta =
+        serde_json::from_str(&text).map_err(|e| read_err(&json, e.to_string()))?;
+    let mut net = MvsaNet::new(&meta.config, &Device::default());
+    let mut store = BurnpackStore::from_file(&weights);
+    let result = net
+        .load_from(&mut store)
+        .map_err(|e| read_err(&weights, e.to_string()))?;
+    if !result.missing.is_empty() || !result.unused.is_empty() || !result.errors.is_empty() {
+        return Err(CheckpointError::Mismatch {
+            path: weights,
+            missing: result.missing.into_iter().map(|(p, _)| p).collect(),
+            unused: result.unused,
+        });
+    }
+    Ok((net, meta))
+}

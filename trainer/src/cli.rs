@@ -1,0 +1,310 @@
+//! The `mvsa-trainer` command line: arguments and what each subcommand does.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use burn::module::Module;
+use clap::{Parser, Subcommand};
+use mvsa_domain::{Dataset, DomainSpec};
+use mvsa_model::manifest::TrainingInfo;
+
+use crate::data;
+use crate::export::{ExportInfo, export_model_dir};
+use crate::train::{self, TrainConfig};
+use crate::variants::{parse_variant, setup};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "mvsa-trainer",
+    version,
+    about = "Train, evaluate and export MVSA-Net"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Train one variant on a dataset, score it on held-out episodes, export a model directory.
+    Train(TrainArgs),
+    /// Cross-validate MVSA-Net, baselines and ablations by episode; write report.md/.json.
+    /// Resumable: finished (variant, fold) results under <out>/results are reused.
+    Evaluate(EvaluateArgs),
+    /// Export a checkpoint written by `train --checkpoint` to a model directory.
+    Export(ExportArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// Built-in domain (onion_sorting, patrol) or a domain spec file.
+    #[arg(long)]
+    pub domain: String,
+    /// Checkpoint path (without extension: `<path>.bpk` and `<path>.json` are read).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Model directory to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Fixed batch size of the exported graphs.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvaluateArgs {
+    /// Built-in domain (onion_sorting, patrol) or a domain spec file.
+    #[arg(long)]
+    pub domain: String,
+    /// Dataset directory (as written by `mvsa-sim generate`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Report directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 5)]
+    pub folds: usize,
+    /// Comma-separated variants; `all` = mvsa, every single view, no_gating, no_depth,
+    /// no_state_action.
+    #[arg(long, default_value = "all")]
+    pub variants: String,
+    #[arg(long, default_value_t = 1000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 2)]
+    pub runs_per_step: usize,
+    #[arg(long, default_value_t = 12)]
+    pub samples_per_run: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 4.0)]
+    pub depth_clip_m: f32,
+    /// Skip the robustness study.
+    #[arg(long)]
+    pub no_robustness: bool,
+    /// Folds trained at once, one thread each.
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Built-in domain (onion_sorting, patrol) or a domain spec file.
+    #[arg(long)]
+    pub domain: String,
+    /// Dataset directory (as written by `mvsa-sim generate`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Model directory to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// mvsa, no_gating, no_depth, no_state_action or single_view:<view>.
+    #[arg(long, default_value = "mvsa")]
+    pub variant: String,
+    #[arg(long, default_value_t = 1000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 2)]
+    pub runs_per_step: usize,
+    #[arg(long, default_value_t = 12)]
+    pub samples_per_run: usize,
+    #[arg(long, default_value_t = 3e-4)]
+    pub learning_rate: f64,
+    #[arg(long, default_value_t = 1e-4)]
+    pub weight_decay: f64,
+    #[arg(long, default_value_t = 0.25)]
+    pub view_dropout: f64,
+    #[arg(long, default_value_t = 0.3)]
+    pub aux_weight: f32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Hold out every K-th episode (1-based K-th, 2K-th, ...) for scoring; 0 holds out none.
+    #[arg(long, default_value_t = 5)]
+    pub holdout_every: usize,
+    /// Depth beyond this many metres is clipped.
+    #[arg(long, default_value_t = 4.0)]
+    pub depth_clip_m: f32,
+    /// Fixed batch size of the exported graphs.
+    #[arg(long, default_value_t = 1)]
+    pub export_batch: usize,
+    /// Also save the trained weights here (`<path>.bpk` + `<path>.json`), for `export`.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Hide the progress bar even on a terminal.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Train(args) => train_command(&args),
+        Command::Evaluate(args) => evaluate_command(&args),
+        Command::Export(args) => export_command(&args),
+    }
+}
+
+fn export_command(args: &ExportArgs) -> anyhow::Result<()> {
+    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
+    let (net, meta) = crate::checkpoint::load(&args.checkpoint)?;
+    anyhow::ensure!(
+        meta.spec_digest == spec.digest(),
+        "the checkpoint was trained for another domain spec (digest {}, --domain has {})",
+        meta.spec_digest,
+        spec.digest()
+    );
+    let info = ExportInfo {
+        variant: meta.variant.clone(),
+        views: meta.views.clone(),
+        seed: meta.seed,
+        training: meta.training.clone(),
+        metrics: meta.metrics.clone(),
+        depth_clip_m: meta.depth_clip_m,
+        batch: args.batch,
+    };
+    let model = export_model_dir(&net, &meta.config, &spec, &info, &args.out)?;
+    println!("{} {}", model.manifest.model_id, args.out.display());
+    Ok(())
+}
+
+fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
+    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
+    let variants = if args.variants == "all" {
+        let mut v = vec![mvsa_model::manifest::Variant::Mvsa];
+        v.extend(
+            spec.views
+                .iter()
+                .map(|view| mvsa_model::manifest::Variant::SingleView {
+                    view: view.name.clone(),
+                }),
+        );
+        v.extend([
+            mvsa_model::manifest::Variant::NoGating,
+            mvsa_model::manifest::Variant::NoDepth,
+            mvsa_model::manifest::Variant::NoStateAction,
+        ]);
+        v
+    } else {
+        args.variants
+            .split(',')
+            .map(|t| parse_variant(t.trim()))
+            .collect::<Result<_, _>>()
+            .context("--variants")?
+    };
+    let dataset = Dataset::open(&args.data)
+        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let cfg = crate::cv::CvConfig {
+        folds: args.folds,
+        variants,
+        train: TrainConfig {
+            steps: args.steps,
+            runs_per_step: args.runs_per_step,
+            samples_per_run: args.samples_per_run,
+            seed: args.seed,
+            ..TrainConfig::default()
+        },
+        depth_clip_m: args.depth_clip_m,
+        robustness: !args.no_robustness,
+        progress: !args.quiet,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        jobs: args.jobs,
+    };
+    let report = crate::cv::run(&spec, &dataset, &cfg, &args.out)?;
+    println!("{}", crate::cv::markdown(&report));
+    Ok(())
+}
+
+fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
+    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
+    let variant = parse_variant(&args.variant).context("--variant")?;
+    let setup = setup(&spec, &variant, args.depth_clip_m)?;
+    let dataset = Dataset::open(&args.data)
+        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let loaded = data::load(&dataset, &spec, &setup.views, &setup.preprocessing)?;
+    let n = dataset.episodes().len();
+    let held_out = |e: usize| args.holdout_every > 0 && (e + 1).is_multiple_of(args.holdout_every);
+    let train_eps = loaded.select(|e| !held_out(e));
+    let test_eps = loaded.select(held_out);
+    anyhow::ensure!(
+        !train_eps.is_empty(),
+        "no training episodes left after holding out every {}th of {n}; lower --holdout-every",
+        args.holdout_every
+    );
+    let tc = TrainConfig {
+        steps: args.steps,
+        runs_per_step: args.runs_per_step,
+        samples_per_run: args.samples_per_run,
+        learning_rate: args.learning_rate,
+        weight_decay: args.weight_decay,
+        view_dropout: args.view_dropout,
+        aux_weight: args.aux_weight,
+        seed: args.seed,
+    };
+    tracing::info!(variant = %variant, episodes = n, steps = tc.steps, "training");
+    let (net, stats) = train::train(&setup.net, &loaded, &train_eps, &tc, !args.quiet)?;
+    let valid = net.valid();
+    let mut metrics = BTreeMap::new();
+    metrics.insert("train/first_loss".into(), f64::from(stats.first_loss));
+    metrics.insert("train/last_loss".into(), f64::from(stats.last_loss));
+    metrics.insert("train/seconds".into(), stats.seconds);
+    if !test_eps.is_empty() {
+        let scores = train::evaluate(&valid, &setup.net, &loaded, &test_eps, None, args.seed)?;
+        for (var, acc) in spec.state.iter().zip(&scores.state) {
+            metrics.insert(format!("test/{}", var.name), *acc);
+        }
+        metrics.insert("test/action".into(), scores.action);
+        metrics.insert("test/samples".into(), scores.samples as f64);
+    }
+    let info = ExportInfo {
+        variant,
+        views: setup.view_names.clone(),
+        seed: args.seed,
+        training: TrainingInfo {
+            data: format!(
+                "{} ({}; {} episodes, {} steps; held out every {}th episode for test)",
+                args.data.display(),
+                dataset.meta().created_by,
+                n,
+                loaded.steps(),
+                args.holdout_every
+            ),
+            episodes: train_eps.len(),
+            frames: train_eps.iter().map(|&e| loaded.episodes[e].len()).sum(),
+            epochs: 0,
+            steps: stats.steps,
+            batch_size: tc.runs_per_step * tc.samples_per_run,
+            learning_rate: tc.learning_rate,
+            weight_decay: tc.weight_decay,
+            view_dropout: tc.view_dropout,
+            command: std::env::args().collect::<Vec<_>>().join(" "),
+        },
+        metrics: metrics.clone(),
+        depth_clip_m: args.depth_clip_m,
+        batch: args.export_batch,
+    };
+    if let Some(path) = &args.checkpoint {
+        let meta = crate::checkpoint::CheckpointMeta {
+            spec_digest: spec.digest(),
+            config: setup.net.clone(),
+            variant: info.variant.clone(),
+            views: info.views.clone(),
+            seed: info.seed,
+            depth_clip_m: info.depth_clip_m,
+            training: info.training.clone(),
+            metrics: info.metrics.clone(),
+        };
+        crate::checkpoint::save(&valid, &meta, path)?;
+    }
+    let model = export_model_dir(&net, &setup.net, &spec, &info, &args.out)?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "model_dir": args.out.display().to_string(),
+            "model_id": model.manifest.model_id,
+            "train": stats,
+            "metrics": metrics,
+        }))?
+    );
+    Ok(())
+}

@@ -1,0 +1,526 @@
+//! The training loop (contiguous runs, random view dropout, fused NLL, Adam) and evaluation
+//! (accuracy per state variable and for the action, decided by `mvsa_model::decision`).
+
+use std::io::IsTerminal as _;
+
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use mvsa_model::decision::{DecisionError, HeadShape, Presence, fuse_batch};
+use serde::{Deserialize, Serialize};
+
+use crate::data::Loaded;
+use crate::nets::{MvsaNet, NetConfig};
+use crate::run::{RunOut, forward_run, fused_nll, per_view_nll};
+
+/// Why training or evaluation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(
+        "no run of {len} frames with labelled samples in the training episodes; use longer episodes or fewer samples per run"
+    )]
+    NoRuns { len: usize },
+    #[error("the loss became {value} at step {step}; lower the learning rate")]
+    Diverged { step: usize, value: f32 },
+    #[error("cannot read a tensor: {0}")]
+    Tensor(String),
+    #[error(transparent)]
+    Decision(#[from] DecisionError),
+}
+
+/// Hyper-parameters of one training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Contiguous runs per step (their losses are summed).
+    pub runs_per_step: usize,
+    /// Samples (action windows) per run; a run is `samples + window - 1` frames.
+    pub samples_per_run: usize,
+    pub learning_rate: f64,
+    pub weight_decay: f64,
+    /// Probability of dropping each view of a training sample (at least one view stays).
+    pub view_dropout: f64,
+    /// Weight of the per-view auxiliary NLL (gated variants).
+    pub aux_weight: f32,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 1000,
+            runs_per_step: 2,
+            samples_per_run: 12,
+            learning_rate: 3e-4,
+            weight_decay: 1e-4,
+            view_dropout: 0.25,
+            aux_weight: 0.3,
+            seed: 0,
+        }
+    }
+}
+
+/// SplitMix64: small, seedable, good enough to pick runs and drop views.
+#[derive(Debug, Clone)]
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Self(seed ^ 0x9E37_79B9_7F4A_7C15)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `[0, 1)`.
+    pub fn unit(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n.max(1) as u64) as usize
+    }
+
+    /// Standard normal (Box-Muller).
+    pub fn normal(&mut self) -> f32 {
+        let u1 = self.unit().max(1e-12);
+        let u2 = self.unit();
+        ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+    }
+}
+
+/// A degradation of one view's stream at evaluation time (the robustness study).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Degrade {
+    /// Gaussian noise of this standard deviation on every input channel (inputs are in [0, 1]).
+    Noise { sigma: f32 },
+    /// RGB pushed towards white: `min(1, 0.4 + 2 x)`.
+    Overexpose,
+    /// The camera delivers nothing: the view is absent.
+    Dead,
+}
+
+/// Builds the tensors of one run: frames `[start, start + len)` of every view.
+struct RunInputs {
+    frames: Vec<Tensor<4>>,
+    /// `[samples * views]`, 1 present.
+    mask: Vec<f32>,
+    samples: usize,
+}
+
+#[allow(clippy::too_many_arguments)] // Private; the training and evaluation loops are its only callers.
+fn run_inputs(
+    data: &Loaded,
+    episode: usize,
+    start: usize,
+    len: usize,
+    window: usize,
+    device: &Device,
+    mut mask_fn: impl FnMut(usize, usize, bool) -> bool,
+    degrade: Option<(usize, Degrade, &mut Rng)>,
+) -> RunInputs {
+    let ep = &data.episodes[episode];
+    let p = &data.preprocessing;
+    let fl = data.frame_len();
+    let shape = [len, p.channels.len(), p.height as usize, p.width as usize];
+    let mut degrade = degrade;
+    let frames = ep
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(v, all)| {
+            let mut values = all[start * fl..(start + len) * fl].to_vec();
+            if let Some((dv, kind, rng)) = degrade.as_mut()
+                && *dv == v
+            {
+                apply_degrade(&mut values, *kind, p.channels.len(), fl, rng);
+            }
+            Tensor::from_data(TensorData::new(values, shape), device)
+        })
+        .collect();
+    let samples = len + 1 - window;
+    let views = ep.frames.len();
+    let dead = match degrade {
+        Some((dv, Degrade::Dead, _)) => Some(dv),
+        _ => None,
+    };
+    let mut mask = Vec::with_capacity(samples * views);
+    for s in 0..samples {
+        let t = start + window - 1 + s;
+        for v in 0..views {
+            let present = ep.present[t][v] && dead != Some(v);
+            mask.push(if mask_fn(s, v, present) { 1.0 } else { 0.0 });
+        }
+    }
+    RunInputs {
+        frames,
+        mask,
+        samples,
+    }
+}
+
+fn apply_degrade(
+    values: &mut [f32],
+    kind: Degrade,
+    channels: usize,
+    frame_len: usize,
+    rng: &mut Rng,
+) {
+    match kind {
+        Degrade::Noise { sigma } => {
+            for v in values.iter_mut() {
+                *v = (*v + sigma * rng.normal()).clamp(0.0, 1.0);
+            }
+        }
+        Degrade::Overexpose => {
+            // The first three planes of each frame are R, G, B.
+            let rgb = frame_len / channels.max(1) * channels.min(3);
+            for frame in values.chunks_mut(frame_len) {
+                for v in frame.iter_mut().take(rgb) {
+                    *v = (0.4 + 2.0 * *v).min(1.0);
+                }
+            }
+        }
+        Degrade::Dead => values.fill(0.0),
+    }
+}
+
+fn targets(values: Vec<i64>, device: &Device) -> Tensor<1, Int> {
+    let n = values.len();
+    Tensor::from_data(TensorData::new(values, [n]), device)
+}
+
+/// What happened during training.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainStats {
+    pub steps: usize,
+    /// Mean loss over the first and last tenth of the steps.
+    pub first_loss: f32,
+    pub last_loss: f32,
+    pub seconds: f64,
+    pub samples: usize,
+}
+
+/// Trains a fresh network of `cfg` on `episodes` of `data`.
+pub fn train(
+    cfg: &NetConfig,
+    data: &Loaded,
+    episodes: &[usize],
+    tc: &TrainConfig,
+    progress: bool,
+) -> Result<(MvsaNet, TrainStats), TrainError> {
+    let window = cfg.arch.window;
+    let len = tc.samples_per_run + window - 1;
+    let runs: Vec<(usize, usize)> = episodes
+        .iter()
+        .flat_map(|&e| {
+            let ep = &data.episodes[e];
+            (0..(ep.len() + 1).saturating_sub(len))
+                .filter(move |&s| ep.labelled(s + window - 1, tc.samples_per_run))
+                .map(move |s| (e, s))
+        })
+        .collect();
+    if runs.is_empty() {
+        return Err(TrainError::NoRuns { len });
+    }
+    let device = Device::default().autodiff();
+    device.seed(tc.seed);
+    let mut rng = Rng::new(tc.seed);
+    let mut net = MvsaNet::new(cfg, &device);
+    let mut optim = AdamConfig::new()
+        .with_weight_decay(Some(WeightDecayConfig::new(tc.weight_decay as f32)))
+        .init();
+    let bar = progress_bar(tc.steps as u64, progress);
+    let started = std::time::Instant::now();
+    let mut losses = Vec::with_capacity(tc.steps);
+    let mut samples = 0;
+    for step in 0..tc.steps {
+        let mut total: Option<Tensor<1>> = None;
+        for _ in 0..tc.runs_per_step {
+            let (e, start) = runs[rng.below(runs.len())];
+            let mut drop_rng = rng.clone();
+            let inputs = run_inputs(
+                data,
+                e,
+                start,
+                len,
+                window,
+                &device,
+                |_, _, present| present && drop_rng.unit() >= tc.view_dropout,
+                None,
+            );
+            rng = drop_rng;
+            let mut mask = inputs.mask;
+            let views = cfg.views;
+            // Keep at least one view per sample: the first present one.
+            for s in 0..inputs.samples {
+                let row = &mut mask[s * views..(s + 1) * views];
+                if row.iter().all(|m| *m == 0.0) {
+                    let ep = &data.episodes[e];
+                    let t = start + window - 1 + s;
+                    if let Some(v) = (0..views).find(|&v| ep.present[t][v]) {
+                        row[v] = 1.0;
+                    }
+                }
+            }
+            samples += inputs.samples;
+            let mask = Tensor::from_data(TensorData::new(mask, [inputs.samples, views]), &device);
+            let out = forward_run(&net, inputs.frames, mask.clone(), window);
+            let loss = run_loss(
+                cfg,
+                data,
+                e,
+                start + window - 1,
+                inputs.samples,
+                out,
+                mask,
+                tc.aux_weight,
+                &device,
+            );
+            total = Some(match total {
+                Some(t) => t + loss,
+                None => loss,
+            });
+        }
+        let Some(loss) = total else { break };
+        let value = scalar(&loss)?;
+        if !value.is_finite() {
+            return Err(TrainError::Diverged { step, value });
+        }
+        losses.push(value);
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = optim.step(tc.learning_rate, net, grads);
+        bar.set_message(format!("loss {value:.3}"));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let tenth = (losses.len() / 10).max(1);
+    let mean = |xs: &[f32]| xs.iter().sum::<f32>() / xs.len().max(1) as f32;
+    let stats = TrainStats {
+        steps: losses.len(),
+        first_loss: mean(&losses[..tenth.min(losses.len())]),
+        last_loss: mean(&losses[losses.len().saturating_sub(tenth)..]),
+        seconds: started.elapsed().as_secs_f64(),
+        samples,
+    };
+    Ok((net, stats))
+}
+
+fn scalar(t: &Tensor<1>) -> Result<f32, TrainError> {
+    t.clone()
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| TrainError::Tensor(format!("{e:?}")))?
+        .first()
+        .copied()
+        .ok_or_else(|| TrainError::Tensor("empty loss".into()))
+}
+
+#[allow(clippy::too_many_arguments)] // One call site; a struct would only rename the arguments.
+fn run_loss(
+    cfg: &NetConfig,
+    data: &Loaded,
+    episode: usize,
+    first: usize,
+    samples: usize,
+    out: RunOut,
+    mask: Tensor<2>,
+    aux_weight: f32,
+    device: &Device,
+) -> Tensor<1> {
+    let ep = &data.episodes[episode];
+    let labels = first..first + samples;
+    let action = targets(
+        labels
+            .clone()
+            .map(|t| ep.action[t].unwrap_or(0) as i64)
+            .collect(),
+        device,
+    );
+    let mut loss = fused_nll(
+        out.action.logits.clone(),
+        out.action.gating,
+        mask.clone(),
+        action.clone(),
+    );
+    if cfg.has_gating() && aux_weight > 0.0 {
+        loss = loss + per_view_nll(out.action.logits, mask.clone(), action).mul_scalar(aux_weight);
+    }
+    for (k, logits) in out.state.logits.into_iter().enumerate() {
+        let y = targets(
+            labels
+                .clone()
+                .map(|t| {
+                    ep.state[t]
+                        .as_ref()
+                        .and_then(|s| s.get(k))
+                        .copied()
+                        .unwrap_or(0) as i64
+                })
+                .collect(),
+            device,
+        );
+        loss = loss
+            + fused_nll(
+                logits.clone(),
+                out.state.gating.clone(),
+                mask.clone(),
+                y.clone(),
+            );
+        if cfg.has_gating() && aux_weight > 0.0 {
+            loss = loss + per_view_nll(logits, mask.clone(), y).mul_scalar(aux_weight);
+        }
+    }
+    loss
+}
+
+fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {
+    if !enabled || !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:30}] {pos}/{len} {msg} (eta {eta})",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar
+}
+
+/// Accuracies of one evaluation.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Scores {
+    /// Per state variable, in spec order.
+    pub state: Vec<f64>,
+    pub action: f64,
+    pub samples: usize,
+}
+
+/// Scores `net` (a validation module) on every labelled sample with a full window of `episodes`.
+pub fn evaluate(
+    net: &MvsaNet,
+    cfg: &NetConfig,
+    data: &Loaded,
+    episodes: &[usize],
+    degrade: Option<(usize, Degrade)>,
+    seed: u64,
+) -> Result<Scores, TrainError> {
+    let device = Device::default();
+    let window = cfg.arch.window;
+    let chunk = 32;
+    let mut rng = Rng::new(seed);
+    let vars = cfg.state_classes.len();
+    let mut correct_state = vec![0usize; vars];
+    let mut correct_action = 0usize;
+    let mut counted = 0usize;
+    for &e in episodes {
+        let ep = &data.episodes[e];
+        let mut first = window - 1;
+        while first < ep.len() {
+            let samples = chunk.min(ep.len() - first);
+            let start = first + 1 - window;
+            let inputs = run_inputs(
+                data,
+                e,
+                start,
+                samples + window - 1,
+                window,
+                &device,
+                |_, _, present| present,
+                degrade.map(|(v, k)| (v, k, &mut rng)),
+            );
+            let views = cfg.views;
+            let mask_t = Tensor::from_data(
+                TensorData::new(inputs.mask.clone(), [samples, views]),
+                &device,
+            );
+            let out = forward_run(net, inputs.frames, mask_t, window);
+            let present: Vec<bool> = inputs.mask.iter().map(|m| *m > 0.5).collect();
+            let decide = |logits: Tensor<3>,
+                          gating: &Option<Tensor<2>>,
+                          classes: usize|
+             -> Result<Vec<Option<usize>>, TrainError> {
+                let lv = logits.dims()[1];
+                let l = to_vec(logits)?;
+                let g = match gating {
+                    Some(g) => to_vec(g.clone())?,
+                    None => vec![0.0; samples * lv],
+                };
+                let shape = HeadShape {
+                    batch: 1,
+                    views: lv,
+                    classes,
+                };
+                (0..samples)
+                    .map(|s| {
+                        let row = &present[s * views..(s + 1) * views];
+                        // Without gating the single classifier sees whatever is present.
+                        let presence = if lv == views {
+                            Presence::Shared(row)
+                        } else if row.iter().any(|p| *p) {
+                            Presence::All
+                        } else {
+                            return Ok(None);
+                        };
+                        let logits = &l[s * lv * classes..(s + 1) * lv * classes];
+                        match fuse_batch(logits, &g[s * lv..(s + 1) * lv], presence, shape) {
+                            Ok(f) => Ok(f.first().map(|f| f.label)),
+                            // A sample with no view at all has no decision; it counts as wrong.
+                            Err(DecisionError::NoViewPresent) => Ok(None),
+                            Err(other) => Err(other.into()),
+                        }
+                    })
+                    .collect()
+            };
+            let action = decide(out.action.logits, &out.action.gating, cfg.action_classes)?;
+            let state: Vec<Vec<Option<usize>>> = out
+                .state
+                .logits
+                .into_iter()
+                .zip(&cfg.state_classes)
+                .map(|(l, &c)| decide(l, &out.state.gating, c))
+                .collect::<Result<_, _>>()?;
+            for s in 0..samples {
+                let t = first + s;
+                let (Some(truth_state), Some(truth_action)) = (&ep.state[t], ep.action[t]) else {
+                    continue;
+                };
+                counted += 1;
+                if action[s] == Some(truth_action) {
+                    correct_action += 1;
+                }
+                for k in 0..vars {
+                    if state[k][s] == truth_state.get(k).copied() {
+                        correct_state[k] += 1;
+                    }
+                }
+            }
+            first += samples;
+        }
+    }
+    let acc = |c: usize| {
+        if counted == 0 {
+            0.0
+        } else {
+            c as f64 / counted as f64
+        }
+    };
+    Ok(Scores {
+        state: correct_state.into_iter().map(acc).collect(),
+        action: acc(correct_action),
+        samples: counted,
+    })
+}
+
+fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, TrainError> {
+    t.into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| TrainError::Tensor(format!("{e:?}")))
+}

@@ -1,0 +1,283 @@
+//! End to end on a tiny generated dataset: train a few steps, score, export, and load the model
+//! directory the way the fusion server does.
+
+// Helpers outside `#[test]` functions panic on failure just like the tests that call them.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+
+use clap::Parser as _;
+use mvsa_domain::{Dataset, DomainSpec};
+use mvsa_model::manifest::{GraphRole, ModelDir, Variant};
+use mvsa_model::runtime::{self, SessionOptions};
+use mvsa_sim::generate::{GenerateConfig, generate};
+use mvsa_sim::{World, WorldParams};
+use mvsa_trainer::cli::{Cli, run};
+use mvsa_trainer::data;
+use mvsa_trainer::train::{self, Degrade, TrainConfig};
+use mvsa_trainer::variants::setup;
+
+fn tiny_dataset(dir: &std::path::Path, episodes: u64) -> DomainSpec {
+    tiny_domain_dataset("onion_sorting", dir, episodes)
+}
+
+fn tiny_domain_dataset(domain: &str, dir: &std::path::Path, episodes: u64) -> DomainSpec {
+    let spec = DomainSpec::builtin(domain).unwrap();
+    let params = WorldParams {
+        episode_s: Some(5.0),
+        ..WorldParams::clean(spec.input.width, spec.input.height)
+    };
+    let world = World::new(spec.clone(), 7, params).unwrap();
+    let cfg = GenerateConfig {
+        episodes,
+        ..GenerateConfig::default()
+    };
+    generate(&world, dir, &cfg).unwrap();
+    spec
+}
+
+#[test]
+fn train_evaluate_export_and_load() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = tmp.path().join("data");
+    let spec = tiny_dataset(&data_dir, 3);
+    let out = tmp.path().join("model");
+    let ckpt = tmp.path().join("ckpt/mvsa");
+    let args = [
+        "mvsa-trainer",
+        "train",
+        "--domain",
+        "onion_sorting",
+        "--data",
+        data_dir.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--samples-per-run",
+        "4",
+        "--holdout-every",
+        "3",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--quiet",
+    ];
+    run(Cli::parse_from(args)).unwrap();
+
+    let model = ModelDir::open_for(&out, &spec).unwrap();
+    let m = &model.manifest;
+    assert_eq!(m.variant, Variant::Mvsa);
+    assert_eq!(m.views, vec!["front", "side", "top"]);
+    assert_eq!(m.training.steps, 2);
+    for key in [
+        "test/onion_loc",
+        "test/eef_loc",
+        "test/status",
+        "test/action",
+    ] {
+        let acc = m.metrics[key];
+        assert!((0.0..=1.0).contains(&acc), "{key} = {acc}");
+    }
+    assert!(m.metrics["test/samples"] > 0.0);
+    let env = runtime::environment(None).expect("run scripts/setup-ort.sh first");
+    for role in [
+        GraphRole::State,
+        GraphRole::ActionEncoder,
+        GraphRole::ActionHead,
+    ] {
+        let session = runtime::open_session(
+            env,
+            &model.graph_path(role).unwrap(),
+            SessionOptions::default(),
+        )
+        .unwrap();
+        m.graph(role).unwrap().verify_session(&session).unwrap();
+    }
+    // A model for this domain is refused for the other one, naming what differs.
+    let patrol = DomainSpec::builtin("patrol").unwrap();
+    let err = ModelDir::open_for(&out, &patrol).unwrap_err().to_string();
+    assert!(err.contains("views: model has [front, side, top]"), "{err}");
+
+    // `export` from the checkpoint reproduces the very same graphs.
+    let again = tmp.path().join("model2");
+    run(Cli::parse_from([
+        "mvsa-trainer",
+        "export",
+        "--domain",
+        "onion_sorting",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--out",
+        again.to_str().unwrap(),
+    ]))
+    .unwrap();
+    let reexported = ModelDir::open_for(&again, &spec).unwrap();
+    assert_eq!(reexported.manifest.graphs.len(), 3);
+    // Same weights (batch norm statistics included): the state graphs compute the same.
+    let outputs = |dir: &ModelDir| {
+        let entry = dir.manifest.graph(GraphRole::State).unwrap();
+        let mut session = runtime::open_session(
+            env,
+            &dir.graph_path(GraphRole::State).unwrap(),
+            SessionOptions::default(),
+        )
+        .unwrap();
+        let feed: Vec<(String, ort::value::DynTensor)> = entry
+            .inputs
+            .iter()
+            .map(|t| {
+                let data: Vec<f32> = (0..t.len())
+                    .map(|i| ((i * 7919) % 255) as f32 / 255.0)
+                    .collect();
+                let v = ort::value::Tensor::from_array((t.shape.clone(), data)).unwrap();
+                (t.name.clone(), v.upcast())
+            })
+            .collect();
+        let out = session.run(feed).unwrap();
+        let (_, logits) = out["state_logits_onion_loc"]
+            .try_extract_tensor::<f32>()
+            .unwrap();
+        logits.to_vec()
+    };
+    let (a, b) = (outputs(&model), outputs(&reexported));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+    }
+}
+
+#[test]
+fn evaluation_scores_degraded_streams() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_dataset(tmp.path(), 2);
+    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
+    let ds = Dataset::open(tmp.path()).unwrap();
+    let loaded = data::load(&ds, &spec, &s.views, &s.preprocessing).unwrap();
+    assert_eq!(loaded.episodes.len(), 2);
+    assert!(loaded.episodes.iter().all(|e| e.len() >= spec.window));
+    let tc = TrainConfig {
+        steps: 1,
+        samples_per_run: 4,
+        ..TrainConfig::default()
+    };
+    let (net, stats) = train::train(&s.net, &loaded, &[0], &tc, false).unwrap();
+    assert_eq!(stats.steps, 1);
+    let valid = burn::module::Module::valid(&net);
+    let mut seen = BTreeMap::new();
+    for (name, degrade) in [
+        ("clean", None),
+        ("noise", Some((0, Degrade::Noise { sigma: 0.1 }))),
+        ("overexpose", Some((1, Degrade::Overexpose))),
+        ("dead", Some((2, Degrade::Dead))),
+    ] {
+        let scores = train::evaluate(&valid, &s.net, &loaded, &[1], degrade, 0).unwrap();
+        assert_eq!(scores.state.len(), 3);
+        assert_eq!(scores.samples, loaded.episodes[1].len() + 1 - spec.window);
+        seen.insert(name, scores);
+    }
+    assert_eq!(seen.len(), 4);
+}
+
+#[test]
+fn cross_validation_writes_a_resumable_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = tmp.path().join("data");
+    tiny_dataset(&data_dir, 2);
+    let out = tmp.path().join("report");
+    let args = [
+        "mvsa-trainer",
+        "evaluate",
+        "--domain",
+        "onion_sorting",
+        "--data",
+        data_dir.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--folds",
+        "2",
+        "--variants",
+        "mvsa,no_gating",
+        "--steps",
+        "1",
+        "--samples-per-run",
+        "4",
+        "--quiet",
+    ];
+    run(Cli::parse_from(args)).unwrap();
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0]["folds"], 2);
+    assert_eq!(rows[0]["mean"].as_array().unwrap().len(), 4);
+    // Three views, three degradations each, for MVSA-Net only.
+    assert_eq!(report["robustness"].as_array().unwrap().len(), 9);
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("| MVSA-Net without gating |"), "{md}");
+    assert!(md.contains("MVSA-Net (paper) | 89.84"), "{md}");
+    assert!(md.contains("Regenerate with:"), "{md}");
+
+    // Resuming: a stored fold result is reused as is, a missing one is recomputed.
+    let kept = out.join("results/mvsa/fold0.json");
+    let mut stored: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&kept).unwrap()).unwrap();
+    stored["clean"]["action"] = serde_json::json!(0.5);
+    std::fs::write(&kept, stored.to_string()).unwrap();
+    let redone = out.join("results/no_gating/fold1.json");
+    std::fs::remove_file(&redone).unwrap();
+    run(Cli::parse_from(args)).unwrap();
+    assert!(redone.is_file());
+    let stored: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&kept).unwrap()).unwrap();
+    assert_eq!(stored["clean"]["action"], 0.5);
+}
+
+#[test]
+fn patrol_masks_one_frame_per_robot() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_domain_dataset("patrol", tmp.path(), 2);
+    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
+    assert!(s.preprocessing.expert_mask_margin_px.is_some());
+    let ds = Dataset::open(tmp.path()).unwrap();
+    let loaded = data::load(&ds, &spec, &s.views, &s.preprocessing).unwrap();
+    // One episode per robot per recording, kept together for cross-validation.
+    let ids: Vec<&str> = loaded.episodes.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(ids.len(), 4);
+    assert!(
+        ids[0].ends_with("/robot_a") && ids[1].ends_with("/robot_b"),
+        "{ids:?}"
+    );
+    assert_eq!(loaded.select(|src| src == 0), vec![0, 1]);
+    // Masked frames keep less of the image than the robots' union would.
+    let fl = loaded.frame_len();
+    let lit = |e: usize, v: usize, t: usize| {
+        loaded.episodes[e].frames[v][t * fl..(t + 1) * fl]
+            .iter()
+            .filter(|x| **x != 0.0)
+            .count()
+    };
+    let ep = &loaded.episodes[0];
+    let views = ep.frames.len();
+    let seen = (0..ep.len())
+        .flat_map(|t| (0..views).map(move |v| (t, v)))
+        .find(|&(t, v)| ep.present[t][v])
+        .expect("robot_a is seen by some camera at some step");
+    assert!(lit(0, seen.1, seen.0) > 0 && lit(0, seen.1, seen.0) < fl * 3 / 4);
+    for t in 0..ep.len() {
+        for v in 0..views {
+            if !ep.present[t][v] {
+                assert_eq!(lit(0, v, t), 0, "an absent view is all zeros");
+            }
+        }
+    }
+    let tc = TrainConfig {
+        steps: 1,
+        samples_per_run: 4,
+        ..TrainConfig::default()
+    };
+    let (net, _) = train::train(&s.net, &loaded, &[0, 1], &tc, false).unwrap();
+    let valid = burn::module::Module::valid(&net);
+    let scores = train::evaluate(&valid, &s.net, &loaded, &[2, 3], None, 0).unwrap();
+    assert_eq!(scores.state.len(), 3);
+    assert!(scores.samples > 0);
+}
