@@ -47,6 +47,9 @@ pub enum SourceKind {
     Replay,
     /// A TUM RGB-D benchmark folder (rgb.txt, depth.txt).
     Tum,
+    /// A V4L2 webcam, RGB only (built with `--features v4l2`).
+    #[cfg(feature = "v4l2")]
+    V4l2,
 }
 
 /// Command-line flags of `edge-agent`.
@@ -96,6 +99,11 @@ pub struct Args {
     /// Replay only this episode (replay source).
     #[arg(long)]
     pub episode: Option<String>,
+    /// Video device (v4l2 source).
+    #[cfg(feature = "v4l2")]
+    #[arg(long, default_value = "/dev/video0")]
+    pub device: PathBuf,
+
     /// Start over when the replay ends.
     #[arg(long = "loop")]
     pub looping: bool,
@@ -153,6 +161,12 @@ pub enum SourceConfig {
     Tum {
         dataset: PathBuf,
         looping: bool,
+    },
+    #[cfg(feature = "v4l2")]
+    V4l2 {
+        device: PathBuf,
+        width: u32,
+        height: u32,
     },
 }
 
@@ -214,6 +228,12 @@ impl Config {
                 dataset: dataset()?,
                 looping: args.looping,
             },
+            #[cfg(feature = "v4l2")]
+            SourceKind::V4l2 => SourceConfig::V4l2 {
+                device: args.device.clone(),
+                width: args.width,
+                height: args.height,
+            },
         };
         let mut zenoh = args.zenoh.to_config()?;
         mvsa_transport::keep_retrying(&mut zenoh)?;
@@ -260,6 +280,18 @@ impl Config {
                 dataset,
                 &self.camera,
                 *looping,
+            )?),
+            #[cfg(feature = "v4l2")]
+            SourceConfig::V4l2 {
+                device,
+                width,
+                height,
+            } => Box::new(source::v4l2::V4l2Source::open(
+                device,
+                &self.camera,
+                *width,
+                *height,
+                self.fps.unwrap_or(DEFAULT_FPS),
             )?),
         })
     }

@@ -85,10 +85,10 @@ impl LookupEnv {
     /// Where the library may be, in the order tried, when no file is named explicitly.
     pub fn search_paths(&self) -> Vec<PathBuf> {
         // The workspace this binary was built from is where the setup script puts it.
-        let cache = self
-            .cache_dir
-            .clone()
-            .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.cache"));
+        let cache = self.cache_dir.clone().unwrap_or_else(|| {
+            let model_crate = Path::new(env!("CARGO_MANIFEST_DIR"));
+            model_crate.parent().unwrap_or(model_crate).join(".cache")
+        });
         let mut paths = vec![cache.join("onnxruntime").join(ORT_LIBRARY_FILE)];
         if let Some(exe_dir) = std::env::current_exe()
             .ok()

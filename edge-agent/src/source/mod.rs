@@ -3,6 +3,8 @@
 pub mod replay;
 pub mod sim;
 pub mod tum;
+#[cfg(feature = "v4l2")]
+pub mod v4l2;
 
 use mvsa_domain::dataset::RgbdFrame;
 use mvsa_proto::{CameraId, Intrinsics};
