@@ -1,7 +1,7 @@
 //! Edge-agent cost and latency on loopback: CPU time per frame for capture + encode + publish,
 //! and publish -> receive latency, with a real router and the real `edge-agent` binary.
 //!
-//! `cargo bench -p mvsa-edge-agent --bench pipeline` (figures go in edge-agent/README.md).
+//! `cargo bench --profile dev -p mvsa-edge-agent --bench pipeline` (figures in edge-agent/README.md).
 //! Capture is a preloaded replay (a memory copy, like a camera driver's), so the figures are
 //! the agent's own cost, not the simulator's rendering.
 
