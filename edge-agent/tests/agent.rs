@@ -5,17 +5,17 @@
 
 use std::collections::BTreeMap;
 use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use clap::Parser as _;
 use mvsa_edge_agent::encode::decode_pixels;
 use mvsa_edge_agent::{Args, Config, Snapshot, run};
+use mvsa_proto::CameraId;
 use mvsa_proto::keys::CamPrefix;
-use mvsa_proto::{CameraId, DecodeLimits, Frame, decode_frame};
 use mvsa_sim::{World, WorldParams};
 use mvsa_tests::{
-    STEP_TIMEOUT, TestRouter, close_session, eventually, init_tracing, try_within, within,
+    STEP_TIMEOUT, TestRouter, close_session, collect_frames, eventually, init_tracing, try_within,
+    within,
 };
 use zenoh::sample::SampleKind;
 
@@ -30,24 +30,6 @@ fn agent_args(router: &TestRouter, extra: &[&str]) -> Args {
     ];
     argv.extend_from_slice(extra);
     Args::try_parse_from(argv).unwrap()
-}
-
-/// Collects decoded frames of every camera published through `router`.
-async fn collect_frames(
-    session: &zenoh::Session,
-) -> anyhow::Result<(zenoh::pubsub::Subscriber<()>, Arc<Mutex<Vec<Frame>>>)> {
-    let frames = Arc::new(Mutex::new(Vec::new()));
-    let sink = frames.clone();
-    let sub = session
-        .declare_subscriber(CamPrefix::default().all())
-        .callback(move |sample| {
-            let frame =
-                decode_frame(&sample.payload().to_bytes(), &DecodeLimits::default()).unwrap();
-            sink.lock().unwrap().push(frame);
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    Ok((sub, frames))
 }
 
 /// Runs an in-process agent to completion (it stops after --max-frames).
@@ -102,12 +84,16 @@ async fn sim_frames_arrive_in_order_with_the_rendered_pixels() -> anyhow::Result
     assert_eq!(summary.captured, 60);
     // Give the last frames time to arrive.
     eventually(STEP_TIMEOUT, "last frame", || {
-        (frames.lock().unwrap().len() as u64 >= summary.published.min(57)).then_some(())
+        (frames.lock().unwrap().frames.len() as u64 >= summary.published.min(57)).then_some(())
     })
     .await?;
     tokio::time::sleep(Duration::from_millis(200)).await;
 
-    let frames = frames.lock().unwrap().clone();
+    let frames = {
+        let collected = frames.lock().unwrap();
+        assert_eq!(collected.undecodable, 0);
+        collected.frames.clone()
+    };
     assert!(
         frames.len() as f64 >= 0.95 * summary.captured as f64,
         "received {} of {} frames ({summary:?})",
@@ -156,14 +142,18 @@ async fn jpeg_frames_are_within_tolerance() -> anyhow::Result<()> {
     ))
     .await?;
     eventually(STEP_TIMEOUT, "frames", || {
-        (frames.lock().unwrap().len() >= 19).then_some(())
+        (frames.lock().unwrap().frames.len() >= 19).then_some(())
     })
     .await?;
 
     let world = world(1, 160, 96);
     let cam = world.camera_index("top")?;
     let mut expected = world.new_frame();
-    let frames = frames.lock().unwrap().clone();
+    let frames = {
+        let collected = frames.lock().unwrap();
+        assert_eq!(collected.undecodable, 0);
+        collected.frames.clone()
+    };
     assert!(frames.len() as u64 <= summary.published);
     for frame in &frames {
         world.render(cam, frame.capture_ns as i64, &mut expected)?;
@@ -278,10 +268,16 @@ async fn liveliness_follows_the_process_and_frames_survive_a_router_restart() ->
     eventually(
         Duration::from_secs(30),
         "frames after the router restart",
-        || (frames.lock().unwrap().len() >= 5).then_some(()),
+        || (frames.lock().unwrap().frames.len() >= 5).then_some(()),
     )
     .await?;
-    let seqs: BTreeMap<u64, ()> = frames.lock().unwrap().iter().map(|f| (f.seq, ())).collect();
+    let seqs: BTreeMap<u64, ()> = frames
+        .lock()
+        .unwrap()
+        .frames
+        .iter()
+        .map(|f| (f.seq, ()))
+        .collect();
     assert!(seqs.len() >= 5);
 
     // A killed host (no clean shutdown) loses its token within the session lease.

@@ -4,18 +4,18 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::Path;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use clap::Parser as _;
 use mvsa_domain::dataset::Dataset;
 use mvsa_edge_agent::encode::decode_pixels;
 use mvsa_edge_agent::{Args, Config, run};
-use mvsa_proto::keys::CamPrefix;
-use mvsa_proto::{DecodeLimits, Frame, decode_frame};
+use mvsa_proto::Frame;
 use mvsa_sim::generate::{GenerateConfig, generate};
 use mvsa_sim::{World, WorldParams};
-use mvsa_tests::{STEP_TIMEOUT, TestRouter, close_session, eventually, init_tracing, within};
+use mvsa_tests::{
+    STEP_TIMEOUT, TestRouter, close_session, collect_frames, eventually, init_tracing, within,
+};
 
 fn make_dataset(dir: &Path) -> Dataset {
     let params = WorldParams {
@@ -57,17 +57,7 @@ async fn replay(
     args: Args,
 ) -> anyhow::Result<(mvsa_edge_agent::Snapshot, Vec<Frame>)> {
     let receiver = router.client().await?;
-    let frames = Arc::new(Mutex::new(Vec::new()));
-    let sink = frames.clone();
-    let sub = receiver
-        .declare_subscriber(CamPrefix::default().all())
-        .callback(move |s| {
-            sink.lock()
-                .unwrap()
-                .push(decode_frame(&s.payload().to_bytes(), &DecodeLimits::default()).unwrap());
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (sub, frames) = collect_frames(&receiver).await?;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let config = Config::from_args(&args)?;
     let summary = within(
@@ -77,12 +67,16 @@ async fn replay(
     )
     .await??;
     eventually(STEP_TIMEOUT, "replayed frames", || {
-        (frames.lock().unwrap().len() as u64 >= summary.published).then_some(())
+        (frames.lock().unwrap().frames.len() as u64 >= summary.published).then_some(())
     })
     .await?;
     drop(sub);
     close_session(receiver).await?;
-    let frames = frames.lock().unwrap().clone();
+    let frames = {
+        let collected = frames.lock().unwrap();
+        assert_eq!(collected.undecodable, 0);
+        collected.frames.clone()
+    };
     Ok((summary, frames))
 }
 

@@ -5,11 +5,15 @@
 use std::future::Future;
 use std::net::TcpListener;
 use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
+use mvsa_proto::keys::CamPrefix;
+use mvsa_proto::{DecodeLimits, Frame, decode_frame};
 use mvsa_transport::{ZenohArgs, router_config};
 use zenoh::Session;
+use zenoh::pubsub::Subscriber;
 
 /// The default bound on one await in a test.
 pub const STEP_TIMEOUT: Duration = Duration::from_secs(10);
@@ -172,6 +176,35 @@ impl TestRouter {
         }
         Ok(())
     }
+}
+
+/// Frames collected by [`collect_frames`], in arrival order; undecodable samples are counted.
+#[derive(Debug, Default)]
+pub struct Collected {
+    pub frames: Vec<Frame>,
+    pub undecodable: u64,
+}
+
+/// Subscribes `session` to every camera under the default prefix and decodes what arrives.
+/// Keep the subscriber alive for as long as frames should be collected.
+pub async fn collect_frames(session: &Session) -> Result<(Subscriber<()>, Arc<Mutex<Collected>>)> {
+    let collected = Arc::new(Mutex::new(Collected::default()));
+    let sink = collected.clone();
+    let sub = session
+        .declare_subscriber(CamPrefix::default().all())
+        .callback(move |sample| {
+            let decoded = decode_frame(&sample.payload().to_bytes(), &DecodeLimits::default());
+            let mut sink = sink
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            match decoded {
+                Ok(frame) => sink.frames.push(frame),
+                Err(_) => sink.undecodable += 1,
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("subscribing to frames: {e}"))?;
+    Ok((sub, collected))
 }
 
 /// Closes a session under the step timeout.
