@@ -11,7 +11,6 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, anyhow};
-use clap::Parser as _;
 use mvsa_edge_agent::encode::decode_pixels;
 use mvsa_proto::keys::CamPrefix;
 use mvsa_proto::{DecodeLimits, decode_frame};
@@ -136,30 +135,14 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let max_frames = (args.seconds * args.fps).round() as u64;
     let mut agents = Vec::new();
     for camera in &cameras {
-        let argv = [
-            "edge-agent",
-            "--camera",
-            camera,
-            "--domain",
-            &args.domain,
-            "--seed",
-            &args.seed.to_string(),
-            "--fps",
-            &args.fps.to_string(),
-            "--max-frames",
-            &max_frames.to_string(),
-            "--rgb-encoding",
-            "png",
-            "--stats-interval-s",
-            "0",
-            "-m",
-            "client",
-            "-e",
-            &endpoint,
-            "--no-multicast-scouting",
-        ];
-        let config =
-            mvsa_edge_agent::Config::from_args(&mvsa_edge_agent::Args::try_parse_from(argv)?)?;
+        let mut flags = mvsa_edge_agent::Args::sim_client(camera, &endpoint)?;
+        flags.domain.clone_from(&args.domain);
+        flags.seed = args.seed;
+        flags.fps = Some(args.fps);
+        flags.max_frames = Some(max_frames);
+        flags.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;
+        flags.stats_interval_s = 0.0;
+        let config = mvsa_edge_agent::Config::from_args(&flags)?;
         agents.push(tokio::spawn(mvsa_edge_agent::run(
             config,
             std::future::pending(),

@@ -44,26 +44,12 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
 
     let mut agents = Vec::new();
     for camera in ["front", "side", "top"] {
-        let argv = [
-            "edge-agent",
-            "--camera",
-            camera,
-            "--seed",
-            "9",
-            "--fps",
-            "10",
-            "--max-frames",
-            "45",
-            "--rgb-encoding",
-            "png",
-            "-m",
-            "client",
-            "-e",
-            router.endpoint(),
-            "--no-multicast-scouting",
-        ];
-        let config =
-            mvsa_edge_agent::Config::from_args(&mvsa_edge_agent::Args::try_parse_from(argv)?)?;
+        let mut flags = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
+        flags.seed = 9;
+        flags.fps = Some(10.0);
+        flags.max_frames = Some(45);
+        flags.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;
+        let config = mvsa_edge_agent::Config::from_args(&flags)?;
         agents.push(tokio::spawn(mvsa_edge_agent::run(
             config,
             std::future::pending(),

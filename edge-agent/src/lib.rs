@@ -133,6 +133,23 @@ pub struct Args {
     pub zenoh: ZenohArgs,
 }
 
+impl Args {
+    /// Flags of a simulated camera reaching `endpoint` as a Zenoh client with multicast
+    /// scouting off, as the demo and tests start agents; set other fields from there.
+    pub fn sim_client(camera: &str, endpoint: &str) -> Result<Self, clap::Error> {
+        <Self as clap::Parser>::try_parse_from([
+            "edge-agent",
+            "--camera",
+            camera,
+            "-m",
+            "client",
+            "-e",
+            endpoint,
+            "--no-multicast-scouting",
+        ])
+    }
+}
+
 /// Why the agent cannot start or had to stop.
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
