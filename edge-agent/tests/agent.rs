@@ -20,16 +20,10 @@ use mvsa_tests::{
 use zenoh::sample::SampleKind;
 
 fn agent_args(router: &TestRouter, extra: &[&str]) -> Args {
-    let mut argv = vec![
-        "edge-agent",
-        "-m",
-        "client",
-        "-e",
-        router.endpoint(),
-        "--no-multicast-scouting",
-    ];
-    argv.extend_from_slice(extra);
-    Args::try_parse_from(argv).unwrap()
+    let mut args =
+        Args::try_parse_from(std::iter::once("edge-agent").chain(extra.iter().copied())).unwrap();
+    args.zenoh = router.client_args();
+    args
 }
 
 /// Runs an in-process agent to completion (it stops after --max-frames).

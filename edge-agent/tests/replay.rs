@@ -32,11 +32,6 @@ fn make_dataset(dir: &Path) -> Dataset {
 fn replay_args(router: &TestRouter, dataset: &Path, extra: &[&str]) -> Args {
     let mut argv = vec![
         "edge-agent",
-        "-m",
-        "client",
-        "-e",
-        router.endpoint(),
-        "--no-multicast-scouting",
         "--source",
         "replay",
         "--dataset",
@@ -49,7 +44,9 @@ fn replay_args(router: &TestRouter, dataset: &Path, extra: &[&str]) -> Args {
         "png",
     ];
     argv.extend_from_slice(extra);
-    Args::try_parse_from(argv).unwrap()
+    let mut args = Args::try_parse_from(argv).unwrap();
+    args.zenoh = router.client_args();
+    args
 }
 
 async fn replay(
