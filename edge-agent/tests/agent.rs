@@ -136,7 +136,7 @@ async fn jpeg_frames_are_within_tolerance() -> anyhow::Result<()> {
     ))
     .await?;
     eventually(STEP_TIMEOUT, "frames", || {
-        (frames.lock().unwrap().frames.len() >= 19).then_some(())
+        (frames.lock().unwrap().frames.len() as u64 >= summary.published).then_some(())
     })
     .await?;
 

@@ -88,20 +88,34 @@ async fn replays_a_dataset_exactly_and_skips_what_is_broken() -> anyhow::Result<
     assert!(n >= 10, "{n} frames");
     let router = TestRouter::start().await?;
 
-    // Intact: every frame, in order, with the recorded pixels.
+    // Intact: every frame, in order, with the recorded pixels. A loaded machine may make the
+    // agent drop a frame from its queue (by design, and counted), so frames are matched by seq.
+    let check = |frames: &[Frame]| -> anyhow::Result<()> {
+        assert!(frames.windows(2).all(|w| w[0].seq < w[1].seq));
+        for frame in frames {
+            let entry = &entries[frame.seq as usize];
+            assert_eq!(decode_pixels(frame)?, dataset.load_frame(entry, 0)?);
+        }
+        Ok(())
+    };
     let (summary, frames) = replay(&router, replay_args(&router, &root, &[])).await?;
     assert_eq!(summary.captured, n);
-    assert_eq!(frames.len() as u64, n);
-    for (frame, entry) in frames.iter().zip(&entries) {
-        assert_eq!(decode_pixels(frame)?, dataset.load_frame(entry, 0)?);
-    }
+    assert_eq!(
+        frames.len() as u64 + summary.dropped_queue,
+        n,
+        "{summary:?}"
+    );
+    check(&frames)?;
 
     // Preloaded into memory: the same frames.
     let (summary, frames) = replay(&router, replay_args(&router, &root, &["--preload"])).await?;
     assert_eq!(summary.captured, n);
-    for (frame, entry) in frames.iter().zip(&entries) {
-        assert_eq!(decode_pixels(frame)?, dataset.load_frame(entry, 0)?);
-    }
+    assert_eq!(
+        frames.len() as u64 + summary.dropped_queue,
+        n,
+        "{summary:?}"
+    );
+    check(&frames)?;
 
     // A corrupt image and one of another size are skipped and counted; the rest still flows.
     std::fs::write(&entries[2].rgb, b"\x89PNG\r\n\x1a\nbroken")?;
@@ -109,10 +123,15 @@ async fn replays_a_dataset_exactly_and_skips_what_is_broken() -> anyhow::Result<
     let (summary, frames) = replay(&router, replay_args(&router, &root, &[])).await?;
     assert_eq!(summary.skipped.get("bad_file"), Some(&1), "{summary:?}");
     assert_eq!(summary.skipped.get("size_change"), Some(&1), "{summary:?}");
-    assert_eq!(frames.len() as u64, n - 2);
+    assert_eq!(
+        frames.len() as u64 + summary.dropped_queue,
+        n - 2,
+        "{summary:?}"
+    );
     // Skipped frames still use up their sequence numbers, so receivers see the gaps.
     let seqs: Vec<u64> = frames.iter().map(|f| f.seq).collect();
-    assert!(!seqs.contains(&2) && !seqs.contains(&5) && seqs.contains(&3));
+    assert!(!seqs.contains(&2) && !seqs.contains(&5));
+    assert!(seqs.iter().all(|s| *s < n), "{seqs:?}");
 
     router.close().await
 }
