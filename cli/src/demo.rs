@@ -3,17 +3,19 @@
 //! An in-process Zenoh router, one simulated edge agent per camera of the domain (each renders
 //! only its own camera of one shared world), and a watcher that receives every camera's frames
 //! over Zenoh, checks each against the simulator's own rendering of that instant, measures
-//! capture-to-receive latency and prints the world's ground-truth state-action stream. The
-//! fusion server (state-action recognition) joins here when it lands.
+//! capture-to-receive latency; the fusion server with the shipped model turns the streams into
+//! state-action steps, printed live beside the simulator's ground truth, and at the end the
+//! whole trajectory is fetched through `mvsa/trajectory` and scored against that truth.
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, anyhow};
 use mvsa_edge_agent::encode::decode_pixels;
 use mvsa_proto::keys::CamPrefix;
-use mvsa_proto::{DecodeLimits, decode_frame};
+use mvsa_proto::{DecodeLimits, Step, TrajectoryPage, decode_frame};
 use mvsa_sim::{World, WorldParams};
 
 /// Flags of `mvsa demo`.
@@ -32,6 +34,99 @@ pub struct DemoArgs {
     /// Where the in-process router listens [default: an ephemeral port on 127.0.0.1].
     #[arg(long)]
     pub listen: Option<String>,
+    /// The model directory [default: models/<domain>].
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// The trajectory store [default: a new folder under the system temp dir].
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+}
+
+/// `models/<domain>` under the working directory, else under the source tree.
+fn default_models(domain: &str) -> PathBuf {
+    let here = PathBuf::from("models").join(domain);
+    if here.join("manifest.json").is_file() {
+        return here;
+    }
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../models")
+        .join(domain)
+}
+
+/// Every step the server stored, paging through `mvsa/trajectory` with `since`.
+async fn fetch_trajectory(session: &zenoh::Session) -> Result<Vec<Step>> {
+    let mut steps: Vec<Step> = Vec::new();
+    let mut since = 0u64;
+    loop {
+        let selector = format!("mvsa/trajectory?since={since};limit=10000");
+        let replies = session
+            .get(selector.as_str())
+            .timeout(Duration::from_secs(10))
+            .await
+            .map_err(|e| anyhow!("{selector}: {e}"))?;
+        let reply = replies
+            .recv_async()
+            .await
+            .map_err(|_| anyhow!("no reply to {selector}"))?;
+        let sample = reply.result().map_err(|e| {
+            anyhow!(
+                "{selector}: {}",
+                e.payload().try_to_string().unwrap_or_default()
+            )
+        })?;
+        let page: TrajectoryPage = serde_json::from_slice(&sample.payload().to_bytes())?;
+        let Some(last) = page.steps.last() else {
+            return Ok(steps);
+        };
+        since = last.time_ns + 1;
+        steps.extend(page.steps);
+        if !page.truncated {
+            return Ok(steps);
+        }
+    }
+}
+
+/// Per-variable accuracy of the served steps against the simulator, beside the trainer's
+/// held-out figure for the model.
+fn print_accuracy(
+    world: &World,
+    spec: &mvsa_domain::DomainSpec,
+    steps: &[Step],
+    held_out: &std::collections::BTreeMap<String, f64>,
+) {
+    let mut rows: Vec<(String, u64, u64)> = spec
+        .state
+        .iter()
+        .map(|v| (v.name.clone(), 0, 0))
+        .chain(std::iter::once(("action".to_owned(), 0, 0)))
+        .collect();
+    let action = spec.state.len();
+    for step in steps {
+        let truth = world.labels_at(step.time_ns as i64);
+        let expert = &truth.experts[0];
+        for (v, p) in step.states.iter().enumerate() {
+            rows[v].2 += 1;
+            rows[v].1 += u64::from(p.index == Some(expert.state[v] as u32));
+        }
+        if step.action.label != "unknown" {
+            rows[action].2 += 1;
+            rows[action].1 += u64::from(step.action.index == Some(expert.action as u32));
+        }
+    }
+    println!(
+        "\n{} steps served; accuracy against the simulator's ground truth:",
+        steps.len()
+    );
+    println!("variable       live     held-out (trainer)   scored");
+    for (name, correct, n) in rows {
+        let held = held_out
+            .get(&format!("test/{name}"))
+            .map_or_else(|| "-".to_owned(), |h| format!("{:.1} %", h * 100.0));
+        println!(
+            "{name:<12} {:>6.1} %  {held:>18}   {n:>6}",
+            correct as f64 * 100.0 / n.max(1) as f64
+        );
+    }
 }
 
 #[derive(Default)]
@@ -132,6 +227,44 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         }
     });
 
+    // The fusion server, on the shipped model of the domain.
+    let models = args
+        .models
+        .clone()
+        .unwrap_or_else(|| default_models(&spec.name));
+    let data_dir = match &args.data_dir {
+        Some(d) => d.clone(),
+        None => std::env::temp_dir().join(format!("mvsa-demo-{}", std::process::id())),
+    };
+    let server_config = mvsa_fusion_server::Config::new(
+        spec.clone(),
+        models.clone(),
+        data_dir.clone(),
+        mvsa_transport::ZenohArgs::client_of(std::slice::from_ref(&endpoint)).to_config()?,
+    );
+    let server = mvsa_fusion_server::Server::start(server_config).await?;
+    let held_out = mvsa_model::manifest::Manifest::read(&models.join("manifest.json"))?.metrics;
+    println!(
+        "fusion server: models {}, trajectory store {}",
+        models.display(),
+        data_dir.display()
+    );
+    let expert = spec.experts.names.first().cloned().unwrap_or_default();
+    let live: Arc<Mutex<Vec<Step>>> = Arc::default();
+    let live_sink = live.clone();
+    let live_sub = watcher
+        .declare_subscriber(format!("mvsa/state_action/{expert}"))
+        .callback(move |sample| {
+            if let Ok(step) = serde_json::from_slice::<Step>(&sample.payload().to_bytes()) {
+                live_sink
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .push(step);
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("{e}"))?;
+
     let max_frames = (args.seconds * args.fps).round() as u64;
     let mut agents = Vec::new();
     for camera in &cameras {
@@ -158,61 +291,79 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         args.seconds
     );
 
-    // The ground-truth state-action stream of the world being watched, once a second.
+    println!(
+        "while it runs, query it:  mvsa get -e {endpoint} -s 'mvsa/trajectory?limit=3'   (or zenoh's z_get)\n"
+    );
+
+    // The live state-action stream, one line a second: the server's step beside the truth.
     let started = Instant::now();
     let mut ticker = tokio::time::interval(Duration::from_secs(1));
     while started.elapsed().as_secs_f64() < args.seconds {
         ticker.tick().await;
-        let now = mvsa_edge_agent::unix_now_ns() as i64;
-        let labels = world.labels_at(now);
-        let mut line = String::new();
-        for (expert, truth) in spec.experts.names.iter().zip(&labels.experts) {
-            let states: Vec<String> = spec
-                .state
-                .iter()
-                .zip(&truth.state)
-                .map(|(var, &c)| {
-                    format!(
-                        "{}={}",
-                        var.name,
-                        var.classes.get(c).map_or("?", String::as_str)
-                    )
-                })
-                .collect();
-            let action = spec
-                .action
-                .classes
-                .get(truth.action)
-                .map_or("?", String::as_str);
-            line.push_str(&format!("{expert}: {} action={action}  ", states.join(" ")));
-        }
-        let counts: Vec<String> = {
-            let tallies = tallies
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner);
-            cameras
-                .iter()
-                .map(|c| format!("{c} {}", tallies.get(c).map_or(0, |t| t.received)))
-                .collect()
+        let latest = live
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .last()
+            .cloned();
+        let Some(step) = latest else {
+            println!(
+                "[{:5.1}s] waiting for the first step",
+                started.elapsed().as_secs_f64()
+            );
+            continue;
         };
+        let truth = world.labels_at(step.time_ns as i64);
+        let expert = &truth.experts[0];
+        let mark = |ok: bool| if ok { "" } else { "(x)" };
+        let states: Vec<String> = step
+            .states
+            .iter()
+            .zip(&expert.state)
+            .map(|(p, &t)| format!("{}={}{}", p.name, p.label, mark(p.index == Some(t as u32))))
+            .collect();
+        let views: Vec<&str> = step
+            .views
+            .iter()
+            .filter(|v| v.present)
+            .map(|v| v.view.as_str())
+            .collect();
         println!(
-            "[{:5.1}s] {line}| frames: {}",
+            "[{:5.1}s] step {:>4} {} action={}{}  views {}",
             started.elapsed().as_secs_f64(),
-            counts.join(", ")
+            step.seq,
+            states.join(" "),
+            step.action.label,
+            mark(step.action.index == Some(expert.action as u32)),
+            views.join(",")
         );
     }
 
     for agent in agents {
         agent.await??;
     }
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
     drop(sub);
     let _ = check_thread.join();
+
+    // The whole trajectory, through the queryable, scored against the simulator's truth.
+    let steps = fetch_trajectory(&watcher).await?;
+    drop(live_sub);
+    let summary = server.stop().await?;
     watcher.close().await.map_err(|e| anyhow!("{e}"))?;
     router.close().await.map_err(|e| anyhow!("{e}"))?;
+    let mut failures = 0;
+    if steps.is_empty() {
+        println!("\nno state-action steps were served");
+        failures += 1;
+    } else {
+        print_accuracy(&world, &spec, &steps, &held_out);
+        println!(
+            "sets {} ({} with a view absent), frames refused {:?}",
+            summary.sync.sets, summary.sync.partial_sets, summary.rejected
+        );
+    }
 
     println!("\ncamera   frames  lost  p50 ms  p99 ms  pixel-checked  mismatched");
-    let mut failures = 0;
     let tallies = tallies
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);

@@ -1,4 +1,21 @@
-//! MVSA fusion server: synchronizes the camera streams, runs MVSA-Net and serves state-action
-//! trajectories over Zenoh. So far: the stream synchronizer (issue 6 builds the rest on it).
+//! MVSA fusion server: subscribes to every camera's frames, synchronizes them, runs MVSA-Net
+//! (ONNX Runtime through `ort`) and serves the state-action trajectory over Zenoh.
+//!
+//! - [`intake`]: bounded per-camera queues, wire and image decode, validation.
+//! - [`sync`]: approximate-time synchronization with a maximum wait.
+//! - [`engine`]: the state graph, the cached action encoder, the temporal head, the decision.
+//! - [`store`]: the durable step store.
+//! - [`query`]: `mvsa/trajectory` parameters and formats.
+//! - [`metrics`]: counters and the Prometheus text.
+//! - [`server`]: the running server; [`args`]: its command line.
 
+pub mod args;
+pub mod engine;
+pub mod intake;
+pub mod metrics;
+pub mod query;
+pub mod server;
+pub mod store;
 pub mod sync;
+
+pub use server::{Config, Server, Summary, run};

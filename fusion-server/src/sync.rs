@@ -27,16 +27,22 @@ pub struct SyncConfig {
     pub max_wait_ns: u64,
     /// Pending frames kept per camera; beyond it the oldest is dropped (counted overflow).
     pub queue_per_camera: usize,
+    /// A lower bound on the time between two frames of one camera (ROS message_filters'
+    /// inter-message lower bound); 0 if unknown. With it a set goes out as soon as no later
+    /// frame could be nearer the pivot, instead of waiting for the next frame.
+    pub min_interval_ns: u64,
 }
 
 impl SyncConfig {
-    /// Half a frame period of tolerance, two periods of wait, a second of queue.
+    /// Half a frame period of tolerance, two periods of wait, a second of queue, and frames
+    /// assumed at least half a period apart.
     pub fn for_rate(frame_rate_hz: f64) -> Self {
         let period_ns = (1e9 / frame_rate_hz.max(1e-3)) as u64;
         Self {
             tolerance_ns: period_ns / 2,
             max_wait_ns: period_ns * 2,
             queue_per_camera: (frame_rate_hz.ceil() as usize).clamp(4, 120),
+            min_interval_ns: period_ns / 2,
         }
     }
 }
@@ -224,7 +230,11 @@ impl<T> Synchronizer<T> {
                 .enumerate()
                 .map(|(i, p)| (i, p.capture_ns.abs_diff(pivot_ns)))
                 .min_by_key(|&(_, d)| d)?;
-            let could_improve = best + 1 == queue.len() && queue[best].capture_ns < pivot_ns;
+            // The next frame of this camera comes at least `min_interval` after its newest.
+            let next_dist =
+                (queue[best].capture_ns + self.config.min_interval_ns).saturating_sub(pivot_ns);
+            let could_improve =
+                best + 1 == queue.len() && queue[best].capture_ns < pivot_ns && next_dist < dist;
             if could_improve && self.streams[c].alive && !waited_out {
                 return None;
             }
@@ -282,6 +292,7 @@ mod tests {
                 tolerance_ns: 20 * MS,
                 max_wait_ns: 200 * MS,
                 queue_per_camera: 8,
+                min_interval_ns: 0,
             },
         )
     }
@@ -323,6 +334,36 @@ mod tests {
         );
         assert!(sets.windows(2).all(|w| w[0].time_ns < w[1].time_ns));
         assert_eq!(s.counters().unmatched, 0);
+    }
+
+    #[test]
+    fn inter_frame_lower_bound_emits_without_waiting_for_the_next_frame() {
+        // 10 FPS cameras 5 ms apart: with the bound, the last set need not wait for frame k+1.
+        let mut config = *sync(3).config();
+        config.min_interval_ns = 50 * MS;
+        let mut s = Synchronizer::new(3, config);
+        let t = 100 * MS;
+        s.push(0, t, t, "a").unwrap();
+        s.push(1, t + 5 * MS, t + 5 * MS, "b").unwrap();
+        assert!(
+            s.poll(t + 5 * MS).is_none(),
+            "camera 2 is alive and has nothing yet"
+        );
+        s.push(2, t - 3 * MS, t + 6 * MS, "c").unwrap();
+        let set = s
+            .poll(t + 6 * MS)
+            .expect("no later frame can be nearer the pivot");
+        assert_eq!(times(&set), vec![Some(100), Some(105), Some(97)]);
+        // With a 10 ms bound a frame 15 ms before the pivot could still be beaten: wait.
+        config.min_interval_ns = 10 * MS;
+        let mut s = Synchronizer::new(2, config);
+        s.push(0, 300 * MS, 300 * MS, "a").unwrap();
+        s.push(1, 285 * MS, 300 * MS, "b").unwrap();
+        assert!(s.poll(301 * MS).is_none());
+        s.push(1, 296 * MS, 302 * MS, "b2").unwrap();
+        let set = s.poll(302 * MS).unwrap();
+        assert_eq!(times(&set), vec![Some(300), Some(296)]);
+        assert_eq!(s.counters().unmatched, 1);
     }
 
     #[test]

@@ -53,6 +53,23 @@ pub async fn eventually<T>(
     .await
 }
 
+/// [`eventually`] for checks that must await (queries): polls every 100 ms.
+pub async fn eventually_async<T, F, Fut>(limit: Duration, what: &str, mut check: F) -> Result<T>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Option<T>>,
+{
+    within(limit, what, async {
+        loop {
+            if let Some(v) = check().await {
+                return v;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    })
+    .await
+}
+
 /// Sets up `tracing` once for a test binary, honouring `RUST_LOG` (default: warnings).
 pub fn init_tracing() {
     let _ = tracing_subscriber::fmt()

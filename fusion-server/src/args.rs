@@ -1,0 +1,135 @@
+//! The `fusion-server` command line.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use mvsa_domain::DomainSpec;
+use mvsa_model::runtime::{Optimization, SessionOptions};
+use mvsa_proto::CameraId;
+use mvsa_proto::keys::CamPrefix;
+use mvsa_transport::ZenohArgs;
+
+use crate::engine::EncoderMode;
+use crate::server::Config;
+use crate::store::Durability;
+
+/// Synchronizes the camera streams, runs MVSA-Net and serves state-action trajectories.
+#[derive(Debug, Clone, clap::Parser)]
+#[command(name = "fusion-server", version)]
+pub struct Args {
+    /// Domain: a built-in name (onion_sorting, patrol) or a spec TOML file.
+    #[arg(long, default_value = "onion_sorting")]
+    pub domain: String,
+    /// The trainer's model directory (default: models/<domain>).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// Where the trajectory store lives.
+    #[arg(long, default_value = "mvsa-data")]
+    pub data_dir: PathBuf,
+    /// Key prefix the cameras publish under.
+    #[arg(long, default_value = "cams")]
+    pub cams_prefix: String,
+    /// Camera feeding a view, VIEW=CAMERA (repeatable; default: the domain spec's cameras).
+    #[arg(long = "camera", value_name = "VIEW=CAMERA")]
+    pub cameras: Vec<String>,
+    /// Largest capture-time distance from a set's pivot at which a frame joins it
+    /// (default: half a frame period).
+    #[arg(long)]
+    pub tolerance_ms: Option<f64>,
+    /// Longest a frame waits for the other cameras before a set goes out with them absent
+    /// (default: two frame periods).
+    #[arg(long)]
+    pub max_wait_ms: Option<f64>,
+    /// Frames queued per camera before decoding; beyond it the oldest is dropped.
+    #[arg(long, default_value_t = 4)]
+    pub intake_queue: usize,
+    /// Frames whose capture time is further than this from the server clock are refused.
+    #[arg(long, default_value_t = 5000)]
+    pub max_clock_skew_ms: u64,
+    /// fdatasync the store at most every N ms instead of after every step (0 = every step).
+    #[arg(long, default_value_t = 0)]
+    pub fsync_interval_ms: u64,
+    /// ONNX Runtime library (default: ORT_DYLIB_PATH, then .cache/onnxruntime, then the exe dir).
+    #[arg(long)]
+    pub ort_dylib: Option<PathBuf>,
+    /// ONNX Runtime threads per operator.
+    #[arg(long, default_value_t = 1)]
+    pub intra_threads: usize,
+    /// Re-encode all frames of each action window instead of caching encodings (benchmarks).
+    #[arg(long)]
+    pub recompute_window: bool,
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+}
+
+fn ms(flag: &str, v: f64) -> Result<u64> {
+    if v.is_finite() && v >= 0.0 {
+        Ok((v * 1e6) as u64)
+    } else {
+        Err(anyhow!("--{flag}: {v} is not a duration in ms"))
+    }
+}
+
+impl Args {
+    pub fn to_config(&self) -> Result<Config> {
+        let spec = DomainSpec::builtin_or_path(&self.domain)
+            .with_context(|| format!("--domain {}", self.domain))?;
+        let models = self
+            .models
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("models").join(&spec.name));
+        let zenoh = self.zenoh.to_config().context("zenoh flags")?;
+        let mut config = Config::new(spec, models, self.data_dir.clone(), zenoh);
+        config.cams_prefix = CamPrefix::new(&self.cams_prefix)
+            .map_err(|e| anyhow!("--cams-prefix {}: {e}", self.cams_prefix))?;
+        if !self.cameras.is_empty() {
+            let mut cams: Vec<Option<CameraId>> = vec![None; config.spec.views.len()];
+            for pair in &self.cameras {
+                let (view, camera) = pair
+                    .split_once('=')
+                    .ok_or_else(|| anyhow!("--camera {pair}: expected VIEW=CAMERA"))?;
+                let index = config.spec.view_index(view).ok_or_else(|| {
+                    anyhow!(
+                        "--camera {pair}: no view {view:?} in {} (views: {})",
+                        config.spec.name,
+                        config
+                            .spec
+                            .views
+                            .iter()
+                            .map(|v| v.name.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    )
+                })?;
+                cams[index] =
+                    Some(CameraId::new(camera).map_err(|e| anyhow!("--camera {pair}: {e}"))?);
+            }
+            config.camera_overrides = cams;
+        }
+        if let Some(t) = self.tolerance_ms {
+            config.sync.tolerance_ns = ms("tolerance-ms", t)?;
+        }
+        if let Some(w) = self.max_wait_ms {
+            config.sync.max_wait_ns = ms("max-wait-ms", w)?;
+        }
+        if self.intake_queue == 0 {
+            return Err(anyhow!("--intake-queue must be at least 1"));
+        }
+        config.intake_queue = self.intake_queue;
+        config.max_clock_skew_ns = self.max_clock_skew_ms.saturating_mul(1_000_000);
+        config.durability = match self.fsync_interval_ms {
+            0 => Durability::EveryStep,
+            n => Durability::Interval(Duration::from_millis(n)),
+        };
+        config.ort_dylib = self.ort_dylib.clone();
+        config.session = SessionOptions {
+            optimization: Optimization::All,
+            intra_threads: self.intra_threads.max(1),
+        };
+        if self.recompute_window {
+            config.encoder_mode = EncoderMode::RecomputeWindow;
+        }
+        Ok(config)
+    }
+}

@@ -1,0 +1,352 @@
+//! Counters, histograms, rate-limited logging and the Prometheus text of `mvsa/metrics`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fmt::Write as _;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+/// A fixed-bucket histogram (seconds), as Prometheus wants it.
+#[derive(Debug, Clone)]
+pub struct Histogram {
+    bounds: &'static [f64],
+    counts: Vec<u64>,
+    sum: f64,
+    count: u64,
+}
+
+/// Bucket bounds for latencies, seconds.
+pub const LATENCY_BUCKETS: &[f64] = &[
+    0.001, 0.0025, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0,
+];
+
+impl Histogram {
+    pub fn new(bounds: &'static [f64]) -> Self {
+        Self {
+            bounds,
+            counts: vec![0; bounds.len()],
+            sum: 0.0,
+            count: 0,
+        }
+    }
+
+    pub fn observe(&mut self, seconds: f64) {
+        if !seconds.is_finite() {
+            return;
+        }
+        for (b, c) in self.bounds.iter().zip(&mut self.counts) {
+            if seconds <= *b {
+                *c += 1;
+            }
+        }
+        self.sum += seconds;
+        self.count += 1;
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    fn render(&self, out: &mut String, name: &str, help: &str) {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} histogram");
+        for (b, c) in self.bounds.iter().zip(&self.counts) {
+            let _ = writeln!(out, "{name}_bucket{{le=\"{b}\"}} {c}");
+        }
+        let _ = writeln!(out, "{name}_bucket{{le=\"+Inf\"}} {}", self.count);
+        let _ = writeln!(out, "{name}_sum {}", self.sum);
+        let _ = writeln!(out, "{name}_count {}", self.count);
+    }
+}
+
+/// Logs a cause the first time, then at most once per interval with how many were not logged.
+#[derive(Debug)]
+pub struct LogLimiter {
+    every: Duration,
+    state: Mutex<HashMap<String, (Instant, u64)>>,
+}
+
+impl LogLimiter {
+    pub fn new(every: Duration) -> Self {
+        Self {
+            every,
+            state: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// `Some(suppressed since the last log)` when this occurrence should be logged.
+    pub fn check(&self, cause: &str) -> Option<u64> {
+        let mut state = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        let now = Instant::now();
+        match state.get_mut(cause) {
+            None => {
+                state.insert(cause.to_owned(), (now, 0));
+                Some(0)
+            }
+            Some((last, suppressed)) => {
+                if now.duration_since(*last) >= self.every {
+                    let n = *suppressed;
+                    *last = now;
+                    *suppressed = 0;
+                    Some(n)
+                } else {
+                    *suppressed += 1;
+                    None
+                }
+            }
+        }
+    }
+}
+
+/// Everything the server counts. Per-camera vectors are indexed like the server's cameras.
+#[derive(Debug)]
+pub struct Metrics {
+    pub cameras: Vec<String>,
+    pub received: Vec<AtomicU64>,
+    pub accepted: Vec<AtomicU64>,
+    /// (camera or "-", cause) -> count.
+    pub rejected: Mutex<BTreeMap<(String, &'static str), u64>>,
+    pub steps: AtomicU64,
+    pub step_errors: AtomicU64,
+    pub store_errors: AtomicU64,
+    pub publish_errors: AtomicU64,
+    /// (key, result) -> count.
+    pub queries: Mutex<BTreeMap<(String, &'static str), u64>>,
+    /// Newest capture in a set -> its step stored and published.
+    pub step_latency: Mutex<Histogram>,
+    /// Time in the networks and decision per set.
+    pub inference: Mutex<Histogram>,
+}
+
+impl Metrics {
+    pub fn new(cameras: Vec<String>) -> Self {
+        let n = cameras.len();
+        Self {
+            received: (0..n).map(|_| AtomicU64::new(0)).collect(),
+            accepted: (0..n).map(|_| AtomicU64::new(0)).collect(),
+            cameras,
+            rejected: Mutex::new(BTreeMap::new()),
+            steps: AtomicU64::new(0),
+            step_errors: AtomicU64::new(0),
+            store_errors: AtomicU64::new(0),
+            publish_errors: AtomicU64::new(0),
+            queries: Mutex::new(BTreeMap::new()),
+            step_latency: Mutex::new(Histogram::new(LATENCY_BUCKETS)),
+            inference: Mutex::new(Histogram::new(LATENCY_BUCKETS)),
+        }
+    }
+
+    pub fn reject(&self, camera: &str, cause: &'static str) {
+        let mut r = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+        *r.entry((camera.to_owned(), cause)).or_default() += 1;
+    }
+
+    pub fn rejected_total(&self, cause: &str) -> u64 {
+        let r = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+        r.iter()
+            .filter(|((_, c), _)| *c == cause)
+            .map(|(_, n)| n)
+            .sum()
+    }
+
+    pub fn query(&self, key: &str, result: &'static str) {
+        let mut q = self.queries.lock().unwrap_or_else(|p| p.into_inner());
+        *q.entry((key.to_owned(), result)).or_default() += 1;
+    }
+
+    pub fn observe(hist: &Mutex<Histogram>, seconds: f64) {
+        hist.lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .observe(seconds);
+    }
+}
+
+/// Gauges and counters owned elsewhere, sampled when `mvsa/metrics` is asked.
+#[derive(Debug, Clone, Default)]
+pub struct Snapshot {
+    pub alive: Vec<bool>,
+    pub last_frame_age_s: Vec<Option<f64>>,
+    pub intake_dropped: Vec<u64>,
+    pub sync: crate::sync::SyncCounters,
+    pub steps_stored: BTreeMap<String, u64>,
+}
+
+/// The Prometheus text exposition of everything.
+pub fn render(m: &Metrics, s: &Snapshot) -> String {
+    let mut out = String::new();
+    let mut counter = |name: &str, help: &str, rows: Vec<(String, u64)>| {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter");
+        for (labels, v) in rows {
+            let _ = writeln!(out, "{name}{labels} {v}");
+        }
+    };
+    let per_cam = |v: &[AtomicU64]| -> Vec<(String, u64)> {
+        m.cameras
+            .iter()
+            .zip(v)
+            .map(|(c, n)| (format!("{{camera=\"{c}\"}}"), n.load(Ordering::Relaxed)))
+            .collect()
+    };
+    counter(
+        "mvsa_frames_received_total",
+        "Frame samples received per camera.",
+        per_cam(&m.received),
+    );
+    counter(
+        "mvsa_frames_accepted_total",
+        "Frames decoded, validated and given to the synchronizer.",
+        per_cam(&m.accepted),
+    );
+    counter(
+        "mvsa_intake_dropped_total",
+        "Frames dropped from a full intake queue (the freshest win).",
+        m.cameras
+            .iter()
+            .zip(&s.intake_dropped)
+            .map(|(c, n)| (format!("{{camera=\"{c}\"}}"), *n))
+            .collect(),
+    );
+    let rejected = m.rejected.lock().map(|r| r.clone()).unwrap_or_default();
+    counter(
+        "mvsa_frames_rejected_total",
+        "Frames refused, by camera and cause.",
+        rejected
+            .iter()
+            .map(|((c, cause), n)| (format!("{{camera=\"{c}\",cause=\"{cause}\"}}"), *n))
+            .collect(),
+    );
+    let sync = &s.sync;
+    counter(
+        "mvsa_sync_sets_total",
+        "Synchronized sets emitted.",
+        vec![(String::new(), sync.sets)],
+    );
+    counter(
+        "mvsa_sync_partial_sets_total",
+        "Sets emitted with a view absent.",
+        vec![(String::new(), sync.partial_sets)],
+    );
+    counter(
+        "mvsa_sync_unmatched_frames_total",
+        "Frames that never joined a set.",
+        vec![(String::new(), sync.unmatched)],
+    );
+    counter(
+        "mvsa_sync_late_frames_total",
+        "Frames that arrived after their set went out.",
+        vec![(String::new(), sync.late)],
+    );
+    counter(
+        "mvsa_sync_out_of_order_frames_total",
+        "Frames not newer than their camera's previous frame.",
+        vec![(String::new(), sync.out_of_order)],
+    );
+    counter(
+        "mvsa_sync_overflow_frames_total",
+        "Frames dropped from a full synchronizer queue.",
+        vec![(String::new(), sync.overflow)],
+    );
+    counter(
+        "mvsa_steps_total",
+        "State-action steps stored and published since start.",
+        vec![(String::new(), m.steps.load(Ordering::Relaxed))],
+    );
+    counter(
+        "mvsa_step_errors_total",
+        "Sets that failed in inference.",
+        vec![(String::new(), m.step_errors.load(Ordering::Relaxed))],
+    );
+    counter(
+        "mvsa_store_errors_total",
+        "Steps the store failed to write.",
+        vec![(String::new(), m.store_errors.load(Ordering::Relaxed))],
+    );
+    counter(
+        "mvsa_publish_errors_total",
+        "Live step publications that failed.",
+        vec![(String::new(), m.publish_errors.load(Ordering::Relaxed))],
+    );
+    let queries = m.queries.lock().map(|q| q.clone()).unwrap_or_default();
+    counter(
+        "mvsa_queries_total",
+        "Queries answered, by key and result.",
+        queries
+            .iter()
+            .map(|((k, r), n)| (format!("{{key=\"{k}\",result=\"{r}\"}}"), *n))
+            .collect(),
+    );
+    let _ = writeln!(
+        out,
+        "# HELP mvsa_steps_stored Steps in the durable store, per expert.\n# TYPE mvsa_steps_stored gauge"
+    );
+    for (e, n) in &s.steps_stored {
+        let _ = writeln!(out, "mvsa_steps_stored{{expert=\"{e}\"}} {n}");
+    }
+    let _ = writeln!(
+        out,
+        "# HELP mvsa_camera_alive 1 while the camera's liveliness token is up.\n# TYPE mvsa_camera_alive gauge"
+    );
+    for (c, a) in m.cameras.iter().zip(&s.alive) {
+        let _ = writeln!(out, "mvsa_camera_alive{{camera=\"{c}\"}} {}", u8::from(*a));
+    }
+    let _ = writeln!(
+        out,
+        "# HELP mvsa_camera_last_frame_age_seconds Time since the camera's last accepted frame.\n# TYPE mvsa_camera_last_frame_age_seconds gauge"
+    );
+    for (c, a) in m.cameras.iter().zip(&s.last_frame_age_s) {
+        if let Some(a) = a {
+            let _ = writeln!(
+                out,
+                "mvsa_camera_last_frame_age_seconds{{camera=\"{c}\"}} {a}"
+            );
+        }
+    }
+    if let Ok(h) = m.step_latency.lock() {
+        h.render(
+            &mut out,
+            "mvsa_step_latency_seconds",
+            "Newest capture of a set to its step stored and published.",
+        );
+    }
+    if let Ok(h) = m.inference.lock() {
+        h.render(
+            &mut out,
+            "mvsa_inference_seconds",
+            "Networks and decision per synchronized set.",
+        );
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn limiter_logs_first_then_once_per_interval() {
+        let l = LogLimiter::new(Duration::from_millis(50));
+        assert_eq!(l.check("a"), Some(0));
+        assert_eq!(l.check("a"), None);
+        assert_eq!(l.check("a"), None);
+        assert_eq!(l.check("b"), Some(0));
+        std::thread::sleep(Duration::from_millis(60));
+        assert_eq!(l.check("a"), Some(2));
+    }
+
+    #[test]
+    fn histogram_buckets_are_cumulative_and_exposed() {
+        let m = Metrics::new(vec!["front".into()]);
+        Metrics::observe(&m.step_latency, 0.004);
+        Metrics::observe(&m.step_latency, 0.2);
+        m.reject("front", "malformed");
+        let text = render(&m, &Snapshot::default());
+        assert!(
+            text.contains("mvsa_step_latency_seconds_bucket{le=\"0.005\"} 1"),
+            "{text}"
+        );
+        assert!(text.contains("mvsa_step_latency_seconds_bucket{le=\"0.25\"} 2"));
+        assert!(text.contains("mvsa_step_latency_seconds_count 2"));
+        assert!(
+            text.contains("mvsa_frames_rejected_total{camera=\"front\",cause=\"malformed\"} 1")
+        );
+    }
+}

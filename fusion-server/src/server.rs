@@ -1,0 +1,902 @@
+//! The running server: Zenoh intake, the decode and inference threads, the store and the
+//! queryables.
+//!
+//! Threads: Zenoh's callbacks only copy a sample into its camera's bounded intake queue; one
+//! decode thread validates, decodes and preprocesses (off the async reactor); one inference
+//! thread polls the synchronizer, runs the networks, appends each step to the store and only
+//! then publishes it. Queries run on tokio's blocking pool, reading the store without holding
+//! the lock the inference thread appends under.
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow};
+use mvsa_domain::DomainSpec;
+use mvsa_model::decision::Fused;
+use mvsa_model::manifest::Preprocessing;
+use mvsa_model::runtime::{self, SessionOptions};
+use mvsa_proto::keys::{self, CamPrefix};
+use mvsa_proto::{CameraId, ExpertId, Prediction, Step, TrajectoryPage, ViewContribution};
+use serde::Serialize;
+use zenoh::Wait as _;
+use zenoh::bytes::Encoding;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::query::Query;
+use zenoh::sample::SampleKind;
+
+use crate::engine::{EncoderMode, Engine, Inference, Input};
+use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
+use crate::metrics::{LogLimiter, Metrics, Snapshot};
+use crate::query;
+use crate::store::{Durability, StepStore, StoreConfig};
+use crate::sync::{PushError, SyncConfig, SyncSet, Synchronizer};
+
+/// Everything the server needs to start.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub spec: DomainSpec,
+    pub models: PathBuf,
+    pub data_dir: PathBuf,
+    pub cams_prefix: CamPrefix,
+    /// Camera feeding each spec view (spec order); `None` or missing = the spec's default.
+    pub camera_overrides: Vec<Option<CameraId>>,
+    pub sync: SyncConfig,
+    pub intake_queue: usize,
+    pub max_clock_skew_ns: u64,
+    pub durability: Durability,
+    pub ort_dylib: Option<PathBuf>,
+    pub session: SessionOptions,
+    pub encoder_mode: EncoderMode,
+    pub zenoh: zenoh::Config,
+}
+
+impl Config {
+    /// Defaults for a domain: the spec's cameras, sync derived from its frame rate.
+    pub fn new(spec: DomainSpec, models: PathBuf, data_dir: PathBuf, zenoh: zenoh::Config) -> Self {
+        Self {
+            sync: SyncConfig::for_rate(spec.frame_rate_hz),
+            spec,
+            models,
+            data_dir,
+            cams_prefix: CamPrefix::default(),
+            camera_overrides: Vec::new(),
+            intake_queue: 4,
+            max_clock_skew_ns: 5_000_000_000,
+            durability: Durability::EveryStep,
+            ort_dylib: None,
+            session: SessionOptions::default(),
+            encoder_mode: EncoderMode::Cached,
+            zenoh,
+        }
+    }
+}
+
+/// What a run did, returned at shutdown.
+#[derive(Debug, Clone, Default)]
+pub struct Summary {
+    pub steps: u64,
+    pub stored: u64,
+    pub sync: crate::sync::SyncCounters,
+    pub rejected: BTreeMap<String, u64>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct CameraState {
+    alive: bool,
+    last_frame: Option<Instant>,
+    last_capture_ns: Option<u64>,
+    last_seq: Option<u64>,
+}
+
+#[derive(Debug)]
+struct Prepared {
+    input: Input,
+}
+
+struct Shared {
+    spec: DomainSpec,
+    expert: ExpertId,
+    cameras: Vec<CameraId>,
+    views: Vec<String>,
+    prefix: CamPrefix,
+    preprocessing: Preprocessing,
+    model_id: String,
+    model_variant: String,
+    intake: Mutex<Intake>,
+    intake_ready: Condvar,
+    sync: Mutex<Synchronizer<Prepared>>,
+    sync_ready: Condvar,
+    camera_state: Mutex<Vec<CameraState>>,
+    validators: Mutex<Vec<Validator>>,
+    store: Mutex<StepStore>,
+    metrics: Metrics,
+    log: LogLimiter,
+    stop: AtomicBool,
+    started: Instant,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// Host clock, ns since the Unix epoch.
+pub fn unix_now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+impl Shared {
+    fn reject(&self, camera: &str, reject: &Reject) {
+        self.metrics.reject(camera, reject.cause());
+        let cause = format!("{camera}/{}", reject.cause());
+        if let Some(suppressed) = self.log.check(&cause) {
+            tracing::warn!(suppressed, "frame refused: {reject}");
+        }
+    }
+
+    fn snapshot(&self) -> Snapshot {
+        let states = lock(&self.camera_state).clone();
+        let store = lock(&self.store);
+        Snapshot {
+            alive: states.iter().map(|s| s.alive).collect(),
+            last_frame_age_s: states
+                .iter()
+                .map(|s| s.last_frame.map(|t| t.elapsed().as_secs_f64()))
+                .collect(),
+            intake_dropped: lock(&self.intake).dropped().to_vec(),
+            sync: lock(&self.sync).counters(),
+            steps_stored: store
+                .experts()
+                .map(|e| (e.to_owned(), store.len(e)))
+                .collect(),
+        }
+    }
+}
+
+/// Starts the server and runs it until `shutdown` resolves.
+pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<Summary> {
+    let server = Server::start(config).await?;
+    shutdown.await;
+    server.stop().await
+}
+
+/// A started server; [`Server::stop`] shuts it down cleanly.
+pub struct Server {
+    shared: Arc<Shared>,
+    session: zenoh::Session,
+    threads: Vec<std::thread::JoinHandle<()>>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl std::fmt::Debug for Server {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Server")
+            .field("expert", &self.shared.expert)
+            .finish()
+    }
+}
+
+impl Server {
+    /// Loads and checks the model, opens the store, connects to Zenoh and starts serving.
+    pub async fn start(config: Config) -> Result<Self> {
+        let spec = config.spec.clone();
+        if spec.n_experts() > 1 {
+            return Err(anyhow!(
+                "domain {} has {} experts ({}): one masked stream per expert needs the detector stage, which this server does not have yet",
+                spec.name,
+                spec.n_experts(),
+                spec.experts.names.join(", ")
+            ));
+        }
+        let expert = ExpertId::new(spec.experts.names.first().cloned().unwrap_or_default())
+            .map_err(|e| anyhow!("domain {}: expert name: {e}", spec.name))?;
+        let env = runtime::environment(config.ort_dylib.as_deref())?;
+        let engine = Engine::load(
+            &config.models,
+            &spec,
+            env,
+            config.session,
+            config.encoder_mode,
+        )
+        .with_context(|| format!("models {}", config.models.display()))?;
+        let views = engine.views().to_vec();
+        let cameras: Vec<CameraId> = views
+            .iter()
+            .map(|v| {
+                let index = spec
+                    .view_index(v)
+                    .ok_or_else(|| anyhow!("model view {v} is not in the domain spec"))?;
+                match config.camera_overrides.get(index).cloned().flatten() {
+                    Some(c) => Ok(c),
+                    None => CameraId::new(spec.views[index].camera.as_str())
+                        .map_err(|e| anyhow!("camera of view {v}: {e}")),
+                }
+            })
+            .collect::<Result<_>>()?;
+        let preprocessing = engine.manifest().preprocessing.clone();
+        let mut store_config = StoreConfig::new(config.data_dir.clone());
+        store_config.durability = config.durability;
+        let store = StepStore::open(store_config)
+            .with_context(|| format!("data dir {}", config.data_dir.display()))?;
+        let recovery = store.recovery().clone();
+        tracing::info!(
+            steps = recovery.steps,
+            truncated_bytes = recovery.truncated_bytes,
+            corrupt_segments = recovery.corrupt_segments,
+            dir = %config.data_dir.display(),
+            "step store opened"
+        );
+        let n = cameras.len();
+        let validators = cameras
+            .iter()
+            .map(|c| Validator::new(c.as_str(), &preprocessing, config.max_clock_skew_ns))
+            .collect();
+        let shared = Arc::new(Shared {
+            expert: expert.clone(),
+            views: views.clone(),
+            prefix: config.cams_prefix.clone(),
+            model_id: engine.manifest().model_id.clone(),
+            model_variant: format!("{:?}", engine.manifest().variant),
+            preprocessing,
+            intake: Mutex::new(Intake::new(n, config.intake_queue)),
+            intake_ready: Condvar::new(),
+            sync: Mutex::new(Synchronizer::new(n, config.sync)),
+            sync_ready: Condvar::new(),
+            camera_state: Mutex::new(vec![CameraState::default(); n]),
+            validators: Mutex::new(validators),
+            store: Mutex::new(store),
+            metrics: Metrics::new(cameras.iter().map(|c| c.as_str().to_owned()).collect()),
+            log: LogLimiter::new(Duration::from_secs(10)),
+            stop: AtomicBool::new(false),
+            started: Instant::now(),
+            cameras,
+            spec,
+        });
+
+        let session = zenoh::open(config.zenoh.clone())
+            .await
+            .map_err(|e| anyhow!("zenoh: {e}"))?;
+        let live = session
+            .declare_publisher(keys::state_action(&expert))
+            .encoding(Encoding::APPLICATION_JSON)
+            .congestion_control(CongestionControl::Block)
+            .priority(Priority::DataHigh)
+            .await
+            .map_err(|e| anyhow!("zenoh: {e}"))?;
+
+        let mut threads = Vec::new();
+        let s = shared.clone();
+        threads.push(
+            std::thread::Builder::new()
+                .name("mvsa-decode".into())
+                .spawn(move || decode_loop(&s))?,
+        );
+        let s = shared.clone();
+        threads.push(
+            std::thread::Builder::new()
+                .name("mvsa-infer".into())
+                .spawn(move || infer_loop(&s, engine, live))?,
+        );
+
+        let s = shared.clone();
+        let frames = session
+            .declare_subscriber(shared.prefix.all())
+            .callback(move |sample| on_frame(&s, sample))
+            .await
+            .map_err(|e| anyhow!("zenoh: {e}"))?;
+        let s = shared.clone();
+        let alive = session
+            .liveliness()
+            .declare_subscriber(shared.prefix.all_liveliness())
+            .history(true)
+            .callback(move |sample| on_liveliness(&s, sample))
+            .await
+            .map_err(|e| anyhow!("zenoh: {e}"))?;
+
+        let mut tasks = Vec::new();
+        let mut trajectory_keys = vec![keys::TRAJECTORY.to_owned(), keys::trajectory(&expert)];
+        trajectory_keys.dedup();
+        for key in trajectory_keys {
+            tasks.push(
+                serve(&session, key.clone(), shared.clone(), move |s, q| {
+                    answer_trajectory(s, q, &key)
+                })
+                .await?,
+            );
+        }
+        tasks.push(
+            serve(&session, keys::STATUS.to_owned(), shared.clone(), |s, q| {
+                let body = serde_json::to_vec(&status(s)).unwrap_or_default();
+                reply(s, &q, keys::STATUS, body, "application/json");
+            })
+            .await?,
+        );
+        tasks.push(
+            serve(
+                &session,
+                keys::METRICS.to_owned(),
+                shared.clone(),
+                |s, q| {
+                    let body = crate::metrics::render(&s.metrics, &s.snapshot()).into_bytes();
+                    reply(s, &q, keys::METRICS, body, "text/plain; version=0.0.4");
+                },
+            )
+            .await?,
+        );
+        tracing::info!(
+            domain = %shared.spec.name,
+            expert = %expert.as_str(),
+            model = %shared.model_id,
+            cameras = ?shared.cameras.iter().map(CameraId::as_str).collect::<Vec<_>>(),
+            stored = recovery.steps,
+            "fusion server up"
+        );
+        Ok(Self {
+            shared,
+            session,
+            threads,
+            tasks,
+            _subscribers: vec![frames, alive],
+        })
+    }
+
+    /// Steps stored so far for the server's expert.
+    pub fn stored(&self) -> u64 {
+        lock(&self.shared.store).len(self.shared.expert.as_str())
+    }
+
+    /// Stops intake, lets the threads finish, syncs the store and closes the session.
+    pub async fn stop(self) -> Result<Summary> {
+        let Self {
+            shared,
+            session,
+            threads,
+            tasks,
+            _subscribers,
+        } = self;
+        drop(_subscribers);
+        shared.stop.store(true, Ordering::SeqCst);
+        shared.intake_ready.notify_all();
+        shared.sync_ready.notify_all();
+        for t in tasks {
+            t.abort();
+        }
+        tokio::task::spawn_blocking(move || {
+            for t in threads {
+                let _ = t.join();
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("joining the server threads: {e}"))?;
+        let stored = {
+            let mut store = lock(&shared.store);
+            store.flush()?;
+            store.len(shared.expert.as_str())
+        };
+        session.close().await.map_err(|e| anyhow!("zenoh: {e}"))?;
+        let rejected = lock(&shared.metrics.rejected).iter().fold(
+            BTreeMap::new(),
+            |mut acc, ((_, cause), n)| {
+                *acc.entry((*cause).to_owned()).or_insert(0) += n;
+                acc
+            },
+        );
+        Ok(Summary {
+            steps: shared.metrics.steps.load(Ordering::Relaxed),
+            stored,
+            sync: lock(&shared.sync).counters(),
+            rejected,
+        })
+    }
+}
+
+async fn serve(
+    session: &zenoh::Session,
+    key: String,
+    shared: Arc<Shared>,
+    handle: impl Fn(&Shared, Query) + Send + Sync + 'static,
+) -> Result<tokio::task::JoinHandle<()>> {
+    let queryable = session
+        .declare_queryable(key.as_str())
+        .await
+        .map_err(|e| anyhow!("zenoh: {e}"))?;
+    let handle = Arc::new(handle);
+    Ok(tokio::spawn(async move {
+        while let Ok(query) = queryable.recv_async().await {
+            let (s, h) = (shared.clone(), handle.clone());
+            // Store reads and JSON rendering stay off the reactor threads.
+            let _ = tokio::task::spawn_blocking(move || h(&s, query)).await;
+        }
+    }))
+}
+
+fn reply(s: &Shared, q: &Query, key: &str, body: Vec<u8>, encoding: &'static str) {
+    match q.reply(key, body).encoding(Encoding::from(encoding)).wait() {
+        Ok(()) => s.metrics.query(key, "ok"),
+        Err(e) => {
+            s.metrics.query(key, "reply_failed");
+            if let Some(suppressed) = s.log.check("reply") {
+                tracing::warn!(suppressed, "reply on {key} failed: {e}");
+            }
+        }
+    }
+}
+
+fn answer_trajectory(s: &Shared, q: Query, key: &str) {
+    let parsed = match query::parse(q.parameters().as_str()) {
+        Ok(p) => p,
+        Err(e) => {
+            s.metrics.query(key, e.cause);
+            if let Some(suppressed) = s.log.check(&format!("query/{}", e.cause)) {
+                tracing::info!(suppressed, "refused query {}: {e}", q.selector());
+            }
+            let _ = q
+                .reply_err(e.to_json())
+                .encoding(Encoding::APPLICATION_JSON)
+                .wait();
+            return;
+        }
+    };
+    let plan = lock(&s.store).plan(s.expert.as_str(), parsed.range);
+    let page = match plan.read() {
+        Ok(page) => page,
+        Err(e) => {
+            s.metrics.query(key, "store_error");
+            tracing::error!("query {}: {e}", q.selector());
+            let body = serde_json::json!({ "error": e.to_string() }).to_string();
+            let _ = q
+                .reply_err(body)
+                .encoding(Encoding::APPLICATION_JSON)
+                .wait();
+            return;
+        }
+    };
+    let page = TrajectoryPage {
+        domain: s.spec.name.clone(),
+        expert: Some(s.expert.clone()),
+        steps: page.steps,
+        truncated: page.truncated,
+    };
+    match query::render(&s.spec, &page, parsed.format) {
+        Ok((body, encoding)) => reply(s, &q, key, body, encoding),
+        Err(e) => {
+            s.metrics.query(key, "render_error");
+            let _ = q.reply_err(e).wait();
+        }
+    }
+}
+
+fn camera_index(s: &Shared, camera: &CameraId) -> Result<usize, Reject> {
+    if let Some(i) = s.cameras.iter().position(|c| c == camera) {
+        return Ok(i);
+    }
+    if s.spec.views.iter().any(|v| v.camera == camera.as_str()) {
+        return Err(Reject::UnusedCamera {
+            camera: camera.as_str().to_owned(),
+        });
+    }
+    Err(Reject::UnknownCamera {
+        camera: camera.as_str().to_owned(),
+        known: s
+            .cameras
+            .iter()
+            .map(CameraId::as_str)
+            .collect::<Vec<_>>()
+            .join(", "),
+    })
+}
+
+fn on_frame(s: &Shared, sample: zenoh::sample::Sample) {
+    if sample.kind() != SampleKind::Put {
+        return;
+    }
+    let key = sample.key_expr().as_str();
+    let camera = match s.prefix.parse_frame(key) {
+        Ok(c) => c,
+        // Liveliness and other keys under the prefix are not frames; only `<cam>/rgbd` is.
+        Err(_) if !key.ends_with("/rgbd") => return,
+        Err(_) => {
+            s.reject(
+                "-",
+                &Reject::BadKey {
+                    key: key.to_owned(),
+                },
+            );
+            return;
+        }
+    };
+    let index = match camera_index(s, &camera) {
+        Ok(i) => i,
+        Err(r) => {
+            s.reject(camera.as_str(), &r);
+            return;
+        }
+    };
+    s.metrics.received[index].fetch_add(1, Ordering::Relaxed);
+    let raw = Raw {
+        bytes: sample.payload().to_bytes().into_owned(),
+        received_ns: unix_now_ns(),
+    };
+    lock(&s.intake).push(index, raw);
+    s.intake_ready.notify_one();
+}
+
+fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
+    let Ok(camera) = s.prefix.parse_liveliness(sample.key_expr().as_str()) else {
+        return;
+    };
+    let Some(index) = s.cameras.iter().position(|c| *c == camera) else {
+        return;
+    };
+    let alive = sample.kind() == SampleKind::Put;
+    tracing::info!(camera = %camera.as_str(), alive, "camera liveliness");
+    lock(&s.camera_state)[index].alive = alive;
+    lock(&s.sync).set_alive(index, alive);
+    if !alive {
+        // A camera that comes back may come back at another resolution.
+        if let Some(v) = lock(&s.validators).get_mut(index) {
+            v.resolution = None;
+        }
+    }
+    s.sync_ready.notify_one();
+}
+
+fn decode_loop(s: &Shared) {
+    let frame_len = s.preprocessing.frame_len();
+    loop {
+        let next = {
+            let mut intake = lock(&s.intake);
+            loop {
+                if s.stop.load(Ordering::SeqCst) {
+                    return;
+                }
+                if let Some(item) = intake.pop() {
+                    break item;
+                }
+                intake = s
+                    .intake_ready
+                    .wait_timeout(intake, Duration::from_millis(100))
+                    .map_or_else(|p| p.into_inner().0, |(g, _)| g);
+            }
+        };
+        let (index, raw) = next;
+        let camera = s.cameras[index].as_str();
+        let key = s.prefix.frame(&s.cameras[index]);
+        let checked = lock(&s.validators)[index].check(&key, &raw.bytes, raw.received_ns);
+        let prepared = checked.and_then(|frame| {
+            let pixels = decode_pixels(&frame)?;
+            let mut input = vec![0.0f32; frame_len];
+            s.preprocessing.apply(&pixels, &mut input);
+            Ok((frame.capture_ns, frame.seq, input))
+        });
+        let (capture_ns, seq, input) = match prepared {
+            Ok(p) => p,
+            Err(r) => {
+                s.reject(camera, &r);
+                continue;
+            }
+        };
+        let pushed = lock(&s.sync).push(
+            index,
+            capture_ns,
+            unix_now_ns(),
+            Prepared {
+                input: Arc::from(input),
+            },
+        );
+        match pushed {
+            Ok(()) => {
+                s.metrics.accepted[index].fetch_add(1, Ordering::Relaxed);
+                let mut st = lock(&s.camera_state);
+                st[index].last_frame = Some(Instant::now());
+                st[index].last_capture_ns = Some(capture_ns);
+                st[index].last_seq = Some(seq);
+                st[index].alive = true;
+                drop(st);
+                s.sync_ready.notify_one();
+            }
+            Err(PushError::Late { .. }) => s.reject(
+                camera,
+                &Reject::Late {
+                    camera: camera.to_owned(),
+                    capture_ns,
+                },
+            ),
+            Err(PushError::OutOfOrder { .. }) => s.reject(
+                camera,
+                &Reject::OutOfOrder {
+                    camera: camera.to_owned(),
+                    capture_ns,
+                },
+            ),
+            Err(PushError::UnknownCamera(_)) => {}
+        }
+    }
+}
+
+fn infer_loop(s: &Shared, mut engine: Engine, live: zenoh::pubsub::Publisher<'static>) {
+    let period_ns = s.spec.frame_period_ns();
+    let mut last_set_ns: Option<u64> = None;
+    loop {
+        let set = {
+            let mut sync = lock(&s.sync);
+            loop {
+                if s.stop.load(Ordering::SeqCst) {
+                    return;
+                }
+                if let Some(set) = sync.poll(unix_now_ns()) {
+                    break set;
+                }
+                sync = s
+                    .sync_ready
+                    .wait_timeout(sync, Duration::from_millis(5))
+                    .map_or_else(|p| p.into_inner().0, |(g, _)| g);
+            }
+        };
+        // A gap of more than a window breaks the action's time series: start it afresh.
+        if let Some(last) = last_set_ns
+            && set.time_ns.saturating_sub(last) > period_ns * (engine.manifest().window as u64 + 1)
+        {
+            engine.reset_history();
+        }
+        last_set_ns = Some(set.time_ns);
+        process_set(s, &mut engine, &live, set);
+    }
+}
+
+fn process_set(
+    s: &Shared,
+    engine: &mut Engine,
+    live: &zenoh::pubsub::Publisher<'_>,
+    set: SyncSet<Prepared>,
+) {
+    let started = Instant::now();
+    let inputs: Vec<Option<Input>> = set
+        .frames
+        .iter()
+        .map(|f| f.as_ref().map(|(_, p)| p.input.clone()))
+        .collect();
+    let inference = match engine.step(&inputs) {
+        Ok(i) => i,
+        Err(e) => {
+            s.metrics.step_errors.fetch_add(1, Ordering::Relaxed);
+            if let Some(suppressed) = s.log.check("inference") {
+                tracing::error!(suppressed, "inference failed, set skipped: {e}");
+            }
+            return;
+        }
+    };
+    crate::metrics::Metrics::observe(&s.metrics.inference, started.elapsed().as_secs_f64());
+    let captures: Vec<Option<u64>> = set
+        .frames
+        .iter()
+        .map(|f| f.as_ref().map(|(c, _)| *c))
+        .collect();
+    let mut store = lock(&s.store);
+    let step = build_step(
+        s,
+        store.next_seq(s.expert.as_str()),
+        &set,
+        &captures,
+        &inference,
+    );
+    if let Err(e) = store.append(&step) {
+        drop(store);
+        s.metrics.store_errors.fetch_add(1, Ordering::Relaxed);
+        if let Some(suppressed) = s.log.check("store") {
+            tracing::error!(suppressed, "step not stored (and so not published): {e}");
+        }
+        return;
+    }
+    drop(store);
+    s.metrics.steps.fetch_add(1, Ordering::Relaxed);
+    match serde_json::to_vec(&step) {
+        Ok(body) => {
+            if let Err(e) = live.put(body).wait() {
+                s.metrics.publish_errors.fetch_add(1, Ordering::Relaxed);
+                if let Some(suppressed) = s.log.check("publish") {
+                    tracing::warn!(suppressed, "live step not published: {e}");
+                }
+            }
+        }
+        Err(e) => tracing::error!("step JSON: {e}"),
+    }
+    let newest = captures
+        .iter()
+        .flatten()
+        .max()
+        .copied()
+        .unwrap_or(set.time_ns);
+    let latency = unix_now_ns().saturating_sub(newest) as f64 * 1e-9;
+    crate::metrics::Metrics::observe(&s.metrics.step_latency, latency);
+}
+
+fn prediction(name: &str, classes: &[String], fused: Option<&Fused>) -> Prediction {
+    match fused.and_then(|f| classes.get(f.label).map(|c| (f, c))) {
+        Some((f, class)) => Prediction {
+            name: name.to_owned(),
+            label: class.clone(),
+            index: Some(f.label as u32),
+            prob: f.confidence(),
+        },
+        None => Prediction {
+            name: name.to_owned(),
+            label: "unknown".into(),
+            index: classes
+                .iter()
+                .position(|c| c == "unknown")
+                .map(|i| i as u32),
+            prob: 0.0,
+        },
+    }
+}
+
+fn build_step(
+    s: &Shared,
+    seq: u64,
+    set: &SyncSet<Prepared>,
+    captures: &[Option<u64>],
+    inference: &Inference,
+) -> Step {
+    let states = s
+        .spec
+        .state
+        .iter()
+        .zip(&inference.states)
+        .map(|(var, f)| prediction(&var.name, &var.classes, Some(f)))
+        .collect();
+    let action = prediction("action", &s.spec.action.classes, inference.action.as_ref());
+    let views = s
+        .spec
+        .views
+        .iter()
+        .map(|v| match s.views.iter().position(|m| *m == v.name) {
+            Some(i) => ViewContribution {
+                view: v.name.clone(),
+                present: captures[i].is_some(),
+                state_weight: inference.state_weights[i],
+                action_weight: inference.action_weights[i],
+                capture_ns: captures[i],
+            },
+            None => ViewContribution {
+                view: v.name.clone(),
+                present: false,
+                state_weight: 0.0,
+                action_weight: 0.0,
+                capture_ns: None,
+            },
+        })
+        .collect();
+    Step {
+        expert: s.expert.clone(),
+        seq,
+        time_ns: set.time_ns,
+        span_ns: set.span_ns,
+        states,
+        action,
+        views,
+        model_id: s.model_id.clone(),
+    }
+}
+
+#[derive(Debug, Serialize)]
+struct CameraStatus {
+    camera: String,
+    view: String,
+    alive: bool,
+    last_frame_age_ms: Option<f64>,
+    last_capture_ns: Option<u64>,
+    last_seq: Option<u64>,
+    frames_received: u64,
+    frames_accepted: u64,
+    intake_dropped: u64,
+}
+
+#[derive(Debug, Serialize)]
+struct StepsStatus {
+    stored: u64,
+    last_seq: Option<u64>,
+    last_time_ns: Option<u64>,
+    since_start: u64,
+}
+
+#[derive(Debug, Serialize)]
+struct SyncStatus {
+    tolerance_ms: f64,
+    max_wait_ms: f64,
+    sets: u64,
+    partial_sets: u64,
+    unmatched: u64,
+    late: u64,
+    out_of_order: u64,
+    overflow: u64,
+}
+
+#[derive(Debug, Serialize)]
+struct ModelStatus {
+    id: String,
+    variant: String,
+    views: Vec<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct Status {
+    domain: String,
+    expert: String,
+    uptime_s: f64,
+    cameras: Vec<CameraStatus>,
+    steps: StepsStatus,
+    sync: SyncStatus,
+    rejected: BTreeMap<String, u64>,
+    model: ModelStatus,
+}
+
+fn status(s: &Shared) -> Status {
+    let snap = s.snapshot();
+    let states = lock(&s.camera_state).clone();
+    let config = *lock(&s.sync).config();
+    let (stored, last_seq, last_time) = {
+        let store = lock(&s.store);
+        let last = store.last(s.expert.as_str());
+        (
+            store.len(s.expert.as_str()),
+            last.map(|l| l.seq),
+            last.map(|l| l.time_ns),
+        )
+    };
+    let mut rejected = BTreeMap::new();
+    for ((_, cause), n) in lock(&s.metrics.rejected).iter() {
+        *rejected.entry((*cause).to_owned()).or_insert(0) += n;
+    }
+    Status {
+        domain: s.spec.name.clone(),
+        expert: s.expert.as_str().to_owned(),
+        uptime_s: s.started.elapsed().as_secs_f64(),
+        cameras: s
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| CameraStatus {
+                camera: c.as_str().to_owned(),
+                view: s.views[i].clone(),
+                alive: states[i].alive,
+                last_frame_age_ms: states[i]
+                    .last_frame
+                    .map(|t| t.elapsed().as_secs_f64() * 1e3),
+                last_capture_ns: states[i].last_capture_ns,
+                last_seq: states[i].last_seq,
+                frames_received: s.metrics.received[i].load(Ordering::Relaxed),
+                frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
+                intake_dropped: snap.intake_dropped.get(i).copied().unwrap_or(0),
+            })
+            .collect(),
+        steps: StepsStatus {
+            stored,
+            last_seq,
+            last_time_ns: last_time,
+            since_start: s.metrics.steps.load(Ordering::Relaxed),
+        },
+        sync: SyncStatus {
+            tolerance_ms: config.tolerance_ns as f64 * 1e-6,
+            max_wait_ms: config.max_wait_ns as f64 * 1e-6,
+            sets: snap.sync.sets,
+            partial_sets: snap.sync.partial_sets,
+            unmatched: snap.sync.unmatched,
+            late: snap.sync.late,
+            out_of_order: snap.sync.out_of_order,
+            overflow: snap.sync.overflow,
+        },
+        rejected,
+        model: ModelStatus {
+            id: s.model_id.clone(),
+            variant: s.model_variant.clone(),
+            views: s.views.clone(),
+        },
+    }
+}

@@ -1,0 +1,745 @@
+//! The durable step store: one append-only log per expert under the data directory, in
+//! segments, with only an index of the segments and the newest steps in memory.
+//!
+//! Layout: `<data-dir>/steps/<expert>/seg-<first seq, 20 digits>.log`. A record is
+//! `[payload length: u32 LE][crc32 of payload: u32 LE][payload: bincode of proto::Step]`.
+//!
+//! Durability: [`Durability::EveryStep`] (the default) writes each step and `fdatasync`s it
+//! before [`StepStore::append`] returns, and the server publishes or serves a step only after
+//! that, so neither a process crash nor a power cut loses a step anyone was given.
+//! [`Durability::Interval`] syncs at most once per interval: a power cut can then lose the
+//! last interval's steps (a process crash still loses nothing written, the kernel has them).
+//! At open, a torn record at the end of the newest segment (a crash mid-write) is cut off and
+//! counted; corruption inside an older segment stops the read of that segment there and is
+//! counted, without deleting anything.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use mvsa_proto::Step;
+
+/// Largest record the store writes or accepts back.
+const MAX_RECORD_BYTES: u32 = 1 << 20;
+
+/// When appended steps reach the disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Durability {
+    /// `fdatasync` after every step.
+    EveryStep,
+    /// `fdatasync` at most once per interval (and at close).
+    Interval(Duration),
+}
+
+/// Store settings.
+#[derive(Debug, Clone)]
+pub struct StoreConfig {
+    pub dir: PathBuf,
+    /// A segment is closed and a new one started past this size.
+    pub segment_max_bytes: u64,
+    /// Newest steps per expert kept in memory for queries near now.
+    pub recent_steps: usize,
+    pub durability: Durability,
+}
+
+impl StoreConfig {
+    pub fn new(dir: impl Into<PathBuf>) -> Self {
+        Self {
+            dir: dir.into(),
+            segment_max_bytes: 8 << 20,
+            recent_steps: 4096,
+            durability: Durability::EveryStep,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("step store {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: io::Error,
+    },
+    #[error("step store: cannot encode step {seq}: {reason}")]
+    Encode { seq: u64, reason: String },
+    #[error("step store: step for expert {expert:?} has seq {got}, expected {expected}")]
+    Sequence {
+        expert: String,
+        got: u64,
+        expected: u64,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// What opening the store found and repaired.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Recovery {
+    /// Steps found on disk, all experts.
+    pub steps: u64,
+    /// Bytes of torn records cut from the end of newest segments.
+    pub truncated_bytes: u64,
+    /// Older segments whose read stopped at a corrupt record.
+    pub corrupt_segments: u64,
+}
+
+#[derive(Debug, Clone)]
+struct Segment {
+    path: PathBuf,
+    /// Valid bytes (readers never read past them).
+    bytes: u64,
+    count: u64,
+    first_time_ns: u64,
+    last_time_ns: u64,
+}
+
+#[derive(Debug)]
+struct ExpertLog {
+    dir: PathBuf,
+    segments: Vec<Segment>,
+    file: Option<File>,
+    recent: VecDeque<Step>,
+    next_seq: u64,
+    dirty: bool,
+    last_sync: Instant,
+}
+
+/// A page of steps read from the store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Page {
+    pub steps: Vec<Step>,
+    /// More steps matched than `limit`.
+    pub truncated: bool,
+}
+
+/// Which steps a query wants: `since <= time_ns <= until`, oldest first, at most `limit`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Range {
+    pub since_ns: u64,
+    pub until_ns: u64,
+    pub limit: usize,
+}
+
+/// The store. Appends take `&mut self`; [`StepStore::plan`] takes a cheap snapshot that
+/// [`ReadPlan::read`] then reads without holding any lock the appender needs.
+#[derive(Debug)]
+pub struct StepStore {
+    config: StoreConfig,
+    experts: BTreeMap<String, ExpertLog>,
+    recovery: Recovery,
+}
+
+impl StepStore {
+    /// Opens (creating it if needed) the store and indexes what it holds.
+    pub fn open(config: StoreConfig) -> Result<Self, StoreError> {
+        let root = config.dir.join("steps");
+        fs::create_dir_all(&root).map_err(io_err(&root))?;
+        let mut store = Self {
+            config,
+            experts: BTreeMap::new(),
+            recovery: Recovery::default(),
+        };
+        let entries = fs::read_dir(&root).map_err(io_err(&root))?;
+        let mut dirs = Vec::new();
+        for entry in entries {
+            let entry = entry.map_err(io_err(&root))?;
+            if entry.path().is_dir()
+                && let Some(name) = entry.file_name().to_str()
+            {
+                dirs.push(name.to_owned());
+            }
+        }
+        dirs.sort();
+        for name in dirs {
+            let log = store.open_expert(&root.join(&name))?;
+            store.experts.insert(name, log);
+        }
+        Ok(store)
+    }
+
+    fn open_expert(&mut self, dir: &Path) -> Result<ExpertLog, StoreError> {
+        let mut files: Vec<(u64, PathBuf)> = Vec::new();
+        for entry in fs::read_dir(dir).map_err(io_err(dir))? {
+            let path = entry.map_err(io_err(dir))?.path();
+            let first = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .and_then(|n| n.strip_prefix("seg-"))
+                .and_then(|n| n.strip_suffix(".log"))
+                .and_then(|n| n.parse::<u64>().ok());
+            if let Some(first) = first {
+                files.push((first, path));
+            }
+        }
+        files.sort();
+        let mut log = ExpertLog {
+            dir: dir.to_owned(),
+            segments: Vec::new(),
+            file: None,
+            recent: VecDeque::new(),
+            next_seq: 0,
+            dirty: false,
+            last_sync: Instant::now(),
+        };
+        let last = files.len().saturating_sub(1);
+        for (i, (_, path)) in files.into_iter().enumerate() {
+            let scan = scan_segment(&path)?;
+            if scan.bad_tail > 0 {
+                if i == last {
+                    tracing::warn!(
+                        path = %path.display(),
+                        bytes = scan.bad_tail,
+                        "step store: cutting a torn record off the newest segment (a crash mid-write)"
+                    );
+                    let f = OpenOptions::new()
+                        .write(true)
+                        .open(&path)
+                        .map_err(io_err(&path))?;
+                    f.set_len(scan.valid_bytes).map_err(io_err(&path))?;
+                    f.sync_all().map_err(io_err(&path))?;
+                    self.recovery.truncated_bytes += scan.bad_tail;
+                } else {
+                    tracing::error!(
+                        path = %path.display(),
+                        valid_bytes = scan.valid_bytes,
+                        "step store: corrupt record inside an older segment; reading stops there"
+                    );
+                    self.recovery.corrupt_segments += 1;
+                }
+            }
+            self.recovery.steps += scan.steps.len() as u64;
+            if let Some(last_step) = scan.steps.last() {
+                log.next_seq = last_step.seq + 1;
+            }
+            let seg = Segment {
+                path,
+                bytes: scan.valid_bytes,
+                count: scan.steps.len() as u64,
+                first_time_ns: scan.steps.first().map_or(u64::MAX, |s| s.time_ns),
+                last_time_ns: scan.steps.last().map_or(0, |s| s.time_ns),
+            };
+            for step in scan.steps {
+                if log.recent.len() == self.config.recent_steps {
+                    log.recent.pop_front();
+                }
+                log.recent.push_back(step);
+            }
+            log.segments.push(seg);
+        }
+        Ok(log)
+    }
+
+    pub fn recovery(&self) -> &Recovery {
+        &self.recovery
+    }
+
+    /// The seq the next step of `expert` must carry.
+    pub fn next_seq(&self, expert: &str) -> u64 {
+        self.experts.get(expert).map_or(0, |l| l.next_seq)
+    }
+
+    /// Steps stored for `expert`.
+    pub fn len(&self, expert: &str) -> u64 {
+        self.experts
+            .get(expert)
+            .map_or(0, |l| l.segments.iter().map(|s| s.count).sum())
+    }
+
+    pub fn experts(&self) -> impl Iterator<Item = &str> {
+        self.experts.keys().map(String::as_str)
+    }
+
+    /// The newest step of `expert`.
+    pub fn last(&self, expert: &str) -> Option<&Step> {
+        self.experts.get(expert).and_then(|l| l.recent.back())
+    }
+
+    /// Appends one step (its seq must be [`StepStore::next_seq`]) and makes it durable per the
+    /// configured policy before returning.
+    pub fn append(&mut self, step: &Step) -> Result<(), StoreError> {
+        let expert = step.expert.as_str().to_owned();
+        let payload =
+            bincode::serde::encode_to_vec(step, bincode::config::standard()).map_err(|e| {
+                StoreError::Encode {
+                    seq: step.seq,
+                    reason: e.to_string(),
+                }
+            })?;
+        if payload.len() > MAX_RECORD_BYTES as usize {
+            return Err(StoreError::Encode {
+                seq: step.seq,
+                reason: format!("{} bytes, the limit is {MAX_RECORD_BYTES}", payload.len()),
+            });
+        }
+        if !self.experts.contains_key(&expert) {
+            let dir = self.config.dir.join("steps").join(&expert);
+            fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+            self.experts.insert(
+                expert.clone(),
+                ExpertLog {
+                    dir,
+                    segments: Vec::new(),
+                    file: None,
+                    recent: VecDeque::new(),
+                    next_seq: 0,
+                    dirty: false,
+                    last_sync: Instant::now(),
+                },
+            );
+        }
+        let config = self.config.clone();
+        let Some(log) = self.experts.get_mut(&expert) else {
+            return Ok(());
+        };
+        if step.seq != log.next_seq {
+            return Err(StoreError::Sequence {
+                expert,
+                got: step.seq,
+                expected: log.next_seq,
+            });
+        }
+        let record_len = 8 + payload.len() as u64;
+        let rotate = log
+            .segments
+            .last()
+            .is_none_or(|s| s.bytes > 0 && s.bytes + record_len > config.segment_max_bytes);
+        if rotate {
+            if let Some(f) = log.file.take() {
+                let path = log
+                    .segments
+                    .last()
+                    .map(|s| s.path.clone())
+                    .unwrap_or_default();
+                f.sync_data().map_err(io_err(&path))?;
+            }
+            let path = log.dir.join(format!("seg-{:020}.log", step.seq));
+            log.segments.push(Segment {
+                path,
+                bytes: 0,
+                count: 0,
+                first_time_ns: u64::MAX,
+                last_time_ns: 0,
+            });
+            // The new file's directory entry must survive a power cut too.
+            if let Ok(d) = File::open(&log.dir) {
+                let _ = d.sync_all();
+            }
+        }
+        let Some(seg) = log.segments.last_mut() else {
+            return Ok(());
+        };
+        if log.file.is_none() {
+            let f = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&seg.path)
+                .map_err(io_err(&seg.path))?;
+            log.file = Some(f);
+        }
+        let Some(file) = log.file.as_mut() else {
+            return Ok(());
+        };
+        let mut record = Vec::with_capacity(record_len as usize);
+        record.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        record.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+        record.extend_from_slice(&payload);
+        file.write_all(&record).map_err(io_err(&seg.path))?;
+        log.dirty = true;
+        let due = match config.durability {
+            Durability::EveryStep => true,
+            Durability::Interval(every) => log.last_sync.elapsed() >= every,
+        };
+        if due {
+            file.sync_data().map_err(io_err(&seg.path))?;
+            log.dirty = false;
+            log.last_sync = Instant::now();
+        }
+        seg.bytes += record_len;
+        seg.count += 1;
+        seg.first_time_ns = seg.first_time_ns.min(step.time_ns);
+        seg.last_time_ns = seg.last_time_ns.max(step.time_ns);
+        log.next_seq += 1;
+        if log.recent.len() == config.recent_steps {
+            log.recent.pop_front();
+        }
+        log.recent.push_back(step.clone());
+        Ok(())
+    }
+
+    /// Syncs whatever the interval policy left unsynced.
+    pub fn flush(&mut self) -> Result<(), StoreError> {
+        for log in self.experts.values_mut() {
+            if log.dirty
+                && let (Some(f), Some(seg)) = (log.file.as_ref(), log.segments.last())
+            {
+                f.sync_data().map_err(io_err(&seg.path))?;
+                log.dirty = false;
+                log.last_sync = Instant::now();
+            }
+        }
+        Ok(())
+    }
+
+    /// What a query over `expert` needs: served from memory when the newest steps cover the
+    /// range, else a list of segment extents to read.
+    pub fn plan(&self, expert: &str, range: Range) -> ReadPlan {
+        let Some(log) = self.experts.get(expert) else {
+            return ReadPlan::Memory(Page {
+                steps: Vec::new(),
+                truncated: false,
+            });
+        };
+        let total: u64 = log.segments.iter().map(|s| s.count).sum();
+        let covered = log.recent.len() as u64 == total
+            || log
+                .recent
+                .front()
+                .is_some_and(|s| s.time_ns < range.since_ns);
+        if covered {
+            return ReadPlan::Memory(select(log.recent.iter(), range));
+        }
+        let extents = log
+            .segments
+            .iter()
+            .filter(|s| {
+                s.count > 0 && s.last_time_ns >= range.since_ns && s.first_time_ns <= range.until_ns
+            })
+            .map(|s| (s.path.clone(), s.bytes))
+            .collect();
+        ReadPlan::Disk { extents, range }
+    }
+}
+
+impl Drop for StepStore {
+    fn drop(&mut self) {
+        if let Err(e) = self.flush() {
+            tracing::error!("step store: final sync failed: {e}");
+        }
+    }
+}
+
+/// A query's read, detached from the store.
+#[derive(Debug, Clone)]
+pub enum ReadPlan {
+    Memory(Page),
+    Disk {
+        extents: Vec<(PathBuf, u64)>,
+        range: Range,
+    },
+}
+
+impl ReadPlan {
+    /// Reads the page (from disk for [`ReadPlan::Disk`]; only up to each extent's valid bytes).
+    pub fn read(self) -> Result<Page, StoreError> {
+        match self {
+            ReadPlan::Memory(page) => Ok(page),
+            ReadPlan::Disk { extents, range } => {
+                let mut steps = Vec::new();
+                for (path, bytes) in extents {
+                    let file = File::open(&path).map_err(io_err(&path))?;
+                    let mut reader = BufReader::new(file.take(bytes));
+                    while let Some(step) = read_record(&mut reader).map_err(io_err(&path))? {
+                        if step.time_ns > range.until_ns {
+                            return Ok(cut(steps, range.limit));
+                        }
+                        if step.time_ns >= range.since_ns {
+                            steps.push(step);
+                            if steps.len() > range.limit {
+                                return Ok(cut(steps, range.limit));
+                            }
+                        }
+                    }
+                }
+                Ok(cut(steps, range.limit))
+            }
+        }
+    }
+}
+
+fn cut(mut steps: Vec<Step>, limit: usize) -> Page {
+    let truncated = steps.len() > limit;
+    steps.truncate(limit);
+    Page { steps, truncated }
+}
+
+fn select<'a>(steps: impl Iterator<Item = &'a Step>, range: Range) -> Page {
+    let mut out = Vec::new();
+    for s in steps {
+        if s.time_ns < range.since_ns {
+            continue;
+        }
+        if s.time_ns > range.until_ns {
+            break;
+        }
+        if out.len() == range.limit {
+            return Page {
+                steps: out,
+                truncated: true,
+            };
+        }
+        out.push(s.clone());
+    }
+    Page {
+        steps: out,
+        truncated: false,
+    }
+}
+
+struct Scan {
+    steps: Vec<Step>,
+    valid_bytes: u64,
+    bad_tail: u64,
+}
+
+fn scan_segment(path: &Path) -> Result<Scan, StoreError> {
+    let data = fs::read(path).map_err(io_err(path))?;
+    let mut steps = Vec::new();
+    let mut at = 0usize;
+    while at < data.len() {
+        match parse_record(&data[at..]) {
+            Some((step, used)) => {
+                steps.push(step);
+                at += used;
+            }
+            None => break,
+        }
+    }
+    Ok(Scan {
+        steps,
+        valid_bytes: at as u64,
+        bad_tail: (data.len() - at) as u64,
+    })
+}
+
+/// One record from the front of `data`: the step and the bytes used, or `None` when the
+/// record is short, fails its checksum or does not decode.
+fn parse_record(data: &[u8]) -> Option<(Step, usize)> {
+    let len = u32::from_le_bytes(data.get(0..4)?.try_into().ok()?);
+    let crc = u32::from_le_bytes(data.get(4..8)?.try_into().ok()?);
+    if len > MAX_RECORD_BYTES {
+        return None;
+    }
+    let payload = data.get(8..8 + len as usize)?;
+    if crc32fast::hash(payload) != crc {
+        return None;
+    }
+    let (step, used): (Step, usize) =
+        bincode::serde::decode_from_slice(payload, bincode::config::standard()).ok()?;
+    (used == payload.len()).then_some((step, 8 + len as usize))
+}
+
+fn read_record(reader: &mut impl Read) -> io::Result<Option<Step>> {
+    let mut header = [0u8; 8];
+    match reader.read_exact(&mut header) {
+        Ok(()) => {}
+        Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => return Ok(None),
+        Err(e) => return Err(e),
+    }
+    let len = u32::from_le_bytes([header[0], header[1], header[2], header[3]]);
+    if len > MAX_RECORD_BYTES {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidData,
+            format!("record of {len} bytes"),
+        ));
+    }
+    let mut record = vec![0u8; 8 + len as usize];
+    record[..8].copy_from_slice(&header);
+    reader.read_exact(&mut record[8..])?;
+    parse_record(&record)
+        .map(|(s, _)| Some(s))
+        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, "corrupt record"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mvsa_proto::{ExpertId, Prediction, ViewContribution};
+
+    fn step(expert: &str, seq: u64) -> Step {
+        Step {
+            expert: ExpertId::new(expert).unwrap(),
+            seq,
+            time_ns: 1_000 + seq * 100,
+            span_ns: 3,
+            states: vec![Prediction {
+                name: "onion_loc".into(),
+                label: "at_home".into(),
+                index: Some(0),
+                prob: 0.9,
+            }],
+            action: Prediction {
+                name: "action".into(),
+                label: "claim".into(),
+                index: Some(0),
+                prob: 0.8,
+            },
+            views: vec![ViewContribution {
+                view: "front".into(),
+                present: true,
+                state_weight: 1.0,
+                action_weight: 1.0,
+                capture_ns: Some(1_000 + seq * 100),
+            }],
+            model_id: "m".into(),
+        }
+    }
+
+    fn all(range_limit: usize) -> Range {
+        Range {
+            since_ns: 0,
+            until_ns: u64::MAX,
+            limit: range_limit,
+        }
+    }
+
+    #[test]
+    fn steps_survive_reopen_across_segments_and_memory_window() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig::new(dir.path());
+        config.segment_max_bytes = 600;
+        config.recent_steps = 5;
+        {
+            let mut store = StepStore::open(config.clone()).unwrap();
+            for seq in 0..40 {
+                store.append(&step("sorter", seq)).unwrap();
+            }
+        }
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.next_seq("sorter"), 40);
+        assert_eq!(store.len("sorter"), 40);
+        assert_eq!(store.recovery().steps, 40);
+        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+        assert_eq!(seqs, (0..40).collect::<Vec<_>>());
+        assert!(!page.truncated);
+        assert!(matches!(
+            store.plan("sorter", all(10)),
+            ReadPlan::Disk { .. }
+        ));
+        // The newest steps come from memory.
+        let near = Range {
+            since_ns: step("sorter", 37).time_ns,
+            until_ns: u64::MAX,
+            limit: 10,
+        };
+        assert!(matches!(store.plan("sorter", near), ReadPlan::Memory(_)));
+        assert_eq!(store.plan("sorter", near).read().unwrap().steps.len(), 3);
+    }
+
+    #[test]
+    fn range_and_limit_select_and_flag_truncation() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig::new(dir.path());
+        config.segment_max_bytes = 500;
+        config.recent_steps = 2;
+        let mut store = StepStore::open(config).unwrap();
+        for seq in 0..30 {
+            store.append(&step("sorter", seq)).unwrap();
+        }
+        let range = Range {
+            since_ns: step("sorter", 5).time_ns,
+            until_ns: step("sorter", 14).time_ns,
+            limit: 4,
+        };
+        let page = store.plan("sorter", range).read().unwrap();
+        assert_eq!(
+            page.steps.iter().map(|s| s.seq).collect::<Vec<_>>(),
+            vec![5, 6, 7, 8]
+        );
+        assert!(page.truncated);
+        let page = store
+            .plan(
+                "sorter",
+                Range {
+                    limit: 100,
+                    ..range
+                },
+            )
+            .read()
+            .unwrap();
+        assert_eq!(page.steps.len(), 10);
+        assert!(!page.truncated);
+    }
+
+    #[test]
+    fn torn_tail_is_cut_and_appends_continue() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = StoreConfig::new(dir.path());
+        {
+            let mut store = StepStore::open(config.clone()).unwrap();
+            for seq in 0..3 {
+                store.append(&step("sorter", seq)).unwrap();
+            }
+        }
+        let seg = dir.path().join("steps/sorter/seg-00000000000000000000.log");
+        let good = fs::metadata(&seg).unwrap().len();
+        let mut f = OpenOptions::new().append(true).open(&seg).unwrap();
+        f.write_all(&[9, 0, 0, 0, 1, 2]).unwrap();
+        drop(f);
+        let mut store = StepStore::open(config.clone()).unwrap();
+        assert_eq!(store.recovery().truncated_bytes, 6);
+        assert_eq!(fs::metadata(&seg).unwrap().len(), good);
+        store.append(&step("sorter", 3)).unwrap();
+        drop(store);
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.len("sorter"), 4);
+        assert_eq!(store.recovery().truncated_bytes, 0);
+    }
+
+    #[test]
+    fn flipped_byte_is_detected_by_checksum() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = StoreConfig::new(dir.path());
+        {
+            let mut store = StepStore::open(config.clone()).unwrap();
+            for seq in 0..3 {
+                store.append(&step("sorter", seq)).unwrap();
+            }
+        }
+        let seg = dir.path().join("steps/sorter/seg-00000000000000000000.log");
+        let mut bytes = fs::read(&seg).unwrap();
+        let last = bytes.len() - 3;
+        bytes[last] ^= 0xff;
+        fs::write(&seg, bytes).unwrap();
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.len("sorter"), 2);
+        assert!(store.recovery().truncated_bytes > 0);
+    }
+
+    #[test]
+    fn out_of_sequence_append_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut store = StepStore::open(StoreConfig::new(dir.path())).unwrap();
+        store.append(&step("sorter", 0)).unwrap();
+        let err = store.append(&step("sorter", 5)).unwrap_err();
+        assert!(err.to_string().contains("expected 1"), "{err}");
+        assert_eq!(store.len("sorter"), 1);
+    }
+
+    #[test]
+    fn experts_have_separate_logs() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = StoreConfig::new(dir.path());
+        {
+            let mut store = StepStore::open(config.clone()).unwrap();
+            store.append(&step("robot_a", 0)).unwrap();
+            store.append(&step("robot_b", 0)).unwrap();
+            store.append(&step("robot_b", 1)).unwrap();
+        }
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(
+            store.experts().collect::<Vec<_>>(),
+            vec!["robot_a", "robot_b"]
+        );
+        assert_eq!(store.next_seq("robot_b"), 2);
+        assert_eq!(store.last("robot_b").unwrap().seq, 1);
+    }
+}

@@ -1,0 +1,269 @@
+//! What the fusion server does with bad input: corrupt frames, unknown cameras, size changes,
+//! clock skew, malformed queries, model directories that do not match. Each is refused with a
+//! clear error and counted; the server keeps running and loses no accepted step.
+
+// Outside #[test] functions too, a test should stop loudly at the first surprise.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod support;
+
+use std::time::Duration;
+
+use mvsa_fusion_server::Server;
+use mvsa_proto::{
+    CameraId, Depth, DepthEncoding, Frame, RgbEncoding, TrajectoryPage, encode_frame,
+};
+use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing};
+use support::*;
+
+fn frame(camera: &str, w: u32, h: u32, capture_ns: u64) -> Vec<u8> {
+    encode_frame(&Frame {
+        camera: CameraId::new(camera).unwrap(),
+        seq: 0,
+        capture_ns,
+        width: w,
+        height: h,
+        rgb_encoding: RgbEncoding::RawRgb8,
+        rgb: vec![100; (w * h * 3) as usize],
+        depth: Some(Depth {
+            encoding: DepthEncoding::RawU16,
+            units_per_m: 1000.0,
+            data: vec![0; (w * h * 2) as usize],
+        }),
+        intrinsics: None,
+    })
+    .unwrap()
+}
+
+fn counter(metrics: &str, cause: &str) -> u64 {
+    metrics
+        .lines()
+        .filter(|l| {
+            l.starts_with("mvsa_frames_rejected_total") && l.contains(&format!("cause=\"{cause}\""))
+        })
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
+        .sum()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn bad_frames_and_queries_are_refused_counted_and_harmless() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    let agents = agents(&router, &["front", "side", "top"])?;
+    let status = || async { get_json(&client, "mvsa/status").await.ok() };
+    eventually_async(Duration::from_secs(30), "steps flowing", || async {
+        (status().await?["steps"]["stored"].as_u64()? >= 10).then_some(())
+    })
+    .await?;
+
+    let now = || {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos() as u64
+    };
+    let put = |key: &'static str, bytes: Vec<u8>| {
+        let client = client.clone();
+        async move {
+            client
+                .put(key, bytes)
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))
+        }
+    };
+    put("cams/front/rgbd", b"not a frame".to_vec()).await?;
+    put(
+        "cams/front/rgbd",
+        frame("front", 160, 96, now())[..40].to_vec(),
+    )
+    .await?;
+    put("cams/ghost/rgbd", frame("ghost", 160, 96, now())).await?;
+    put("cams/side/rgbd", frame("front", 160, 96, now())).await?;
+    put("cams/top/rgbd", frame("top", 320, 192, now())).await?;
+    put(
+        "cams/front/rgbd",
+        frame("front", 160, 96, now() - 3_600_000_000_000),
+    )
+    .await?;
+
+    let metrics = || async {
+        match get(&client, "mvsa/metrics").await.ok()? {
+            Ok((body, encoding)) => {
+                assert!(encoding.starts_with("text/plain"), "{encoding}");
+                String::from_utf8(body).ok()
+            }
+            Err(_) => None,
+        }
+    };
+    let text = eventually_async(Duration::from_secs(10), "every cause counted", || async {
+        let text = metrics().await?;
+        [
+            "malformed",
+            "unknown_camera",
+            "camera_mismatch",
+            "resolution",
+            "clock_skew",
+        ]
+        .iter()
+        .all(|c| counter(&text, c) >= 1)
+        .then_some(text)
+    })
+    .await?;
+    assert!(counter(&text, "malformed") >= 2, "{text}");
+
+    // Still serving: new steps after all of it, and nothing lost.
+    let before = status().await.unwrap()["steps"]["stored"].as_u64().unwrap();
+    eventually_async(Duration::from_secs(10), "steps still flowing", || async {
+        (status().await?["steps"]["stored"].as_u64()? >= before + 10).then_some(())
+    })
+    .await?;
+    let steps = all_steps(&client).await?;
+    assert!(steps.windows(2).all(|w| w[1].seq == w[0].seq + 1));
+    assert_eq!(steps.first().unwrap().seq, 0);
+
+    // Malformed queries: an error reply naming the valid parameters; counted.
+    for selector in [
+        "mvsa/trajectory?sinse=0",
+        "mvsa/trajectory?limit=0",
+        "mvsa/trajectory?format=xml",
+        "mvsa/trajectory?since=yesterday",
+    ] {
+        let err = get(&client, selector).await?.unwrap_err();
+        let body: serde_json::Value = serde_json::from_str(&err)?;
+        assert!(body["error"].is_string(), "{selector}: {err}");
+        for p in ["since", "until", "limit", "format"] {
+            assert!(body["valid_parameters"][p].is_string(), "{selector}: {err}");
+        }
+    }
+    let text = metrics().await.unwrap();
+    assert!(text.contains("result=\"unknown_parameter\"} 1"), "{text}");
+
+    // The formats agree with each other.
+    let (json, enc) = get(&client, "mvsa/trajectory/sorter?limit=5")
+        .await?
+        .unwrap();
+    assert_eq!(enc, "application/json");
+    let page: TrajectoryPage = serde_json::from_slice(&json)?;
+    assert_eq!(page.steps.len(), 5);
+    assert!(page.truncated);
+    let (bin, enc) = get(&client, "mvsa/trajectory/sorter?limit=5;format=bincode")
+        .await?
+        .unwrap();
+    assert_eq!(enc, "application/octet-stream");
+    let (from_bin, _): (TrajectoryPage, usize) =
+        bincode::serde::decode_from_slice(&bin, bincode::config::standard())?;
+    assert_eq!(from_bin, page);
+    let mdp = get_json(&client, "mvsa/trajectory?limit=5;format=mdp").await?;
+    let spec = spec();
+    for (row, step) in mdp["rows"].as_array().unwrap().iter().zip(&page.steps) {
+        let classes: Vec<usize> = step
+            .states
+            .iter()
+            .map(|p| p.index.unwrap() as usize)
+            .collect();
+        assert_eq!(row[0].as_u64(), Some(step.seq));
+        assert_eq!(row[3].as_u64(), Some(spec.state_id(&classes)? as u64));
+    }
+    let t0 = page.steps[1].time_ns;
+    let t1 = page.steps[3].time_ns;
+    let ranged: TrajectoryPage = serde_json::from_slice(
+        &get(&client, &format!("mvsa/trajectory?since={t0};until={t1}"))
+            .await?
+            .unwrap()
+            .0,
+    )?;
+    assert_eq!(ranged.steps, page.steps[1..=3].to_vec());
+
+    for a in agents {
+        a.stop().await?;
+    }
+    let summary = server.stop().await?;
+    assert!(summary.rejected.get("unknown_camera").copied().unwrap_or(0) >= 1);
+    close_session(client).await?;
+    router.close().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn model_directories_that_do_not_match_are_refused_by_name() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let copy = |edit: &dyn Fn(&std::path::Path)| -> anyhow::Result<tempfile::TempDir> {
+        let dir = tempfile::tempdir()?;
+        for entry in std::fs::read_dir(models())? {
+            let entry = entry?;
+            std::fs::copy(entry.path(), dir.path().join(entry.file_name()))?;
+        }
+        edit(dir.path());
+        Ok(dir)
+    };
+    let start_with = |models: std::path::PathBuf, spec: mvsa_domain::DomainSpec| {
+        let mut config = server_config(&router, data.path()).unwrap();
+        config.models = models;
+        config.spec = spec;
+        async move {
+            Server::start(config)
+                .await
+                .map(|_| ())
+                .unwrap_err()
+                .to_string()
+        }
+    };
+    let chain = |e: anyhow::Error| format!("{e:#}");
+
+    // A spec with another class list: the digest and the differing field are named.
+    let mut other = spec();
+    other.state[0].classes.push("on_the_floor".into());
+    let mut config = server_config(&router, data.path())?;
+    config.spec = other;
+    let err = chain(Server::start(config).await.unwrap_err());
+    assert!(err.contains("onion_loc"), "{err}");
+
+    // A graph file that is not the one the manifest describes.
+    let tampered = copy(&|d| std::fs::write(d.join("state.onnx"), b"not onnx").unwrap())?;
+    let mut config = server_config(&router, data.path())?;
+    config.models = tampered.path().to_owned();
+    let err = chain(Server::start(config).await.unwrap_err());
+    assert!(
+        err.contains("state.onnx") && err.contains("sha256"),
+        "{err}"
+    );
+
+    // A manifest edited by hand is refused (its id no longer matches its content) ...
+    let edit_shape = |d: &std::path::Path| -> mvsa_model::manifest::Manifest {
+        let path = d.join("manifest.json");
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let graphs = m["graphs"].as_array_mut().unwrap();
+        let state = graphs.iter_mut().find(|g| g["role"] == "state").unwrap();
+        state["inputs"][0]["shape"][2] = serde_json::json!(61);
+        std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+        serde_json::from_value(m).unwrap()
+    };
+    let edited = copy(&|d| {
+        edit_shape(d);
+    })?;
+    let mut config = server_config(&router, data.path())?;
+    config.models = edited.path().to_owned();
+    let err = chain(Server::start(config).await.unwrap_err());
+    assert!(err.contains("edited after export"), "{err}");
+    // ... and one re-issued with a shape the graph does not have is refused by the session check.
+    let reshaped = copy(&|d| {
+        edit_shape(d).write(d).unwrap();
+    })?;
+    let mut config = server_config(&router, data.path())?;
+    config.models = reshaped.path().to_owned();
+    let err = chain(Server::start(config).await.unwrap_err());
+    assert!(err.contains("rgbd_front") && err.contains("61"), "{err}");
+
+    // No model directory at all.
+    let missing = start_with(data.path().join("nowhere"), spec()).await;
+    assert!(
+        missing.contains("nowhere") || missing.contains("manifest"),
+        "{missing}"
+    );
+    router.close().await
+}

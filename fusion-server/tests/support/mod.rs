@@ -1,0 +1,190 @@
+//! Shared pieces of the fusion server's integration tests: in-process sim agents, the server
+//! on a test router, queries, ground truth.
+
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow, bail};
+use mvsa_domain::DomainSpec;
+use mvsa_fusion_server::{Config, Server};
+use mvsa_proto::{Step, TrajectoryPage};
+use mvsa_sim::{World, WorldParams};
+use mvsa_tests::TestRouter;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+/// The shipped onion-sorting model (or `MVSA_TEST_MODELS`).
+pub fn models() -> PathBuf {
+    std::env::var_os("MVSA_TEST_MODELS").map_or_else(
+        || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/onion_sorting"),
+        PathBuf::from,
+    )
+}
+
+pub const SEED: u64 = 11;
+
+pub fn spec() -> DomainSpec {
+    DomainSpec::builtin("onion_sorting").unwrap()
+}
+
+pub fn world() -> World {
+    World::from_name("onion_sorting", SEED, WorldParams::default()).unwrap()
+}
+
+/// A running in-process sim edge agent.
+pub struct Agent {
+    pub camera: String,
+    stop: Option<oneshot::Sender<()>>,
+    task: JoinHandle<Result<mvsa_edge_agent::Snapshot>>,
+}
+
+impl Agent {
+    pub fn start(router: &TestRouter, camera: &str) -> Result<Self> {
+        let mut args = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
+        args.zenoh = router.client_args();
+        args.seed = SEED;
+        args.fps = Some(10.0);
+        args.stats_interval_s = 0.0;
+        let config = mvsa_edge_agent::Config::from_args(&args)?;
+        let (tx, rx) = oneshot::channel::<()>();
+        let task = tokio::spawn(async move {
+            Ok(mvsa_edge_agent::run(config, async {
+                let _ = rx.await;
+            })
+            .await?)
+        });
+        Ok(Self {
+            camera: camera.to_owned(),
+            stop: Some(tx),
+            task,
+        })
+    }
+
+    /// Clean shutdown: the agent withdraws its liveliness token.
+    pub async fn stop(mut self) -> Result<mvsa_edge_agent::Snapshot> {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        mvsa_tests::within(Duration::from_secs(20), "agent stop", self.task).await??
+    }
+}
+
+pub fn agents(router: &TestRouter, cameras: &[&str]) -> Result<Vec<Agent>> {
+    cameras.iter().map(|c| Agent::start(router, c)).collect()
+}
+
+pub fn server_config(router: &TestRouter, data_dir: &std::path::Path) -> Result<Config> {
+    Ok(Config::new(
+        spec(),
+        models(),
+        data_dir.to_owned(),
+        router.client_args().to_config()?,
+    ))
+}
+
+pub async fn start_server(router: &TestRouter, data_dir: &std::path::Path) -> Result<Server> {
+    Server::start(server_config(router, data_dir)?)
+        .await
+        .with_context(|| format!("starting the server with models {}", models().display()))
+}
+
+/// One query; `Ok(Ok(body))` for a reply, `Ok(Err(body))` for an error reply.
+pub async fn get(
+    session: &zenoh::Session,
+    selector: &str,
+) -> Result<std::result::Result<(Vec<u8>, String), String>> {
+    let replies = session
+        .get(selector)
+        .timeout(Duration::from_secs(10))
+        .await
+        .map_err(|e| anyhow!("get {selector}: {e}"))?;
+    let reply = replies
+        .recv_async()
+        .await
+        .map_err(|_| anyhow!("no reply to {selector}"))?;
+    Ok(match reply.result() {
+        Ok(sample) => Ok((
+            sample.payload().to_bytes().into_owned(),
+            sample.encoding().to_string(),
+        )),
+        Err(err) => Err(err
+            .payload()
+            .try_to_string()
+            .map_or_else(|_| "<binary>".to_owned(), |s| s.into_owned())),
+    })
+}
+
+pub async fn get_json(session: &zenoh::Session, selector: &str) -> Result<serde_json::Value> {
+    match get(session, selector).await? {
+        Ok((body, _)) => Ok(serde_json::from_slice(&body)?),
+        Err(e) => bail!("error reply to {selector}: {e}"),
+    }
+}
+
+/// Every stored step, paging with `since`.
+pub async fn all_steps(session: &zenoh::Session) -> Result<Vec<Step>> {
+    let mut steps: Vec<Step> = Vec::new();
+    let mut since = 0u64;
+    loop {
+        let body = match get(
+            session,
+            &format!("mvsa/trajectory?since={since};limit=10000"),
+        )
+        .await?
+        {
+            Ok((body, _)) => body,
+            Err(e) => bail!("trajectory query: {e}"),
+        };
+        let page: TrajectoryPage = serde_json::from_slice(&body)?;
+        let Some(last) = page.steps.last() else {
+            return Ok(steps);
+        };
+        since = last.time_ns + 1;
+        steps.extend(page.steps);
+        if !page.truncated {
+            return Ok(steps);
+        }
+    }
+}
+
+/// Per state variable and the action: (correct, scored) against the simulator's truth.
+/// Steps before a full action window are not scored for the action, as in training.
+pub fn score(world: &World, steps: &[Step]) -> Vec<(u64, u64)> {
+    let spec = spec();
+    let mut tally = vec![(0u64, 0u64); spec.state.len() + 1];
+    for step in steps {
+        let truth = world.labels_at(step.time_ns as i64);
+        let expert = &truth.experts[0];
+        for (v, p) in step.states.iter().enumerate() {
+            tally[v].1 += 1;
+            tally[v].0 += u64::from(p.index == Some(expert.state[v] as u32));
+        }
+        if step.action.label != "unknown" {
+            let a = spec.state.len();
+            tally[a].1 += 1;
+            tally[a].0 += u64::from(step.action.index == Some(expert.action as u32));
+        }
+    }
+    tally
+}
+
+/// The held-out accuracy the trainer recorded in the model's manifest, per head.
+pub fn held_out() -> Result<Vec<(String, f64)>> {
+    let manifest = mvsa_model::manifest::Manifest::read(&models().join("manifest.json"))?;
+    let spec = spec();
+    spec.state
+        .iter()
+        .map(|v| v.name.clone())
+        .chain(std::iter::once("action".to_owned()))
+        .map(|name| {
+            let key = format!("test/{name}");
+            manifest
+                .metrics
+                .get(&key)
+                .map(|a| (name, *a))
+                .ok_or_else(|| anyhow!("manifest has no metric {key}"))
+        })
+        .collect()
+}
