@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The whole MVSA test suite on a fresh machine: installs what it needs (ONNX Runtime from PyPI),
-# then checks formatting, the wire crate's dependency boundary and lints, and runs every test.
+# The whole MVSA test suite on a fresh machine: installs what it needs (ONNX Runtime and the
+# Python Zenoh client from PyPI), then checks formatting, the wire crate's dependency boundary
+# and lints, and runs every test.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -9,6 +10,12 @@ step() { printf '\n== %s\n' "$*"; }
 
 step "setup: onnx runtime"
 bash scripts/setup-ort.sh
+
+step "setup: python zenoh client (the external-client test)"
+MVSA_PYTHON=$(bash scripts/setup-python-client.sh | tail -n 1)
+export MVSA_PYTHON
+# The suite installed it, so the test must not skip.
+export MVSA_REQUIRE_PYTHON_CLIENT=1
 
 step "format"
 cargo fmt --all --check

@@ -3,16 +3,16 @@
 use std::process::Command;
 
 #[test]
-fn the_demo_runs_end_to_end_and_checks_every_camera() {
+fn the_demo_runs_end_to_end_and_scores_the_served_trajectory() {
     let out = Command::new(env!("CARGO_BIN_EXE_mvsa"))
-        .args(["demo", "--seconds", "3", "--domain", "patrol"])
+        .args(["demo", "--seconds", "4"])
         .output()
         .expect("run mvsa demo");
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "demo failed:\n{stdout}\n{stderr}");
     assert!(stdout.contains("matched the shared world"), "{stdout}");
-    for camera in ["cam1", "cam2"] {
+    for camera in ["front", "side", "top"] {
         let row = stdout
             .lines()
             .find(|l| l.starts_with(camera))
@@ -22,6 +22,23 @@ fn the_demo_runs_end_to_end_and_checks_every_camera() {
             .nth(1)
             .and_then(|v| v.parse().ok())
             .unwrap_or(0);
-        assert!(frames >= 25, "{camera}: {row:?}\n{stdout}");
+        assert!(frames >= 30, "{camera}: {row:?}\n{stdout}");
+    }
+    // The served trajectory came back through mvsa/trajectory and was scored per variable.
+    let served: u64 = stdout
+        .lines()
+        .find_map(|l| {
+            l.strip_suffix(" steps served; accuracy against the simulator's ground truth:")
+        })
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or(0);
+    assert!(served >= 25, "{stdout}");
+    for var in ["onion_loc", "eef_loc", "status", "action"] {
+        assert!(
+            stdout
+                .lines()
+                .any(|l| l.starts_with(var) && l.contains('%')),
+            "{var} scored:\n{stdout}"
+        );
     }
 }
