@@ -79,7 +79,9 @@ impl Args {
             .models
             .clone()
             .unwrap_or_else(|| PathBuf::from("models").join(&spec.name));
-        let zenoh = self.zenoh.to_config().context("zenoh flags")?;
+        let mut zenoh = self.zenoh.to_config().context("zenoh flags")?;
+        // A server may start before its router and must outlive router restarts.
+        mvsa_transport::keep_retrying(&mut zenoh).context("zenoh flags")?;
         let mut config = Config::new(spec, models, self.data_dir.clone(), zenoh);
         config.cams_prefix = CamPrefix::new(&self.cams_prefix)
             .map_err(|e| anyhow!("--cams-prefix {}: {e}", self.cams_prefix))?;

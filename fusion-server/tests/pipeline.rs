@@ -131,7 +131,13 @@ async fn steps_flow_survive_a_lost_camera_and_a_server_restart() -> anyhow::Resu
     let summary = server.stop().await?;
     assert!(summary.stored >= served.len() as u64);
     let server = start_server(&router, data.path()).await?;
-    let after_restart = all_steps(&client).await?;
+    // Its queryable takes a moment to reach the router.
+    let after_restart = eventually_async(
+        Duration::from_secs(10),
+        "the restarted server answers",
+        || async { all_steps(&client).await.ok() },
+    )
+    .await?;
     assert!(after_restart.len() >= served.len());
     assert_eq!(
         &after_restart[..served.len()],

@@ -76,12 +76,10 @@ pub fn agents(router: &TestRouter, cameras: &[&str]) -> Result<Vec<Agent>> {
 }
 
 pub fn server_config(router: &TestRouter, data_dir: &std::path::Path) -> Result<Config> {
-    Ok(Config::new(
-        spec(),
-        models(),
-        data_dir.to_owned(),
-        router.client_args().to_config()?,
-    ))
+    // As the binary does: keep retrying the router, so a router restart is survived.
+    let mut zenoh = router.client_args().to_config()?;
+    mvsa_transport::keep_retrying(&mut zenoh)?;
+    Ok(Config::new(spec(), models(), data_dir.to_owned(), zenoh))
 }
 
 pub async fn start_server(router: &TestRouter, data_dir: &std::path::Path) -> Result<Server> {
