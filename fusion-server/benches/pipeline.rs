@@ -42,24 +42,6 @@ fn flag(name: &str, default: f64) -> f64 {
         .unwrap_or(default)
 }
 
-fn rss_kib() -> u64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
-        })
-        .unwrap_or(0)
-}
-
-fn pct(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
-
 /// Preprocessed inputs of `n` consecutive 30 FPS sets of every view.
 fn inputs(spec: &DomainSpec, engine: &Engine, n: usize) -> Vec<Vec<Option<Arc<[f32]>>>> {
     let world = World::from_name(&spec.name, 3, WorldParams::default()).unwrap();
@@ -98,17 +80,22 @@ fn inference_only(spec: &DomainSpec, mode: EncoderMode, sets: usize) -> Result<f
     Ok(sets as f64 / t.elapsed().as_secs_f64())
 }
 
+/// What the bench keeps of the live steps: counters and one latency per step, preallocated so
+/// the bench's own memory does not grow during the run.
 struct Live {
-    steps: Vec<Step>,
-    latencies_ms: Vec<f64>,
+    steps: u64,
+    complete: u64,
+    latencies_ms: Vec<f32>,
 }
 
 async fn subscribe_live(
     session: &zenoh::Session,
+    expected: usize,
 ) -> Result<(zenoh::pubsub::Subscriber<()>, Arc<Mutex<Live>>)> {
     let live = Arc::new(Mutex::new(Live {
-        steps: Vec::new(),
-        latencies_ms: Vec::new(),
+        steps: 0,
+        complete: 0,
+        latencies_ms: Vec::with_capacity(expected + 1024),
     }));
     let sink = live.clone();
     let sub = session
@@ -123,9 +110,10 @@ async fn subscribe_live(
                     .max()
                     .unwrap_or(step.time_ns);
                 let mut l = sink.lock().unwrap();
+                l.steps += 1;
+                l.complete += u64::from(step.views.iter().all(|v| v.present));
                 l.latencies_ms
-                    .push(now.saturating_sub(newest) as f64 * 1e-6);
-                l.steps.push(step);
+                    .push((now.saturating_sub(newest) as f64 * 1e-6) as f32);
             }
         })
         .await
@@ -133,20 +121,58 @@ async fn subscribe_live(
     Ok((sub, live))
 }
 
-async fn live_run(spec: &DomainSpec, fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
+fn proc_rss_kib(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+async fn status(client: &zenoh::Session) -> Result<serde_json::Value> {
+    let replies = client
+        .get("mvsa/status")
+        .await
+        .map_err(|e| anyhow!("{e}"))?;
+    let r = replies.recv_async().await.map_err(|e| anyhow!("{e}"))?;
+    let s = r.result().map_err(|_| anyhow!("status error"))?;
+    Ok(serde_json::from_slice(&s.payload().to_bytes())?)
+}
+
+/// The server as its own process (the `fusion-server` binary), so its resident memory is its own.
+async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
     let router = TestRouter::start().await?;
     let data = tempfile::tempdir()?;
-    let mut config = Config::new(
-        spec.clone(),
-        models(),
-        data.path().to_owned(),
-        router.client_args().to_config()?,
-    );
-    config.sync = SyncConfig::for_rate(fps);
-    let server = Server::start(config).await?;
+    let period_ms = 1e3 / fps;
+    let mut server = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-server"))
+        .args(["--domain", "onion_sorting", "--models"])
+        .arg(models())
+        .arg("--data-dir")
+        .arg(data.path())
+        .args([
+            "--tolerance-ms",
+            &format!("{}", period_ms / 2.0),
+            "--max-wait-ms",
+            &format!("{}", period_ms * 2.0),
+            "-m",
+            "client",
+            "-e",
+            router.endpoint(),
+            "--no-multicast-scouting",
+        ])
+        .env("RUST_LOG", "warn")
+        .spawn()?;
+    let pid = server.id();
     let client = router.client().await?;
-    let (sub, live) = subscribe_live(&client).await?;
+    mvsa_tests::eventually_async(Duration::from_secs(30), "server up", || async {
+        status(&client).await.ok()
+    })
+    .await?;
     let frames = (seconds * fps).round() as u64;
+    let (sub, live) = subscribe_live(&client, frames as usize).await?;
     let mut agents = Vec::new();
     for cam in ["front", "side", "top"] {
         let mut args = mvsa_edge_agent::Args::sim_client(cam, router.endpoint())?;
@@ -161,13 +187,13 @@ async fn live_run(spec: &DomainSpec, fps: f64, seconds: f64, rss_every: Duration
         )));
     }
     let started = Instant::now();
-    let mut rss = vec![(0.0, rss_kib())];
+    let mut rss = vec![(0.0, proc_rss_kib(pid))];
     while agents.iter().any(|a| !a.is_finished()) {
         tokio::time::sleep(rss_every.min(Duration::from_secs(1))).await;
         if started.elapsed().as_secs_f64() - rss.last().map_or(0.0, |r| r.0)
             >= rss_every.as_secs_f64()
         {
-            rss.push((started.elapsed().as_secs_f64(), rss_kib()));
+            rss.push((started.elapsed().as_secs_f64(), proc_rss_kib(pid)));
         }
     }
     let mut captured = 0;
@@ -176,51 +202,51 @@ async fn live_run(spec: &DomainSpec, fps: f64, seconds: f64, rss_every: Duration
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
     drop(sub);
-    let status = {
-        let replies = client
-            .get("mvsa/status")
-            .await
-            .map_err(|e| anyhow!("{e}"))?;
-        let r = replies.recv_async().await.map_err(|e| anyhow!("{e}"))?;
-        let s = r.result().map_err(|_| anyhow!("status error"))?;
-        serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes())?
-    };
-    let summary = server.stop().await?;
-    let (steps, mut lat) = {
+    let status = status(&client).await?;
+    // SIGTERM: the clean shutdown path.
+    let _ = std::process::Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .status();
+    let exit = tokio::task::spawn_blocking(move || server.wait()).await??;
+    let (steps, complete, mut lat) = {
         let l = live.lock().unwrap();
-        (l.steps.clone(), l.latencies_ms.clone())
+        (l.steps, l.complete, l.latencies_ms.clone())
     };
-    lat.sort_by(f64::total_cmp);
-    let complete = steps
-        .iter()
-        .filter(|s| s.views.iter().all(|v| v.present))
-        .count();
+    lat.sort_by(f32::total_cmp);
+    let pct = |p: f64| -> f64 {
+        lat.get(((lat.len().max(1) - 1) as f64 * p).round() as usize)
+            .map_or(f64::NAN, |v| f64::from(*v))
+    };
+    let drops: Vec<u64> = status["cameras"]
+        .as_array()
+        .map(|c| {
+            c.iter()
+                .map(|c| c["intake_dropped"].as_u64().unwrap_or(0))
+                .collect()
+        })
+        .unwrap_or_default();
     println!(
-        "live {fps} FPS x 3 cameras, {seconds:.0} s: frames captured {captured} ({} per camera), steps {} (complete {complete}, partial {}), unmatched {}, intake drops {:?}, refused {:?}",
+        "live {fps} FPS x 3 cameras, {seconds:.0} s: frames captured {captured} ({} per camera), steps {steps} (complete {complete}), sync {}, intake drops {drops:?}, refused {}",
         captured / 3,
-        steps.len(),
-        summary.sync.partial_sets,
-        summary.sync.unmatched,
-        status["cameras"].as_array().map(|c| c
-            .iter()
-            .map(|c| c["intake_dropped"].as_u64().unwrap_or(0))
-            .collect::<Vec<_>>()),
-        summary.rejected,
+        status["sync"],
+        status["rejected"],
     );
     println!(
         "  capture -> step latency: p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
-        pct(&lat, 0.5),
-        pct(&lat, 0.99),
-        lat.last().copied().unwrap_or(f64::NAN)
+        pct(0.5),
+        pct(0.99),
+        pct(1.0)
     );
-    let sets_dropped = (captured / 3).saturating_sub(steps.len() as u64);
-    println!("  sets dropped (frames per camera - steps): {sets_dropped}");
+    println!(
+        "  sets dropped (frames per camera - steps): {}",
+        (captured / 3).saturating_sub(steps)
+    );
     let line: Vec<String> = rss
         .iter()
         .map(|(t, k)| format!("{t:.0}s {:.1}", *k as f64 / 1024.0))
         .collect();
     println!(
-        "  process RSS MiB (server + router + agents + this bench): {}",
+        "  fusion-server process RSS MiB: {}; exit {exit}",
         line.join(", ")
     );
     mvsa_tests::close_session(client).await?;
@@ -244,7 +270,7 @@ async fn ceiling(spec: &DomainSpec, seconds: f64, bound: f64) -> Result<()> {
     config.sync = SyncConfig::for_rate(rate);
     let server = Server::start(config).await?;
     let client = router.client().await?;
-    let (sub, live) = subscribe_live(&client).await?;
+    let (sub, live) = subscribe_live(&client, 0).await?;
     let publishers: Vec<_> = {
         let mut p = Vec::new();
         for cam in ["front", "side", "top"] {
@@ -303,7 +329,7 @@ async fn ceiling(spec: &DomainSpec, seconds: f64, bound: f64) -> Result<()> {
     tokio::time::sleep(Duration::from_millis(500)).await;
     drop(sub);
     let summary = server.stop().await?;
-    let steps = live.lock().unwrap().steps.len();
+    let steps = live.lock().unwrap().steps;
     let achieved = steps as f64 / elapsed;
     println!(
         "ceiling: offered {:.0} sets/s for {elapsed:.0} s ({k} sets), served {steps} steps = {achieved:.1} sets/s; inference-only bound {bound:.1} sets/s; ratio {:.2} (intake/sync drops: unmatched {}, partial {})",
@@ -336,9 +362,9 @@ async fn main() -> Result<()> {
     );
     let rss_minutes = flag("--rss-minutes", 0.0);
     if rss_minutes > 0.0 {
-        live_run(&spec, 30.0, rss_minutes * 60.0, Duration::from_secs(60)).await?;
+        live_run(30.0, rss_minutes * 60.0, Duration::from_secs(60)).await?;
     } else {
-        live_run(&spec, 30.0, flag("--seconds", 20.0), Duration::from_secs(5)).await?;
+        live_run(30.0, flag("--seconds", 20.0), Duration::from_secs(5)).await?;
     }
     ceiling(&spec, flag("--ceiling-seconds", 10.0), cached).await?;
     Ok(())

@@ -514,7 +514,8 @@ fn on_frame(s: &Shared, sample: zenoh::sample::Sample) {
     let index = match camera_index(s, &camera) {
         Ok(i) => i,
         Err(r) => {
-            s.reject(camera.as_str(), &r);
+            // Counted under one label: names from the network must not grow the maps.
+            s.reject("(unknown)", &r);
             return;
         }
     };

@@ -47,6 +47,8 @@ impl Agent {
         args.seed = SEED;
         args.fps = Some(10.0);
         args.stats_interval_s = 0.0;
+        // Lossless, as the training datasets are stored (the demo does the same).
+        args.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;
         let config = mvsa_edge_agent::Config::from_args(&args)?;
         let (tx, rx) = oneshot::channel::<()>();
         let task = tokio::spawn(async move {
