@@ -40,3 +40,6 @@ else
   echo "(cargo-nextest not installed: using cargo test)"
   cargo test --locked --workspace --no-fail-fast
 fi
+
+step "docker harness (skipped without a Docker engine)"
+bash docker/harness.sh

@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use mvsa_cli::{demo, get, record};
+use mvsa_cli::{demo, get, health, record};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -18,6 +18,8 @@ enum Command {
     Record(record::RecordArgs),
     /// Query a key expression and print the replies, like zenoh's z_get.
     Get(get::GetArgs),
+    /// Check that a router, cameras or queryables answer (exit 0/1): a container healthcheck.
+    Health(health::HealthArgs),
 }
 
 #[tokio::main]
@@ -30,6 +32,7 @@ async fn main() -> ExitCode {
     let result = match Command::parse() {
         Command::Demo(args) => demo::run(args).await,
         Command::Get(args) => get::run(args).await,
+        Command::Health(args) => health::run(args).await,
         Command::Record(args) => record::run(args, async {
             let _ = tokio::signal::ctrl_c().await;
         })
