@@ -69,12 +69,21 @@ pub struct EvaluateArgs {
     /// no_state_action.
     #[arg(long, default_value = "all")]
     pub variants: String,
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = train::DEFAULT_STEPS)]
     pub steps: usize,
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = train::DEFAULT_RUNS_PER_STEP)]
     pub runs_per_step: usize,
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = train::DEFAULT_SAMPLES_PER_RUN)]
     pub samples_per_run: usize,
+    #[arg(long, default_value_t = train::DEFAULT_LEARNING_RATE)]
+    pub learning_rate: f64,
+    #[arg(long, default_value_t = 1e-4)]
+    pub weight_decay: f64,
+    #[arg(long, default_value_t = 0.25)]
+    pub view_dropout: f64,
+    #[arg(long, default_value_t = 0.3)]
+    pub aux_weight: f32,
+    /// Fold k trains with seed `seed + k`.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(long, default_value_t = 4.0)]
@@ -103,13 +112,13 @@ pub struct TrainArgs {
     /// mvsa, no_gating, no_depth, no_state_action or single_view:<view>.
     #[arg(long, default_value = "mvsa")]
     pub variant: String,
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = train::DEFAULT_STEPS)]
     pub steps: usize,
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = train::DEFAULT_RUNS_PER_STEP)]
     pub runs_per_step: usize,
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = train::DEFAULT_SAMPLES_PER_RUN)]
     pub samples_per_run: usize,
-    #[arg(long, default_value_t = 3e-4)]
+    #[arg(long, default_value_t = train::DEFAULT_LEARNING_RATE)]
     pub learning_rate: f64,
     #[arg(long, default_value_t = 1e-4)]
     pub weight_decay: f64,
@@ -134,6 +143,42 @@ pub struct TrainArgs {
     /// Hide the progress bar even on a terminal.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// This process's command line, the program named `mvsa-trainer` whatever path started it.
+fn command_line() -> String {
+    let mut args: Vec<String> = std::env::args().collect();
+    if let Some(first) = args.first_mut() {
+        *first = "mvsa-trainer".into();
+    }
+    args.join(" ")
+}
+
+/// The dataset's path, generator and size, for reports and manifests.
+fn describe(path: &std::path::Path, dataset: &Dataset) -> String {
+    let meta = dataset.meta();
+    let generator: Vec<String> = meta
+        .generator
+        .iter()
+        .map(|(k, v)| format!("{k}={v}"))
+        .collect();
+    let camera = meta
+        .cameras
+        .first()
+        .map(|c| format!(", cameras {}x{}", c.width, c.height))
+        .unwrap_or_default();
+    format!(
+        "{} ({}{}{camera}; {} episodes, {} steps)",
+        path.display(),
+        meta.created_by,
+        if generator.is_empty() {
+            String::new()
+        } else {
+            format!(" {}", generator.join(" "))
+        },
+        dataset.episodes().len(),
+        dataset.n_steps(),
+    )
 }
 
 /// Runs a parsed command line.
@@ -201,14 +246,18 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
             steps: args.steps,
             runs_per_step: args.runs_per_step,
             samples_per_run: args.samples_per_run,
+            learning_rate: args.learning_rate,
+            weight_decay: args.weight_decay,
+            view_dropout: args.view_dropout,
+            aux_weight: args.aux_weight,
             seed: args.seed,
-            ..TrainConfig::default()
         },
         depth_clip_m: args.depth_clip_m,
         robustness: !args.no_robustness,
         progress: !args.quiet,
-        command: std::env::args().collect::<Vec<_>>().join(" "),
+        command: command_line(),
         jobs: args.jobs,
+        dataset: describe(&args.data, &dataset),
     };
     let report = crate::cv::run(&spec, &dataset, &cfg, &args.out)?;
     println!("{}", crate::cv::markdown(&report));
@@ -262,11 +311,8 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
         seed: args.seed,
         training: TrainingInfo {
             data: format!(
-                "{} ({}; {} episodes, {} steps; held out every {}th episode for test)",
-                args.data.display(),
-                dataset.meta().created_by,
-                n,
-                loaded.steps(),
+                "{}; held out every {}th episode for test",
+                describe(&args.data, &dataset),
                 args.holdout_every
             ),
             episodes: train_eps.len(),
@@ -277,7 +323,7 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
             learning_rate: tc.learning_rate,
             weight_decay: tc.weight_decay,
             view_dropout: tc.view_dropout,
-            command: std::env::args().collect::<Vec<_>>().join(" "),
+            command: command_line(),
         },
         metrics: metrics.clone(),
         depth_clip_m: args.depth_clip_m,

@@ -49,6 +49,8 @@ pub struct CvConfig {
     pub command: String,
     /// Folds trained at once (one thread each).
     pub jobs: usize,
+    /// What the dataset is (written into the report).
+    pub dataset: String,
 }
 
 /// One (variant, fold) result, as stored.
@@ -61,6 +63,9 @@ pub struct FoldResult {
     pub clean: Scores,
     /// By condition, e.g. `front:noise`.
     pub robustness: BTreeMap<String, Scores>,
+    /// Wall time of this fold: training and every scoring pass.
+    #[serde(default)]
+    pub seconds: f64,
 }
 
 /// Mean and standard deviation (over folds) of each head's accuracy, in percent.
@@ -73,6 +78,29 @@ pub struct Row {
     pub folds: usize,
 }
 
+/// A row of the paper's tables (percent); `None` where the paper has no figure.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PaperRow {
+    pub name: String,
+    /// The row of ours it corresponds to (by name), if any.
+    pub ours: Option<String>,
+    pub mean: Vec<Option<f64>>,
+    pub std: Vec<Option<f64>>,
+}
+
+/// One acceptance check of the issue: `value` against `limit` for one head.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Check {
+    /// What is compared, e.g. `MVSA-Net - single-view SA-Net (front)`.
+    pub what: String,
+    pub head: String,
+    /// Percentage points: the margin over the baseline, or the drop under a degradation.
+    pub value: f64,
+    /// Margins must be `> limit`, drops `<= limit`.
+    pub limit: f64,
+    pub pass: bool,
+}
+
 /// The whole report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
@@ -82,9 +110,34 @@ pub struct Report {
     pub heads: Vec<String>,
     pub rows: Vec<Row>,
     pub robustness: Vec<Row>,
-    /// The paper's table for this domain (percent), by row name.
-    pub paper: Vec<Row>,
+    /// The paper's Tables I-IV for this domain (percent).
+    pub paper: Vec<PaperRow>,
+    /// The issue's acceptance margins, computed from `rows` and `robustness`.
+    pub acceptance: Vec<Check>,
+    /// Wall time of the run that wrote the report (fold results it reused not included).
     pub seconds: f64,
+    /// Wall time of every run that computed the stored fold results (`results/runs.json`).
+    #[serde(default)]
+    pub wall_seconds: f64,
+    /// Those runs (`results/runs.json`).
+    #[serde(default)]
+    pub runs: Vec<RunLog>,
+    /// Labels-only reference: the training folds' majority class per head.
+    #[serde(default)]
+    pub reference: Option<Row>,
+    /// Masking domains: percent of the scored expert steps no camera has a box for (no view is
+    /// present, so every network counts them wrong; the majority reference does not).
+    #[serde(default)]
+    pub unseen_percent: Option<f64>,
+    /// Sum of the stored folds' own wall times (training + scoring), whichever run made them.
+    pub fold_seconds: f64,
+    /// Folds trained at once.
+    pub jobs: usize,
+    /// Training hyper-parameters of every fold (the fold's seed is `seed + fold`).
+    pub train: TrainConfig,
+    /// Cross-validation: folds, dataset.
+    pub folds: usize,
+    pub dataset: String,
     pub command: String,
     pub notes: Vec<String>,
 }
@@ -101,6 +154,7 @@ fn run_fold(
 ) -> Result<FoldResult, CvError> {
     let test_eps = data.select(|source| test.contains(&source));
     let train_eps = data.select(|source| !test.contains(&source));
+    let fold_started = std::time::Instant::now();
     let mut tc = cfg.train.clone();
     tc.seed = cfg.train.seed.wrapping_add(fold as u64);
     tracing::info!(variant = %variant, fold, "training");
@@ -128,6 +182,7 @@ fn run_fold(
         train: stats,
         clean,
         robustness,
+        seconds: fold_started.elapsed().as_secs_f64(),
     })
 }
 
@@ -152,6 +207,11 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> CvError {
 }
 
 /// Runs (or resumes) the cross-validation and writes `report.json` and `report.md` into `out`.
+///
+/// Every pending (variant, fold) pair goes into one queue that `jobs` worker threads drain, so
+/// all cores stay busy to the end (a per-variant split of 5 folds over 2 workers would leave one
+/// idle a third of the time). Each result is written as soon as it is done, so an interrupted
+/// run loses only the folds in flight.
 pub fn run(
     spec: &DomainSpec,
     dataset: &Dataset,
@@ -168,12 +228,11 @@ pub fn run(
     }
     let splits = folds(n, cfg.folds);
     let mut results: BTreeMap<String, Vec<FoldResult>> = BTreeMap::new();
-    for variant in &cfg.variants {
+    let mut setups = Vec::with_capacity(cfg.variants.len());
+    let mut tasks: Vec<(usize, usize)> = Vec::new();
+    for (i, variant) in cfg.variants.iter().enumerate() {
         let s = setup(spec, variant, cfg.depth_clip_m)?;
-        let dir = out
-            .join("results")
-            .join(variant.to_string().replace(':', "_"));
-        let mut pending = Vec::new();
+        let dir = result_dir(out, variant);
         for fold in 0..splits.len() {
             let path = dir.join(format!("fold{fold}.json"));
             match std::fs::read_to_string(&path) {
@@ -182,49 +241,103 @@ pub fn run(
                         serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
                     results.entry(variant.to_string()).or_default().push(r);
                 }
-                Err(_) => pending.push(fold),
+                Err(_) => tasks.push((i, fold)),
             }
         }
-        if pending.is_empty() {
+        setups.push(s);
+    }
+    // One loaded copy per distinct (views, preprocessing): MVSA-Net, no_gating and
+    // no_state_action share theirs.
+    let mut loaded: Vec<crate::data::Loaded> = Vec::new();
+    let mut data_of = vec![usize::MAX; setups.len()];
+    for &(i, _) in &tasks {
+        if data_of[i] != usize::MAX {
             continue;
         }
-        let data = data::load(dataset, spec, &s.views, &s.preprocessing)?;
-        std::fs::create_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
-        // Folds train in parallel, one thread each: burn's CPU backend keeps about one core busy
-        // at these sizes, so `jobs` folds at once use `jobs` cores.
-        for group in pending.chunks(cfg.jobs.max(1)) {
-            let done: Vec<Result<FoldResult, CvError>> = std::thread::scope(|scope| {
-                let handles: Vec<_> = group
-                    .iter()
-                    .map(|&fold| {
-                        let (s, data, test) = (&s, &data, &splits[fold]);
-                        let progress = cfg.progress && group.len() == 1;
-                        scope.spawn(move || run_fold(variant, s, data, fold, test, cfg, progress))
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().unwrap_or(Err(CvError::Thread)))
-                    .collect()
-            });
-            for r in done {
-                let r = r?;
-                let path = dir.join(format!("fold{}.json", r.fold));
-                let text = serde_json::to_string_pretty(&r).map_err(|e| io_err(&path, e))?;
-                std::fs::write(&path, text).map_err(|e| io_err(&path, e))?;
-                results.entry(variant.to_string()).or_default().push(r);
+        let s = &setups[i];
+        data_of[i] = match loaded
+            .iter()
+            .position(|l| l.views == s.views && l.preprocessing == s.preprocessing)
+        {
+            Some(k) => k,
+            None => {
+                loaded.push(data::load(dataset, spec, &s.views, &s.preprocessing)?);
+                loaded.len() - 1
             }
-        }
-        if let Some(v) = results.get_mut(&variant.to_string()) {
-            v.sort_by_key(|r| r.fold);
-        }
+        };
+        let dir = result_dir(out, &cfg.variants[i]);
+        std::fs::create_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
     }
-    let mut report = aggregate(
-        spec,
-        &cfg.variants,
-        &results,
-        started.elapsed().as_secs_f64(),
-    );
+    let workers = cfg.jobs.max(1).min(tasks.len());
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let failed = std::sync::atomic::AtomicBool::new(false);
+    let done: std::sync::Mutex<Vec<Result<FoldResult, CvError>>> =
+        std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|| {
+                use std::sync::atomic::Ordering;
+                while !failed.load(Ordering::SeqCst) {
+                    let Some(&(i, fold)) = tasks.get(next.fetch_add(1, Ordering::SeqCst)) else {
+                        break;
+                    };
+                    let variant = &cfg.variants[i];
+                    let progress = cfg.progress && workers == 1;
+                    let r = run_fold(
+                        variant,
+                        &setups[i],
+                        &loaded[data_of[i]],
+                        fold,
+                        &splits[fold],
+                        cfg,
+                        progress,
+                    )
+                    .and_then(|r| {
+                        let path = result_dir(out, variant).join(format!("fold{fold}.json"));
+                        let text =
+                            serde_json::to_string_pretty(&r).map_err(|e| io_err(&path, e))?;
+                        std::fs::write(&path, text).map_err(|e| io_err(&path, e))?;
+                        Ok(r)
+                    });
+                    if r.is_err() {
+                        failed.store(true, Ordering::SeqCst);
+                    }
+                    done.lock().unwrap_or_else(|p| p.into_inner()).push(r);
+                }
+            });
+        }
+    });
+    for r in done.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        let r = r?;
+        results.entry(r.variant.clone()).or_default().push(r);
+    }
+    for v in results.values_mut() {
+        v.sort_by_key(|r| r.fold);
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let runs_path = out.join("results").join("runs.json");
+    let mut runs: Vec<RunLog> = match std::fs::read_to_string(&runs_path) {
+        Ok(text) => serde_json::from_str(&text).map_err(|e| io_err(&runs_path, e))?,
+        Err(_) => Vec::new(),
+    };
+    if !tasks.is_empty() {
+        runs.push(RunLog {
+            finished_unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0),
+            seconds,
+            folds_computed: tasks.len(),
+            jobs: cfg.jobs,
+        });
+        let text = serde_json::to_string_pretty(&runs).map_err(|e| io_err(&runs_path, e))?;
+        std::fs::write(&runs_path, text).map_err(|e| io_err(&runs_path, e))?;
+    }
+    let mut report = aggregate(spec, cfg, &results, seconds);
+    report.wall_seconds = runs.iter().fold(0.0, |acc, r| acc + r.seconds);
+    report.runs = runs;
+    report.reference = majority(spec, dataset, &splits, spec.window)?;
+    report.unseen_percent = unseen(spec, dataset, spec.window);
     report.command = cfg.command.clone();
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
     let json = out.join("report.json");
@@ -233,6 +346,131 @@ pub fn run(
     let md = out.join("report.md");
     std::fs::write(&md, markdown(&report)).map_err(|e| io_err(&md, e))?;
     Ok(report)
+}
+
+/// One `evaluate` run that computed fold results (`<out>/results/runs.json`), so a report
+/// assembled from several resumed runs still states the wall time they took together.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunLog {
+    pub finished_unix_s: u64,
+    pub seconds: f64,
+    pub folds_computed: usize,
+    pub jobs: usize,
+}
+
+/// The reference row "majority class of the training folds": per fold and head, the most
+/// frequent class among the training episodes' scored steps, predicted for every scored test
+/// step (labels only; what an accuracy means against the class balance).
+pub fn majority(
+    spec: &DomainSpec,
+    dataset: &Dataset,
+    splits: &[Vec<usize>],
+    window: usize,
+) -> Result<Option<Row>, CvError> {
+    let classes: Vec<usize> = spec
+        .state
+        .iter()
+        .map(|s| s.classes.len())
+        .chain(std::iter::once(spec.action.classes.len()))
+        .collect();
+    let heads = classes.len();
+    // Per episode: the scored steps' classes per head (state variables, then the action).
+    let mut labels: Vec<Vec<Vec<usize>>> = Vec::new();
+    for episode in dataset.episodes() {
+        let mut per = Vec::new();
+        for record in episode.steps.iter().skip(window.saturating_sub(1)) {
+            let experts = record.classes(spec).map_err(|reason| CvError::Io {
+                path: dataset.root().join("episodes").join(&episode.id),
+                reason,
+            })?;
+            for e in experts {
+                if let (Some(mut row), Some(action)) = (e.state, e.action) {
+                    row.push(action);
+                    per.push(row);
+                }
+            }
+        }
+        labels.push(per);
+    }
+    let mut per_fold = Vec::new();
+    for test in splits {
+        let mut counts: Vec<Vec<usize>> = classes.iter().map(|&c| vec![0; c]).collect();
+        for (e, per) in labels.iter().enumerate() {
+            if test.contains(&e) {
+                continue;
+            }
+            for row in per {
+                for (h, &c) in row.iter().enumerate().take(heads) {
+                    if let Some(n) = counts[h].get_mut(c) {
+                        *n += 1;
+                    }
+                }
+            }
+        }
+        let guess: Vec<usize> = counts
+            .iter()
+            .map(|c| {
+                c.iter()
+                    .enumerate()
+                    .max_by_key(|(_, n)| **n)
+                    .map(|(k, _)| k)
+                    .unwrap_or(0)
+            })
+            .collect();
+        let test_rows: Vec<&Vec<usize>> = test.iter().flat_map(|&e| &labels[e]).collect();
+        if test_rows.is_empty() {
+            continue;
+        }
+        per_fold.push(
+            (0..heads)
+                .map(|h| {
+                    let hit = test_rows.iter().filter(|r| r[h] == guess[h]).count();
+                    100.0 * hit as f64 / test_rows.len() as f64
+                })
+                .collect::<Vec<f64>>(),
+        );
+    }
+    Ok((!per_fold.is_empty()).then(|| {
+        row(
+            "majority class of the training folds (reference)".into(),
+            &per_fold,
+        )
+    }))
+}
+
+/// Percent of scored expert steps without a box for the expert in any camera (masking domains).
+fn unseen(spec: &DomainSpec, dataset: &Dataset, window: usize) -> Option<f64> {
+    if spec.n_experts() < 2 {
+        return None;
+    }
+    let (mut total, mut none) = (0usize, 0usize);
+    for episode in dataset.episodes() {
+        for record in episode.steps.iter().skip(window.saturating_sub(1)) {
+            let Ok(classes) = record.classes(spec) else {
+                continue;
+            };
+            for (name, c) in spec.experts.names.iter().zip(&classes) {
+                if c.state.is_none() || c.action.is_none() {
+                    continue;
+                }
+                total += 1;
+                let seen = record.cameras.values().any(|c| {
+                    c.boxes
+                        .iter()
+                        .any(|b| b.id.as_deref() == Some(name.as_str()))
+                });
+                if !seen {
+                    none += 1;
+                }
+            }
+        }
+    }
+    (total > 0).then(|| 100.0 * none as f64 / total as f64)
+}
+
+fn result_dir(out: &Path, variant: &Variant) -> PathBuf {
+    out.join("results")
+        .join(variant.to_string().replace(':', "_"))
 }
 
 fn percent(scores: &Scores) -> Vec<f64> {
@@ -284,17 +522,19 @@ fn display_name(variant: &str) -> String {
 /// Aggregates stored fold results into the report's tables.
 pub fn aggregate(
     spec: &DomainSpec,
-    variants: &[Variant],
+    cfg: &CvConfig,
     results: &BTreeMap<String, Vec<FoldResult>>,
     seconds: f64,
 ) -> Report {
     let mut rows = Vec::new();
     let mut robustness = Vec::new();
-    for variant in variants {
+    let mut fold_seconds = 0.0;
+    for variant in &cfg.variants {
         let key = variant.to_string();
         let Some(folds) = results.get(&key) else {
             continue;
         };
+        fold_seconds += folds.iter().map(|f| f.seconds).sum::<f64>();
         let clean: Vec<Vec<f64>> = folds.iter().map(|f| percent(&f.clean)).collect();
         rows.push(row(display_name(&key), &clean));
         let conditions: Vec<String> = folds
@@ -315,14 +555,39 @@ pub fn aggregate(
         "Robustness: one view degraded at test time only (Gaussian noise sigma 0.1 on all input \
          channels; overexposure min(1, 0.4 + 2x) on RGB; dead = the view is absent)."
             .to_owned(),
+        "Not implemented: the paper's two-stream VGG-Net action baseline (Tables I and II). It \
+         needs optical-flow input and a VGG-16 per stream; neither a flow pipeline nor a VGG-sized \
+         network fits this CPU-only training budget (one VGG-16 forward pass at 224x224 is about \
+         15 GMAC, some 300 times the cost of an MVSA-Net view here), so its rows are the paper's \
+         only."
+            .to_owned(),
     ];
     if spec.n_experts() > 1 {
         notes.push(format!(
             "Masking paradigm: one masked frame per expert ({}), masked with the simulator's \
-             ground-truth boxes (the detector is not integrated yet); each expert is one sample.",
+             ground-truth boxes until the detector issue lands (no detector is integrated yet); \
+             each expert is one sample, and a step where no camera has a box for the expert has \
+             no view present and counts as wrong.",
             spec.experts.names.join(", ")
         ));
     }
+    // Stored folds are reused as they are: say so if any was trained with another step count.
+    let mut other_steps: Vec<String> = results
+        .iter()
+        .flat_map(|(v, folds)| folds.iter().map(move |f| (v, f)))
+        .filter(|(_, f)| f.train.steps != cfg.train.steps)
+        .map(|(v, f)| format!("{v} fold {} ({} steps)", f.fold, f.train.steps))
+        .collect();
+    if !other_steps.is_empty() {
+        other_steps.sort();
+        notes.push(format!(
+            "Warning: these stored fold results were trained with another step count than the \
+             {} above: {}.",
+            cfg.train.steps,
+            other_steps.join(", ")
+        ));
+    }
+    let acceptance = acceptance(&heads, &rows, &robustness);
     Report {
         domain: spec.name.clone(),
         spec_digest: spec.digest(),
@@ -330,49 +595,231 @@ pub fn aggregate(
         rows,
         robustness,
         paper: paper_rows(&spec.name),
+        acceptance,
         seconds,
+        wall_seconds: 0.0,
+        runs: Vec::new(),
+        reference: None,
+        unseen_percent: None,
+        fold_seconds,
+        jobs: cfg.jobs,
+        train: cfg.train.clone(),
+        folds: cfg.folds,
+        dataset: cfg.dataset.clone(),
         command: String::new(),
         notes,
     }
 }
 
-/// The paper's Tables I and II (percent; standard deviations as published).
-fn paper_rows(domain: &str) -> Vec<Row> {
-    let r = |name: &str, mean: [f64; 4], std: [f64; 4]| Row {
-        name: name.into(),
-        mean: mean.to_vec(),
-        std: std.to_vec(),
-        folds: 5,
+/// The issue's acceptance margins: MVSA-Net above every single view and the no-gating ablation
+/// on every head; with one view noisy or overexposed at most 3 points lost on any head, with one
+/// view dead at most 5.
+pub fn acceptance(heads: &[String], rows: &[Row], robustness: &[Row]) -> Vec<Check> {
+    let mvsa_name = display_name("mvsa");
+    let Some(mvsa) = rows.iter().find(|r| r.name == mvsa_name) else {
+        return Vec::new();
     };
-    match domain {
+    let mut checks = Vec::new();
+    let baseline_names = [display_name("no_gating")];
+    for base in rows
+        .iter()
+        .filter(|r| r.name.starts_with("single-view SA-Net") || baseline_names.contains(&r.name))
+    {
+        for (h, head) in heads.iter().enumerate() {
+            let value = mvsa.mean[h] - base.mean[h];
+            checks.push(Check {
+                what: format!("{} - {}", mvsa.name, base.name),
+                head: head.clone(),
+                value,
+                limit: 0.0,
+                pass: value > 0.0,
+            });
+        }
+    }
+    let prefix = format!("{mvsa_name}, ");
+    for r in robustness {
+        let Some(cond) = r.name.strip_prefix(&prefix) else {
+            continue;
+        };
+        let limit = if cond.ends_with(":dead") { 5.0 } else { 3.0 };
+        for (h, head) in heads.iter().enumerate() {
+            let value = mvsa.mean[h] - r.mean[h];
+            checks.push(Check {
+                what: format!("drop with {cond}"),
+                head: head.clone(),
+                value,
+                limit,
+                pass: value <= limit,
+            });
+        }
+    }
+    checks
+}
+
+/// Means and standard deviations of one paper row, `None` where the paper has no figure.
+type Figures = ([Option<f64>; 4], [Option<f64>; 4]);
+
+/// The paper's Tables I-IV (percent; standard deviations as published).
+fn paper_rows(domain: &str) -> Vec<PaperRow> {
+    let r =
+        |name: &str, ours: Option<&str>, mean: [Option<f64>; 4], std: [Option<f64>; 4]| PaperRow {
+            name: name.into(),
+            ours: ours.map(display_name),
+            mean: mean.to_vec(),
+            std: std.to_vec(),
+        };
+    let all = |m: [f64; 4], s: [f64; 4]| (m.map(Some), s.map(Some));
+    let action = |m: f64, s: f64| ([None, None, None, Some(m)], [None, None, None, Some(s)]);
+    let rows: Vec<(&str, Option<&str>, Figures)> = match domain {
         "onion_sorting" => vec![
-            r("MVSA-Net (paper)", [89.84, 95.68, 68.21, 97.67], [0.0; 4]),
-            r(
-                "best single view (paper)",
-                [86.24, 91.02, 59.27, 93.70],
-                [0.0; 4],
+            (
+                "Single-view SA-Net (front view)",
+                Some("single_view:front"),
+                all([85.70, 91.02, 40.06, 93.70], [0.1, 0.1, 0.2, 0.1]),
             ),
-            r(
-                "MVSA-Net without gating (paper)",
-                [87.15, 92.11, 64.24, 95.66],
-                [0.1, 0.1, 0.2, 0.1],
+            (
+                "Single-view SA-Net (side view)",
+                Some("single_view:side"),
+                all([86.24, 90.83, 39.40, 91.44], [0.1, 0.1, 0.2, 0.1]),
+            ),
+            (
+                "Single-view SA-Net (top-down view)",
+                Some("single_view:top"),
+                all([72.09, 72.76, 59.27, 80.07], [0.3, 0.3, 0.7, 0.2]),
+            ),
+            ("Two-Stream VGG-Net (front view)", None, action(80.92, 0.1)),
+            ("Two-Stream VGG-Net (side view)", None, action(76.26, 0.2)),
+            (
+                "Two-Stream VGG-Net (top-down view)",
+                None,
+                action(69.51, 0.2),
+            ),
+            ("Two-Stream VGG-Net (multi-view)", None, action(80.92, 0.1)),
+            (
+                "MVSA-Net without gating network",
+                Some("no_gating"),
+                all([87.15, 92.11, 64.24, 95.66], [0.1, 0.1, 0.2, 0.1]),
+            ),
+            (
+                "MVSA-Net",
+                Some("mvsa"),
+                all([89.84, 95.68, 68.21, 97.67], [0.1, 0.1, 0.2, 0.1]),
+            ),
+            (
+                "MVSA-Net w/o connection between state & action networks",
+                Some("no_state_action"),
+                all([89.84, 95.68, 68.21, 93.20], [0.1, 0.2, 0.3, 0.1]),
+            ),
+            (
+                "MVSA-Net w/o depth channel",
+                Some("no_depth"),
+                all([83.96, 87.90, 68.21, 89.78], [0.7, 0.9, 1.0, 0.7]),
+            ),
+            (
+                "SA-Net w/ noise (front view)",
+                None,
+                all([62.79, 68.44, 0.0, 79.23], [1.5, 1.2, 0.0, 1.1]),
+            ),
+            (
+                "Multi-view ablation w/ noise",
+                None,
+                all([86.05, 87.71, 62.58, 90.87], [0.3, 0.3, 0.4, 0.2]),
+            ),
+            (
+                "MVSA-Net w/ noise",
+                None,
+                all([88.70, 89.69, 65.23, 92.97], [0.2, 0.3, 0.3, 0.2]),
+            ),
+            (
+                "SA-Net w/ bad lighting (front view)",
+                None,
+                all([84.17, 89.20, 31.79, 90.51], [0.1, 0.2, 1.5, 0.2]),
+            ),
+            (
+                "MVSA-Net without gating network w/ bad lighting",
+                None,
+                all([86.36, 90.02, 68.02, 92.88], [0.1, 0.2, 0.2, 0.2]),
+            ),
+            (
+                "MVSA-Net w/ bad lighting",
+                None,
+                all([89.04, 90.70, 68.02, 92.88], [0.1, 0.1, 0.2, 0.2]),
             ),
         ],
         "patrol" => vec![
-            r("MVSA-Net (paper)", [94.66, 97.03, 97.88, 96.72], [0.0; 4]),
-            r(
-                "best single view (paper)",
-                [59.87, 67.04, 64.60, 65.93],
-                [0.0; 4],
+            (
+                "Single-view SA-Net (Cam 1)",
+                Some("single_view:cam1"),
+                all([19.72, 16.58, 18.29, 18.37], [0.1, 0.1, 0.6, 0.1]),
             ),
-            r(
-                "MVSA-Net without gating (paper)",
-                [90.48, 92.91, 93.12, 93.09],
-                [0.1, 0.2, 0.2, 0.2],
+            (
+                "Single-view SA-Net (Cam 2)",
+                Some("single_view:cam2"),
+                all([59.87, 67.04, 64.60, 65.93], [0.3, 0.3, 0.5, 0.2]),
+            ),
+            ("Two-Stream VGG-Net (Cam 1)", None, action(14.18, 0.4)),
+            ("Two-Stream VGG-Net (Cam 2)", None, action(52.95, 0.9)),
+            ("Two-Stream VGG-Net (multi-view)", None, action(84.86, 0.4)),
+            (
+                "MVSA-Net without gating network",
+                Some("no_gating"),
+                all([90.48, 92.91, 93.12, 93.09], [0.1, 0.2, 0.2, 0.2]),
+            ),
+            (
+                "MVSA-Net",
+                Some("mvsa"),
+                all([94.66, 97.03, 97.88, 96.72], [0.1, 0.1, 0.2, 0.1]),
+            ),
+            (
+                "MVSA-Net w/o connection between state & action networks",
+                Some("no_state_action"),
+                all([94.66, 97.03, 97.88, 91.72], [0.2, 0.3, 0.2, 0.3]),
+            ),
+            (
+                "MVSA-Net w/o depth channel",
+                Some("no_depth"),
+                all([86.49, 90.81, 92.33, 90.26], [0.7, 0.7, 1.8, 1.0]),
+            ),
+            (
+                "SA-Net w/ noise (Cam 1)",
+                None,
+                all([14.45, 12.64, 14.90, 15.53], [1.0, 0.8, 2.1, 1.9]),
+            ),
+            (
+                "Multi-view ablation w/ noise",
+                None,
+                all([88.29, 89.87, 92.33, 90.45], [0.5, 0.5, 0.9, 1.2]),
+            ),
+            (
+                "MVSA-Net w/ noise",
+                None,
+                all([90.36, 92.83, 95.13, 93.08], [0.5, 0.3, 0.9, 0.9]),
+            ),
+            (
+                "SA-Net w/ bad lighting (Cam 1)",
+                None,
+                all([19.04, 15.78, 16.98, 16.94], [1.2, 1.1, 1.9, 1.7]),
+            ),
+            (
+                "MVSA-Net without gating network w/ bad lighting",
+                None,
+                all([89.90, 90.52, 92.66, 92.07], [0.4, 0.3, 0.7, 0.9]),
+            ),
+            (
+                "MVSA-Net w/ bad lighting",
+                None,
+                all([92.85, 95.11, 96.29, 94.05], [0.4, 0.3, 0.4, 0.7]),
             ),
         ],
         _ => Vec::new(),
-    }
+    };
+    rows.into_iter()
+        .map(|(name, ours, (mean, std))| r(name, ours, mean, std))
+        .collect()
+}
+
+fn cell(mean: f64, std: f64) -> String {
+    format!("{mean:.2} ± {std:.2}")
 }
 
 fn table(heads: &[String], rows: &[Row]) -> String {
@@ -383,41 +830,189 @@ fn table(heads: &[String], rows: &[Row]) -> String {
             .mean
             .iter()
             .zip(&r.std)
-            .map(|(m, sd)| format!("{m:.2} ± {sd:.2}"))
+            .map(|(m, sd)| cell(*m, *sd))
             .collect();
         s.push_str(&format!("| {} | {} |\n", r.name, cells.join(" | ")));
     }
     s
 }
 
+fn paper_table(heads: &[String], rows: &[PaperRow]) -> String {
+    let mut s = format!("| model (paper) | {} |\n", heads.join(" | "));
+    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    for r in rows {
+        let cells: Vec<String> = r
+            .mean
+            .iter()
+            .zip(&r.std)
+            .map(|(m, sd)| match (m, sd) {
+                (Some(m), Some(sd)) => cell(*m, *sd),
+                _ => "-".into(),
+            })
+            .collect();
+        s.push_str(&format!("| {} | {} |\n", r.name, cells.join(" | ")));
+    }
+    s
+}
+
+/// Our rows with the paper's matching figure beside each cell.
+fn side_by_side(heads: &[String], rows: &[Row], paper: &[PaperRow]) -> String {
+    let mut s = format!("| model | {} |\n", heads.join(" | "));
+    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    for r in rows {
+        let theirs = paper.iter().find(|p| p.ours.as_deref() == Some(&r.name));
+        let cells: Vec<String> = (0..heads.len())
+            .map(|h| {
+                let paper = theirs
+                    .and_then(|p| p.mean.get(h).copied().flatten())
+                    .map(|p| format!("{p:.2}"))
+                    .unwrap_or_else(|| "-".into());
+                format!("{:.2} / {paper}", r.mean[h])
+            })
+            .collect();
+        s.push_str(&format!("| {} | {} |\n", r.name, cells.join(" | ")));
+    }
+    s
+}
+
+fn deltas(heads: &[String], rows: &[Row], robustness: &[Row]) -> String {
+    let Some(mvsa) = rows.iter().find(|r| r.name == display_name("mvsa")) else {
+        return String::new();
+    };
+    let mut s = format!("| condition | {} |\n", heads.join(" | "));
+    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    for r in robustness {
+        let cells: Vec<String> = (0..heads.len())
+            .map(|h| format!("{:+.2}", r.mean[h] - mvsa.mean[h]))
+            .collect();
+        s.push_str(&format!("| {} | {} |\n", r.name, cells.join(" | ")));
+    }
+    s
+}
+
+fn hms(seconds: f64) -> String {
+    let s = seconds.round() as u64;
+    format!("{}h {:02}m {:02}s", s / 3600, s / 60 % 60, s % 60)
+}
+
 /// The report as markdown.
 pub fn markdown(report: &Report) -> String {
+    let t = &report.train;
     let mut s = format!(
         "# MVSA-Net evaluation: {}\n\nDomain spec digest `{}`. Accuracy in percent, mean ± standard deviation over {} folds \
-         (cross-validation by episode). Computed in {:.0} s on this machine (resumed results count the time of this run only).\n\n",
+         (cross-validation by episode: episode `e` is tested in fold `e % {}`).\n\n",
         report.domain,
         report.spec_digest,
         report.rows.first().map(|r| r.folds).unwrap_or(0),
-        report.seconds
+        report.folds,
     );
+    s.push_str(&format!(
+        "Dataset: {}. Training per fold: {} Adam steps of {} runs x {} samples, lr {}, \
+         weight decay {}, view dropout {}, auxiliary per-view loss weight {}, seed {} + fold.\n\n",
+        report.dataset,
+        t.steps,
+        t.runs_per_step,
+        t.samples_per_run,
+        t.learning_rate,
+        t.weight_decay,
+        t.view_dropout,
+        t.aux_weight,
+        t.seed,
+    ));
+    let jobs: Vec<String> = report.runs.iter().map(|r| r.jobs.to_string()).collect();
+    s.push_str(&format!(
+        "Time on this machine (2 cores, shared with other engineers' builds and jobs, nice 15): \
+         {} of wall time ({:.0} s) in {} run{} of `evaluate` that computed the stored fold results \
+         ({} fold{} at once); the folds' own wall times (training + scoring) sum to {} ({:.0} s).\n\n",
+        hms(report.wall_seconds),
+        report.wall_seconds,
+        report.runs.len(),
+        if report.runs.len() == 1 { "" } else { "s" },
+        if jobs.is_empty() { "-".to_owned() } else { jobs.join(", ") },
+        if jobs.len() == 1 && jobs[0] == "1" { "" } else { "s" },
+        hms(report.fold_seconds),
+        report.fold_seconds,
+    ));
     if !report.command.is_empty() {
         s.push_str(&format!(
-            "Regenerate with:\n\n```sh\n{}\n```\n\n",
+            "Regenerate with `scripts/reproduce-models.sh` (datasets, shipped models and both \
+             reports), which runs:\n\n```sh\n{}\n```\n\n",
             report.command
         ));
     }
     for note in &report.notes {
         s.push_str(&format!("{note}\n\n"));
     }
+    if let Some(p) = report.unseen_percent {
+        s.push_str(&format!(
+            "No camera has a box for the expert in {p:.2} % of the scored expert steps: every \
+             network counts those wrong, while the labels-only majority reference row does not.\n\n"
+        ));
+    }
     s.push_str("## Ours\n\n");
-    s.push_str(&table(&report.heads, &report.rows));
+    let mut rows = report.rows.clone();
+    rows.extend(report.reference.clone());
+    s.push_str(&table(&report.heads, &rows));
+    if !report.paper.is_empty() {
+        s.push_str("\n## Ours beside the paper (ours / paper, mean accuracy %)\n\n");
+        s.push_str(&side_by_side(&report.heads, &report.rows, &report.paper));
+    }
     if !report.robustness.is_empty() {
         s.push_str("\n## Robustness: one view degraded at test time\n\n");
         s.push_str(&table(&report.heads, &report.robustness));
+        s.push_str("\nChange against clean MVSA-Net (percentage points):\n\n");
+        s.push_str(&deltas(&report.heads, &report.rows, &report.robustness));
+    }
+    if !report.acceptance.is_empty() {
+        let failed: Vec<&Check> = report.acceptance.iter().filter(|c| !c.pass).collect();
+        s.push_str(&format!(
+            "\n## Acceptance margins\n\nMVSA-Net must beat every single view and the no-gating \
+             ablation on every head (margin > 0), and lose at most 3 points with one view noisy \
+             or overexposed, at most 5 with one view dead. {} of {} checks pass.\n\n",
+            report.acceptance.len() - failed.len(),
+            report.acceptance.len()
+        ));
+        let mvsa = report.rows.iter().find(|r| r.name == display_name("mvsa"));
+        if let (Some(m), Some(reference)) = (mvsa, &report.reference) {
+            let unlearned: Vec<&str> = report
+                .heads
+                .iter()
+                .enumerate()
+                .filter(|(h, _)| m.mean[*h] < reference.mean[*h] + 5.0)
+                .map(|(_, head)| head.as_str())
+                .collect();
+            if !unlearned.is_empty() {
+                s.push_str(&format!(
+                    "Caution: clean MVSA-Net is below or within 5 points of the labels-only \
+                     majority reference on {}: it has not learned {}, so a degradation check \
+                     that passes there says nothing about robustness.\n\n",
+                    unlearned.join(", "),
+                    if unlearned.len() == 1 { "it" } else { "them" },
+                ));
+            }
+        }
+        if failed.is_empty() {
+            s.push_str("All hold.\n");
+        } else {
+            s.push_str(
+                "| failing check | head | value (points) | limit |\n| --- | --- | --- | --- |\n",
+            );
+            for c in failed {
+                let rel = if c.what.starts_with("drop") {
+                    "<="
+                } else {
+                    ">"
+                };
+                s.push_str(&format!(
+                    "| {} | {} | {:+.2} | {rel} {:.0} |\n",
+                    c.what, c.head, c.value, c.limit
+                ));
+            }
+        }
     }
     if !report.paper.is_empty() {
-        s.push_str("\n## The paper's figures\n\n");
-        s.push_str(&table(&report.heads, &report.paper));
+        s.push_str("\n## The paper's figures (Tables I-IV)\n\n");
+        s.push_str(&paper_table(&report.heads, &report.paper));
     }
     s
 }
@@ -433,6 +1028,42 @@ mod tests {
         let mut all: Vec<usize> = f.concat();
         all.sort();
         assert_eq!(all, (0..7).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn acceptance_compares_mvsa_with_baselines_and_degradations() {
+        let heads = vec!["a".to_owned(), "action".to_owned()];
+        let r = |name: &str, mean: [f64; 2]| Row {
+            name: name.into(),
+            mean: mean.to_vec(),
+            std: vec![0.0; 2],
+            folds: 5,
+        };
+        let rows = [
+            r("MVSA-Net", [80.0, 90.0]),
+            r("single-view SA-Net (front)", [70.0, 91.0]),
+            r("MVSA-Net without gating", [79.0, 89.0]),
+            r("MVSA-Net without depth", [99.0, 99.0]),
+        ];
+        let robustness = [
+            r("MVSA-Net, front:noise", [77.5, 90.0]),
+            r("MVSA-Net, front:dead", [75.5, 84.0]),
+        ];
+        let checks = acceptance(&heads, &rows, &robustness);
+        // Two baselines (no_depth is not one) and two conditions, two heads each.
+        assert_eq!(checks.len(), 8);
+        let failed: Vec<(&str, &str)> = checks
+            .iter()
+            .filter(|c| !c.pass)
+            .map(|c| (c.what.as_str(), c.head.as_str()))
+            .collect();
+        assert_eq!(
+            failed,
+            vec![
+                ("MVSA-Net - single-view SA-Net (front)", "action"),
+                ("drop with front:dead", "action"),
+            ]
+        );
     }
 
     #[test]

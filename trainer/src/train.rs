@@ -46,13 +46,25 @@ pub struct TrainConfig {
     pub seed: u64,
 }
 
+/// The default training configuration of the simulated domains, sized so that a full 5-fold
+/// evaluation of one domain fits the time this project had on a shared 2-core machine (see the
+/// README's "Default configuration").
+pub const DEFAULT_STEPS: usize = 40;
+/// Four runs of three samples: twelve samples from four places of the training set per step
+/// (runs of consecutive frames are near duplicates, so more runs beat longer ones).
+pub const DEFAULT_RUNS_PER_STEP: usize = 4;
+pub const DEFAULT_SAMPLES_PER_RUN: usize = 3;
+/// Adam's learning rate; 1e-3 reached a lower training loss than SA-Net's 3e-4 in a 100-step
+/// probe (README), and a budget of a few dozen steps needs the larger steps.
+pub const DEFAULT_LEARNING_RATE: f64 = 1e-3;
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            steps: 1000,
-            runs_per_step: 2,
-            samples_per_run: 12,
-            learning_rate: 3e-4,
+            steps: DEFAULT_STEPS,
+            runs_per_step: DEFAULT_RUNS_PER_STEP,
+            samples_per_run: DEFAULT_SAMPLES_PER_RUN,
+            learning_rate: DEFAULT_LEARNING_RATE,
             weight_decay: 1e-4,
             view_dropout: 0.25,
             aux_weight: 0.3,

@@ -214,8 +214,12 @@ fn cross_validation_writes_a_resumable_report() {
     assert_eq!(report["robustness"].as_array().unwrap().len(), 9);
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| MVSA-Net without gating |"), "{md}");
-    assert!(md.contains("MVSA-Net (paper) | 89.84"), "{md}");
-    assert!(md.contains("Regenerate with:"), "{md}");
+    assert!(md.contains("| MVSA-Net | 89.84 ± 0.10 |"), "{md}");
+    assert!(md.contains(" / 89.84 |"), "{md}");
+    assert!(md.contains("two-stream VGG-Net action baseline"), "{md}");
+    assert!(md.contains("Regenerate with"), "{md}");
+    // Margins over no_gating (4 heads), drops under 9 conditions (4 heads each).
+    assert_eq!(report["acceptance"].as_array().unwrap().len(), 4 + 9 * 4);
 
     // Resuming: a stored fold result is reused as is, a missing one is recomputed.
     let kept = out.join("results/mvsa/fold0.json");
