@@ -154,7 +154,7 @@ async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
         .arg(data.path())
         .args([
             "--tolerance-ms",
-            &format!("{}", period_ms / 2.0),
+            &format!("{}", period_ms * 0.75),
             "--max-wait-ms",
             &format!("{}", period_ms * 2.0),
             "-m",

@@ -34,7 +34,7 @@ pub struct Args {
     #[arg(long = "camera", value_name = "VIEW=CAMERA")]
     pub cameras: Vec<String>,
     /// Largest capture-time distance from a set's pivot at which a frame joins it
-    /// (default: half a frame period).
+    /// (default: three quarters of a frame period).
     #[arg(long)]
     pub tolerance_ms: Option<f64>,
     /// Longest a frame waits for the other cameras before a set goes out with them absent

@@ -34,12 +34,14 @@ pub struct SyncConfig {
 }
 
 impl SyncConfig {
-    /// Half a frame period of tolerance, two periods of wait, a second of queue, and frames
+    /// Three quarters of a frame period of tolerance (free-running cameras are up to half a
+    /// period out of phase, plus jitter; a dropped frame's neighbour, a period away, is still
+    /// refused), two periods of wait, a second of queue, and frames
     /// assumed at least half a period apart.
     pub fn for_rate(frame_rate_hz: f64) -> Self {
         let period_ns = (1e9 / frame_rate_hz.max(1e-3)) as u64;
         Self {
-            tolerance_ns: period_ns / 2,
+            tolerance_ns: period_ns * 3 / 4,
             max_wait_ns: period_ns * 2,
             queue_per_camera: (frame_rate_hz.ceil() as usize).clamp(4, 120),
             min_interval_ns: period_ns / 2,
@@ -307,8 +309,8 @@ mod tests {
     #[test]
     fn defaults_follow_the_frame_rate() {
         let c = SyncConfig::for_rate(10.0);
-        assert_eq!((c.tolerance_ns, c.max_wait_ns), (50 * MS, 200 * MS));
-        assert_eq!(SyncConfig::for_rate(30.0).tolerance_ns, 16_666_666);
+        assert_eq!((c.tolerance_ns, c.max_wait_ns), (75 * MS, 200 * MS));
+        assert_eq!(SyncConfig::for_rate(30.0).tolerance_ns, 24_999_999);
     }
 
     #[test]
