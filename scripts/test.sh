@@ -11,6 +11,10 @@ step() { printf '\n== %s\n' "$*"; }
 step "setup: onnx runtime"
 bash scripts/setup-ort.sh
 
+step "setup: librealsense2 (the RealSense binding's library tests; no camera needed)"
+bash scripts/setup-realsense.sh
+export MVSA_REQUIRE_REALSENSE=1
+
 step "setup: python zenoh client (the external-client test)"
 MVSA_PYTHON=$(bash scripts/setup-python-client.sh | tail -n 1)
 export MVSA_PYTHON

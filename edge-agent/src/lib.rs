@@ -50,6 +50,8 @@ pub enum SourceKind {
     /// A V4L2 webcam, RGB only (built with `--features v4l2`).
     #[cfg(feature = "v4l2")]
     V4l2,
+    /// An Intel RealSense RGB-D camera (needs an agent built with `--features realsense`).
+    Realsense,
 }
 
 /// Command-line flags of `edge-agent`.
@@ -78,7 +80,7 @@ pub struct Args {
     /// World seed shared by every agent of one simulated world (sim source).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Render width and height (sim source).
+    /// Render or capture width and height (sim source; v4l2 and realsense: e.g. 640x480).
     #[arg(long, default_value_t = 160)]
     pub width: u32,
     #[arg(long, default_value_t = 96)]
@@ -99,10 +101,16 @@ pub struct Args {
     /// Replay only this episode (replay source).
     #[arg(long)]
     pub episode: Option<String>,
-    /// Video device (v4l2 source).
-    #[cfg(feature = "v4l2")]
-    #[arg(long, default_value = "/dev/video0")]
-    pub device: PathBuf,
+    /// Video device (v4l2 source; default /dev/video0) or camera serial number (realsense
+    /// source; default the first camera found).
+    #[cfg(any(feature = "v4l2", feature = "realsense"))]
+    #[arg(long)]
+    pub device: Option<PathBuf>,
+    /// librealsense2 library file (realsense source; default: REALSENSE_DYLIB_PATH, then
+    /// .cache/realsense, then the system's librealsense2.so.2.59).
+    #[cfg(feature = "realsense")]
+    #[arg(long)]
+    pub realsense_lib: Option<PathBuf>,
 
     /// Start over when the replay ends.
     #[arg(long = "loop")]
@@ -185,6 +193,13 @@ pub enum SourceConfig {
         width: u32,
         height: u32,
     },
+    #[cfg(feature = "realsense")]
+    Realsense {
+        library: Option<PathBuf>,
+        serial: Option<String>,
+        width: u32,
+        height: u32,
+    },
 }
 
 /// A validated agent configuration.
@@ -247,10 +262,37 @@ impl Config {
             },
             #[cfg(feature = "v4l2")]
             SourceKind::V4l2 => SourceConfig::V4l2 {
-                device: args.device.clone(),
+                device: args
+                    .device
+                    .clone()
+                    .unwrap_or_else(|| PathBuf::from("/dev/video0")),
                 width: args.width,
                 height: args.height,
             },
+            #[cfg(feature = "realsense")]
+            SourceKind::Realsense => SourceConfig::Realsense {
+                library: args.realsense_lib.clone(),
+                serial: match &args.device {
+                    None => None,
+                    Some(d) => Some(d.to_str().map(str::to_owned).ok_or_else(|| {
+                        flag(
+                            "--device",
+                            format!("serial number is not UTF-8: {}", d.display()),
+                        )
+                    })?),
+                },
+                width: args.width,
+                height: args.height,
+            },
+            #[cfg(not(feature = "realsense"))]
+            SourceKind::Realsense => {
+                return Err(flag(
+                    "--source",
+                    "realsense is not built into this edge agent; build it with \
+                     `cargo build -p mvsa-edge-agent --features realsense`"
+                        .into(),
+                ));
+            }
         };
         let mut zenoh = args.zenoh.to_config()?;
         mvsa_transport::keep_retrying(&mut zenoh)?;
@@ -305,6 +347,20 @@ impl Config {
                 height,
             } => Box::new(source::v4l2::V4l2Source::open(
                 device,
+                &self.camera,
+                *width,
+                *height,
+                self.fps.unwrap_or(DEFAULT_FPS),
+            )?),
+            #[cfg(feature = "realsense")]
+            SourceConfig::Realsense {
+                library,
+                serial,
+                width,
+                height,
+            } => Box::new(source::realsense::RealsenseSource::open(
+                library.as_deref(),
+                serial.as_deref(),
                 &self.camera,
                 *width,
                 *height,

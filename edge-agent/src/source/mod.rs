@@ -1,5 +1,7 @@
 //! Where frames come from: one trait, several sources.
 
+#[cfg(feature = "realsense")]
+pub mod realsense;
 pub mod replay;
 pub mod sim;
 pub mod tum;
