@@ -229,22 +229,25 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
         .and_then(|s| s.parse().ok())
         .unwrap_or(15.0);
     let mut report = Vec::new();
+    let mut failed = Vec::new();
     for ((name, held), (correct, n)) in held.iter().zip(&tally) {
         let live = *correct as f64 / (*n).max(1) as f64;
-        report.push(format!(
+        let row = format!(
             "{name}: live {:.1} % of {n}, held-out {:.1} %",
             live * 100.0,
             held * 100.0
-        ));
-        assert!(*n > 0, "{name}: nothing scored");
-        assert!(
-            (live - held).abs() * 100.0 <= points || live > *held,
-            "{name}: live {:.1} % vs held-out {:.1} %",
-            live * 100.0,
-            held * 100.0
         );
+        if *n == 0 || ((live - held).abs() * 100.0 > points && live < *held) {
+            failed.push(row.clone());
+        }
+        report.push(row);
     }
     println!("{}", report.join("\n"));
+    assert!(
+        failed.is_empty(),
+        "more than {points} points below held-out: {failed:?}\n{}",
+        report.join("\n")
+    );
     server.stop().await?;
     close_session(client).await?;
     router.close().await
