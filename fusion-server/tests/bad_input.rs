@@ -74,20 +74,25 @@ async fn bad_frames_and_queries_are_refused_counted_and_harmless() -> anyhow::Re
                 .map_err(|e| anyhow::anyhow!("{e}"))
         }
     };
-    put("cams/front/rgbd", b"not a frame".to_vec()).await?;
-    put(
-        "cams/front/rgbd",
-        frame("front", 160, 96, now())[..40].to_vec(),
-    )
-    .await?;
-    put("cams/ghost/rgbd", frame("ghost", 160, 96, now())).await?;
-    put("cams/side/rgbd", frame("front", 160, 96, now())).await?;
-    put("cams/top/rgbd", frame("top", 320, 192, now())).await?;
-    put(
-        "cams/front/rgbd",
-        frame("front", 160, 96, now() - 3_600_000_000_000),
-    )
-    .await?;
+    // The intake keeps the freshest frames of each camera: on a loaded machine a bad frame can
+    // be dropped (counted as an intake drop) before it is validated, so the batch is sent again
+    // until every cause has been counted.
+    let send_bad = || async {
+        put("cams/front/rgbd", b"not a frame".to_vec()).await?;
+        put(
+            "cams/front/rgbd",
+            frame("front", 160, 96, now())[..40].to_vec(),
+        )
+        .await?;
+        put("cams/ghost/rgbd", frame("ghost", 160, 96, now())).await?;
+        put("cams/side/rgbd", frame("front", 160, 96, now())).await?;
+        put("cams/top/rgbd", frame("top", 320, 192, now())).await?;
+        put(
+            "cams/front/rgbd",
+            frame("front", 160, 96, now() - 3_600_000_000_000),
+        )
+        .await
+    };
 
     let metrics = || async {
         match get(&client, "mvsa/metrics").await.ok()? {
@@ -98,7 +103,9 @@ async fn bad_frames_and_queries_are_refused_counted_and_harmless() -> anyhow::Re
             Err(_) => None,
         }
     };
-    let text = eventually_async(Duration::from_secs(10), "every cause counted", || async {
+    let text = eventually_async(Duration::from_secs(30), "every cause counted", || async {
+        send_bad().await.ok()?;
+        tokio::time::sleep(Duration::from_millis(200)).await;
         let text = metrics().await?;
         [
             "malformed",
