@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, anyhow};
 use mvsa_edge_agent::encode::decode_pixels;
 use mvsa_proto::keys::CamPrefix;
-use mvsa_proto::{DecodeLimits, Step, TrajectoryPage, decode_frame};
+use mvsa_proto::{DecodeLimits, Step, decode_frame};
 use mvsa_sim::{World, WorldParams};
 
 /// Flags of `mvsa demo`.
@@ -51,39 +51,6 @@ fn default_models(domain: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../models")
         .join(domain)
-}
-
-/// Every step the server stored, paging through `mvsa/trajectory` with `since`.
-async fn fetch_trajectory(session: &zenoh::Session) -> Result<Vec<Step>> {
-    let mut steps: Vec<Step> = Vec::new();
-    let mut since = 0u64;
-    loop {
-        let selector = format!("mvsa/trajectory?since={since};limit=10000");
-        let replies = session
-            .get(selector.as_str())
-            .timeout(Duration::from_secs(10))
-            .await
-            .map_err(|e| anyhow!("{selector}: {e}"))?;
-        let reply = replies
-            .recv_async()
-            .await
-            .map_err(|_| anyhow!("no reply to {selector}"))?;
-        let sample = reply.result().map_err(|e| {
-            anyhow!(
-                "{selector}: {}",
-                e.payload().try_to_string().unwrap_or_default()
-            )
-        })?;
-        let page: TrajectoryPage = serde_json::from_slice(&sample.payload().to_bytes())?;
-        let Some(last) = page.steps.last() else {
-            return Ok(steps);
-        };
-        since = last.time_ns + 1;
-        steps.extend(page.steps);
-        if !page.truncated {
-            return Ok(steps);
-        }
-    }
 }
 
 /// Per-variable accuracy of the served steps against the simulator, beside the trainer's
@@ -346,7 +313,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let _ = check_thread.join();
 
     // The whole trajectory, through the queryable, scored against the simulator's truth.
-    let steps = fetch_trajectory(&watcher).await?;
+    let steps = mvsa_fusion_server::client::fetch_trajectory(&watcher, "mvsa/trajectory").await?;
     drop(live_sub);
     let summary = server.stop().await?;
     watcher.close().await.map_err(|e| anyhow!("{e}"))?;

@@ -272,26 +272,18 @@ impl Engine {
         }
 
         // Action encoder: once per present frame (cached) or the inputs kept for recompute.
-        let mut slot: Vec<Option<Arc<[f32]>>> = vec![None; n];
-        match self.mode {
-            EncoderMode::Cached => {
-                let encodings = self.encode(frames)?;
-                slot = encodings;
-            }
-            EncoderMode::RecomputeWindow => {
-                for (s, f) in slot.iter_mut().zip(frames) {
-                    *s = f.clone();
-                }
-            }
-        }
+        let slot: Vec<Option<Arc<[f32]>>> = match self.mode {
+            EncoderMode::Cached => self.encode(frames)?,
+            EncoderMode::RecomputeWindow => frames.to_vec(),
+        };
         if self.history.len() == self.manifest.window {
             self.history.pop_front();
         }
         self.history.push_back(slot);
         if self.mode == EncoderMode::RecomputeWindow {
             // Re-encode every frame of the window, as a server without the cache would.
-            let mut encoded = VecDeque::with_capacity(self.history.len());
-            let inputs: Vec<Vec<Option<Arc<[f32]>>>> = self.history.iter().cloned().collect();
+            let inputs = self.history.clone();
+            let mut encoded = VecDeque::with_capacity(inputs.len());
             for set in &inputs {
                 encoded.push_back(self.encode(set)?);
             }

@@ -7,9 +7,11 @@
 //! - [`store`]: the durable step store.
 //! - [`query`]: `mvsa/trajectory` parameters and formats.
 //! - [`metrics`]: counters and the Prometheus text.
-//! - [`server`]: the running server; [`args`]: its command line.
+//! - [`server`]: the running server; [`args`]: its command line; [`client`]: paging through
+//!   `mvsa/trajectory` from Rust.
 
 pub mod args;
+pub mod client;
 pub mod engine;
 pub mod intake;
 pub mod metrics;

@@ -140,12 +140,14 @@ impl Metrics {
         *r.entry((camera.to_owned(), cause)).or_default() += 1;
     }
 
-    pub fn rejected_total(&self, cause: &str) -> u64 {
+    /// Refusals summed over cameras, by cause.
+    pub fn rejected_by_cause(&self) -> BTreeMap<String, u64> {
         let r = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
-        r.iter()
-            .filter(|((_, c), _)| *c == cause)
-            .map(|(_, n)| n)
-            .sum()
+        let mut out = BTreeMap::new();
+        for ((_, cause), n) in r.iter() {
+            *out.entry((*cause).to_owned()).or_insert(0) += n;
+        }
+        out
     }
 
     pub fn query(&self, key: &str, result: &'static str) {

@@ -380,13 +380,7 @@ impl Server {
             store.len(shared.expert.as_str())
         };
         session.close().await.map_err(|e| anyhow!("zenoh: {e}"))?;
-        let rejected = lock(&shared.metrics.rejected).iter().fold(
-            BTreeMap::new(),
-            |mut acc, ((_, cause), n)| {
-                *acc.entry((*cause).to_owned()).or_insert(0) += n;
-                acc
-            },
-        );
+        let rejected = shared.metrics.rejected_by_cause();
         Ok(Summary {
             steps: shared.metrics.steps.load(Ordering::Relaxed),
             stored,
@@ -851,10 +845,7 @@ fn status(s: &Shared) -> Status {
             last.map(|l| l.time_ns),
         )
     };
-    let mut rejected = BTreeMap::new();
-    for ((_, cause), n) in lock(&s.metrics.rejected).iter() {
-        *rejected.entry((*cause).to_owned()).or_insert(0) += n;
-    }
+    let rejected = s.metrics.rejected_by_cause();
     Status {
         domain: s.spec.name.clone(),
         expert: s.expert.as_str().to_owned(),

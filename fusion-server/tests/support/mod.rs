@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow, bail};
 use mvsa_domain::DomainSpec;
 use mvsa_fusion_server::{Config, Server};
-use mvsa_proto::{Step, TrajectoryPage};
+use mvsa_proto::Step;
 use mvsa_sim::{World, WorldParams};
 use mvsa_tests::TestRouter;
 use tokio::sync::oneshot;
@@ -125,28 +125,7 @@ pub async fn get_json(session: &zenoh::Session, selector: &str) -> Result<serde_
 
 /// Every stored step, paging with `since`.
 pub async fn all_steps(session: &zenoh::Session) -> Result<Vec<Step>> {
-    let mut steps: Vec<Step> = Vec::new();
-    let mut since = 0u64;
-    loop {
-        let body = match get(
-            session,
-            &format!("mvsa/trajectory?since={since};limit=10000"),
-        )
-        .await?
-        {
-            Ok((body, _)) => body,
-            Err(e) => bail!("trajectory query: {e}"),
-        };
-        let page: TrajectoryPage = serde_json::from_slice(&body)?;
-        let Some(last) = page.steps.last() else {
-            return Ok(steps);
-        };
-        since = last.time_ns + 1;
-        steps.extend(page.steps);
-        if !page.truncated {
-            return Ok(steps);
-        }
-    }
+    mvsa_fusion_server::client::fetch_trajectory(session, "mvsa/trajectory").await
 }
 
 /// Per state variable and the action: (correct, scored) against the simulator's truth.
