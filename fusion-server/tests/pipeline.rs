@@ -200,10 +200,12 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
     for a in agents {
         a.stop().await?;
     }
-    let steps = all_steps(&client).await?;
-    // Live publications are the stored steps.
+    // A step is stored before it is published: every live step received so far is in the
+    // store, so stop listening first, then fetch.
     drop(live);
     let live_steps = live_steps.lock().unwrap().clone();
+    let steps = all_steps(&client).await?;
+    // Live publications are the stored steps.
     assert!(
         live_steps.len() * 10 >= steps.len() * 9,
         "{} live of {}",
