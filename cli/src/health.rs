@@ -149,7 +149,13 @@ mod tests {
             })
             .await
             .map_err(|e| anyhow!("{e}"))?;
-        run(args(&router, &["front"], &["mvsa/status"])).await?;
+        // The token and the queryable reach the router asynchronously: allow them a moment.
+        mvsa_tests::eventually_async(
+            std::time::Duration::from_secs(10),
+            "health passes once the token and the queryable are there",
+            || async { run(args(&router, &["front"], &["mvsa/status"])).await.ok() },
+        )
+        .await?;
         assert!(run(args(&router, &["front", "side"], &[])).await.is_err());
         assert!(run(args(&router, &["not/an/id"], &[])).await.is_err());
 

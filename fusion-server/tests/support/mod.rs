@@ -25,6 +25,14 @@ pub fn models() -> PathBuf {
 
 pub const SEED: u64 = 11;
 
+/// World time zero for this test process: every agent and the scoring share it, so each run
+/// watches the same episodes from their start (the default epoch, 1970, would make the content
+/// depend on the wall clock).
+pub fn epoch_ns() -> u64 {
+    static EPOCH: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    *EPOCH.get_or_init(mvsa_fusion_server::server::unix_now_ns)
+}
+
 pub fn spec() -> DomainSpec {
     DomainSpec::builtin("onion_sorting").unwrap()
 }
@@ -45,6 +53,7 @@ impl Agent {
         let mut args = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
         args.zenoh = router.client_args();
         args.seed = SEED;
+        args.epoch_ns = epoch_ns();
         args.fps = Some(10.0);
         args.stats_interval_s = 0.0;
         // Lossless, as the training datasets are stored (the demo does the same).
@@ -134,7 +143,7 @@ pub fn score(world: &World, steps: &[Step]) -> Vec<(u64, u64)> {
     let spec = spec();
     let mut tally = vec![(0u64, 0u64); spec.state.len() + 1];
     for step in steps {
-        let truth = world.labels_at(step.time_ns as i64);
+        let truth = world.labels_at(step.time_ns.saturating_sub(epoch_ns()) as i64);
         let expert = &truth.experts[0];
         for (v, p) in step.states.iter().enumerate() {
             tally[v].1 += 1;
