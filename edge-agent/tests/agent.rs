@@ -15,7 +15,7 @@ use mvsa_proto::keys::CamPrefix;
 use mvsa_sim::{World, WorldParams};
 use mvsa_tests::{
     STEP_TIMEOUT, TestRouter, close_session, collect_frames, eventually, init_tracing, try_within,
-    within,
+    wait_for_subscriber, within,
 };
 use zenoh::sample::SampleKind;
 
@@ -56,8 +56,8 @@ async fn sim_frames_arrive_in_order_with_the_rendered_pixels() -> anyhow::Result
     let router = TestRouter::start().await?;
     let receiver = router.client().await?;
     let (sub, frames) = collect_frames(&receiver).await?;
-    // Let the subscription reach the router before the agent's first frame.
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // The subscription reaches the router before the agent's first frame.
+    wait_for_subscriber(&router, "cams/probe/probe").await?;
 
     let summary = run_agent(agent_args(
         &router,
@@ -120,7 +120,7 @@ async fn jpeg_frames_are_within_tolerance() -> anyhow::Result<()> {
     let router = TestRouter::start().await?;
     let receiver = router.client().await?;
     let (sub, frames) = collect_frames(&receiver).await?;
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    wait_for_subscriber(&router, "cams/probe/probe").await?;
     let summary = run_agent(agent_args(
         &router,
         &[

@@ -14,7 +14,8 @@ use mvsa_proto::Frame;
 use mvsa_sim::generate::{GenerateConfig, generate};
 use mvsa_sim::{World, WorldParams};
 use mvsa_tests::{
-    STEP_TIMEOUT, TestRouter, close_session, collect_frames, eventually, init_tracing, within,
+    STEP_TIMEOUT, TestRouter, close_session, collect_frames, eventually, init_tracing,
+    wait_for_subscriber, within,
 };
 
 fn make_dataset(dir: &Path) -> Dataset {
@@ -55,7 +56,8 @@ async fn replay(
 ) -> anyhow::Result<(mvsa_edge_agent::Snapshot, Vec<Frame>)> {
     let receiver = router.client().await?;
     let (sub, frames) = collect_frames(&receiver).await?;
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // The agent's first frames must find the subscription at the router already.
+    wait_for_subscriber(router, "cams/front/probe").await?;
     let config = Config::from_args(&args)?;
     let summary = within(
         Duration::from_secs(60),

@@ -224,6 +224,30 @@ pub async fn collect_frames(session: &Session) -> Result<(Subscriber<()>, Arc<Mu
     Ok((sub, collected))
 }
 
+/// Waits until a subscriber on `key` is known to `router`: a probe publisher on `key`, in a
+/// session of its own, reports a match only once the subscriber's declaration has been routed,
+/// so a publisher that connects afterwards reaches it from its first sample (a fixed sleep does
+/// not guarantee that on a loaded machine).
+pub async fn wait_for_subscriber(router: &TestRouter, key: &str) -> Result<()> {
+    let session = router.client().await?;
+    let probe = try_within(STEP_TIMEOUT, "declaring a probe publisher", async {
+        session.declare_publisher(key.to_owned()).await
+    })
+    .await?;
+    eventually_async(STEP_TIMEOUT, &format!("a subscriber matching {key}"), || async {
+        match probe.matching_status().await {
+            Ok(status) if status.matching() => Some(()),
+            _ => None,
+        }
+    })
+    .await?;
+    try_within(STEP_TIMEOUT, "undeclaring the probe publisher", async {
+        probe.undeclare().await
+    })
+    .await?;
+    close_session(session).await
+}
+
 /// Closes a session under the step timeout.
 pub async fn close_session(session: Session) -> Result<()> {
     try_within(STEP_TIMEOUT, "closing a zenoh session", async {

@@ -25,20 +25,42 @@ pub fn forward_run(
     window: usize,
 ) -> RunOut {
     let len = frames.first().map(|f| f.dims()[0]).unwrap_or(0);
+    forward_runs(net, frames, len, mask, window)
+}
+
+/// Several runs of `len` frames each, concatenated along the batch axis: `frames[n]` is
+/// `[R * len, C, H, W]` (run r's frames at rows `r*len..(r+1)*len`), `mask` is
+/// `[R * (len - window + 1), views]` in the same run order. One forward pass for all runs, so
+/// every batch norm sees the samples of all R places of the training set at once: normalising
+/// over one run's near-identical consecutive frames would remove the very signal the
+/// classifiers need (and make the running statistics the evaluation uses meaningless).
+pub fn forward_runs(
+    net: &MvsaNet,
+    frames: Vec<Tensor<4>>,
+    len: usize,
+    mask: Tensor<2>,
+    window: usize,
+) -> RunOut {
+    let total = frames.first().map(|f| f.dims()[0]).unwrap_or(0);
+    let runs = if len == 0 { 0 } else { total / len };
     let samples = (len + 1).saturating_sub(window);
+    // Rows `offset..offset + samples` of every run, concatenated in run order.
+    let pick = |t: &Tensor<4>, offset: usize| -> Tensor<4> {
+        let parts: Vec<Tensor<4>> = (0..runs)
+            .map(|r| t.clone().narrow(0, r * len + offset, samples))
+            .collect();
+        if parts.len() == 1 {
+            parts.into_iter().next().unwrap_or_else(|| t.clone())
+        } else {
+            Tensor::cat(parts, 0)
+        }
+    };
     let encodings = net.action.encode(frames.clone());
     let windows: Vec<Vec<Tensor<4>>> = encodings
-        .into_iter()
-        .map(|e| {
-            (0..window)
-                .map(|k| e.clone().narrow(0, k, samples))
-                .collect()
-        })
+        .iter()
+        .map(|e| (0..window).map(|k| pick(e, k)).collect())
         .collect();
-    let latest: Vec<Tensor<4>> = frames
-        .into_iter()
-        .map(|f| f.narrow(0, window - 1, samples))
-        .collect();
+    let latest: Vec<Tensor<4>> = frames.iter().map(|f| pick(f, window - 1)).collect();
     let state = net.state.forward(latest, mask.clone());
     let action = net.action.head(windows, state.features.clone(), mask);
     RunOut { state, action }

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::Loaded;
 use crate::nets::{MvsaNet, NetConfig};
-use crate::run::{RunOut, forward_run, fused_nll, per_view_nll};
+use crate::run::{RunOut, forward_run, forward_runs, fused_nll, per_view_nll};
 
 /// Why training or evaluation failed.
 #[derive(Debug, thiserror::Error)]
@@ -33,7 +33,8 @@ pub enum TrainError {
 pub struct TrainConfig {
     /// Optimiser steps.
     pub steps: usize,
-    /// Contiguous runs per step (their losses are summed).
+    /// Contiguous runs per step, forwarded as one batch (the loss is the mean over all their
+    /// samples).
     pub runs_per_step: usize,
     /// Samples (action windows) per run; a run is `samples + window - 1` frames.
     pub samples_per_run: usize,
@@ -46,10 +47,10 @@ pub struct TrainConfig {
     pub seed: u64,
 }
 
-/// The default training configuration of the simulated domains, sized so that a full 5-fold
-/// evaluation of one domain fits the time this project had on a shared 2-core machine (see the
-/// README's "Default configuration").
-pub const DEFAULT_STEPS: usize = 40;
+/// The default training configuration of the simulated domains: 400 Adam steps, sized so that
+/// the full 5-fold evaluation of one domain fits the 2 hours on this 2-core machine (see
+/// the README's "Default configuration").
+pub const DEFAULT_STEPS: usize = 400;
 /// Four runs of three samples: twelve samples from four places of the training set per step
 /// (runs of consecutive frames are near duplicates, so more runs beat longer ones).
 pub const DEFAULT_RUNS_PER_STEP: usize = 4;
@@ -254,7 +255,10 @@ pub fn train(
     let mut losses = Vec::with_capacity(tc.steps);
     let mut samples = 0;
     for step in 0..tc.steps {
-        let mut total: Option<Tensor<1>> = None;
+        let views = cfg.views;
+        let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); views];
+        let mut mask_all = Vec::with_capacity(tc.runs_per_step * tc.samples_per_run * views);
+        let mut labels = Vec::with_capacity(tc.runs_per_step * tc.samples_per_run);
         for _ in 0..tc.runs_per_step {
             let (e, start) = runs[rng.below(runs.len())];
             let mut drop_rng = rng.clone();
@@ -270,7 +274,6 @@ pub fn train(
             );
             rng = drop_rng;
             let mut mask = inputs.mask;
-            let views = cfg.views;
             // Keep at least one view per sample: the first present one.
             for s in 0..inputs.samples {
                 let row = &mut mask[s * views..(s + 1) * views];
@@ -283,25 +286,19 @@ pub fn train(
                 }
             }
             samples += inputs.samples;
-            let mask = Tensor::from_data(TensorData::new(mask, [inputs.samples, views]), &device);
-            let out = forward_run(&net, inputs.frames, mask.clone(), window);
-            let loss = run_loss(
-                cfg,
-                data,
-                e,
-                start + window - 1,
-                inputs.samples,
-                out,
-                mask,
-                tc.aux_weight,
-                &device,
-            );
-            total = Some(match total {
-                Some(t) => t + loss,
-                None => loss,
-            });
+            mask_all.extend(mask);
+            labels.extend((0..inputs.samples).map(|s| (e, start + window - 1 + s)));
+            for (v, f) in inputs.frames.into_iter().enumerate() {
+                frames[v].push(f);
+            }
         }
-        let Some(loss) = total else { break };
+        if labels.is_empty() {
+            break;
+        }
+        let frames: Vec<Tensor<4>> = frames.into_iter().map(|f| Tensor::cat(f, 0)).collect();
+        let mask = Tensor::from_data(TensorData::new(mask_all, [labels.len(), views]), &device);
+        let out = forward_runs(&net, frames, len, mask.clone(), window);
+        let loss = run_loss(cfg, data, &labels, out, mask, tc.aux_weight, &device);
         let value = scalar(&loss)?;
         if !value.is_finite() {
             return Err(TrainError::Diverged { step, value });
@@ -335,24 +332,20 @@ fn scalar(t: &Tensor<1>) -> Result<f32, TrainError> {
         .ok_or_else(|| TrainError::Tensor("empty loss".into()))
 }
 
-#[allow(clippy::too_many_arguments)] // One call site; a struct would only rename the arguments.
+/// The training loss of one step: `labels[i]` = (episode, frame) of sample `i` of `out`.
 fn run_loss(
     cfg: &NetConfig,
     data: &Loaded,
-    episode: usize,
-    first: usize,
-    samples: usize,
+    labels: &[(usize, usize)],
     out: RunOut,
     mask: Tensor<2>,
     aux_weight: f32,
     device: &Device,
 ) -> Tensor<1> {
-    let ep = &data.episodes[episode];
-    let labels = first..first + samples;
     let action = targets(
         labels
-            .clone()
-            .map(|t| ep.action[t].unwrap_or(0) as i64)
+            .iter()
+            .map(|&(e, t)| data.episodes[e].action[t].unwrap_or(0) as i64)
             .collect(),
         device,
     );
@@ -368,9 +361,9 @@ fn run_loss(
     for (k, logits) in out.state.logits.into_iter().enumerate() {
         let y = targets(
             labels
-                .clone()
-                .map(|t| {
-                    ep.state[t]
+                .iter()
+                .map(|&(e, t)| {
+                    data.episodes[e].state[t]
                         .as_ref()
                         .and_then(|s| s.get(k))
                         .copied()

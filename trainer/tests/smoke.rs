@@ -285,3 +285,66 @@ fn patrol_masks_one_frame_per_robot() {
     assert_eq!(scores.state.len(), 3);
     assert!(scores.samples > 0);
 }
+
+/// Training learns: on a small clean dataset the trained network fits its training episodes
+/// far better than always answering the most frequent class. (Forwarding each run as its own
+/// batch once made every batch norm normalise over a run's near-identical frames, and the
+/// networks stayed at chance whatever the step count; this test fails in that case.)
+#[test]
+fn training_learns_beyond_the_majority_class() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_dataset(tmp.path(), 2);
+    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
+    let ds = Dataset::open(tmp.path()).unwrap();
+    let loaded = data::load(&ds, &spec, &s.views, &s.preprocessing).unwrap();
+    let tc = TrainConfig {
+        steps: 60,
+        view_dropout: 0.0,
+        ..TrainConfig::default()
+    };
+    let episodes = [0, 1];
+    let (net, stats) = train::train(&s.net, &loaded, &episodes, &tc, false).unwrap();
+    assert!(
+        stats.last_loss < 0.8 * stats.first_loss,
+        "loss {} -> {}",
+        stats.first_loss,
+        stats.last_loss
+    );
+    let valid = burn::module::Module::valid(&net);
+    let scores = train::evaluate(&valid, &s.net, &loaded, &episodes, None, 0).unwrap();
+    // The majority-class rate of each head over the same samples.
+    let window = spec.window;
+    let mut labels: Vec<(Vec<usize>, usize)> = Vec::new();
+    for &e in &episodes {
+        let ep = &loaded.episodes[e];
+        for t in window - 1..ep.len() {
+            if let (Some(state), Some(action)) = (&ep.state[t], ep.action[t]) {
+                labels.push((state.clone(), action));
+            }
+        }
+    }
+    assert_eq!(labels.len(), scores.samples);
+    let majority = |class_of: &dyn Fn(&(Vec<usize>, usize)) -> usize| {
+        let mut counts = BTreeMap::new();
+        for l in &labels {
+            *counts.entry(class_of(l)).or_insert(0usize) += 1;
+        }
+        counts.values().copied().max().unwrap_or(0) as f64 / labels.len() as f64
+    };
+    let mut report = Vec::new();
+    for (k, var) in spec.state.iter().enumerate() {
+        report.push((var.name.clone(), scores.state[k], majority(&|l| l.0[k])));
+    }
+    report.push(("action".into(), scores.action, majority(&|l| l.1)));
+    // Sixty steps on 92 samples: the locations and the action are learnt well above the
+    // majority class (measured 0.59 / 0.52 / 0.53 against 0.38 / 0.40 / 0.39; a network at
+    // chance scores about the majority rate or below); the blemish status, a few pixels at
+    // 100x60, is not learnt this fast and only must not fall below its majority rate.
+    for (name, acc, base) in &report {
+        let margin = if name == "status" { -0.05 } else { 0.08 };
+        assert!(
+            *acc >= base + margin,
+            "{name}: accuracy {acc:.3} against a majority class of {base:.3} ({report:?})"
+        );
+    }
+}
