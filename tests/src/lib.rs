@@ -234,12 +234,16 @@ pub async fn wait_for_subscriber(router: &TestRouter, key: &str) -> Result<()> {
         session.declare_publisher(key.to_owned()).await
     })
     .await?;
-    eventually_async(STEP_TIMEOUT, &format!("a subscriber matching {key}"), || async {
-        match probe.matching_status().await {
-            Ok(status) if status.matching() => Some(()),
-            _ => None,
-        }
-    })
+    eventually_async(
+        STEP_TIMEOUT,
+        &format!("a subscriber matching {key}"),
+        || async {
+            match probe.matching_status().await {
+                Ok(status) if status.matching() => Some(()),
+                _ => None,
+            }
+        },
+    )
     .await?;
     try_within(STEP_TIMEOUT, "undeclaring the probe publisher", async {
         probe.undeclare().await
