@@ -91,6 +91,10 @@ pub struct Args {
     /// Fraction of time an occluder passes each camera (sim source).
     #[arg(long)]
     pub occlusion_rate: Option<f64>,
+    /// Length of one simulated episode in seconds [default: the domain's, 40 onion sorting, 60
+    /// patrol]; agents of one world share it (sim source).
+    #[arg(long)]
+    pub episode_s: Option<f64>,
     /// Degradations of this camera, e.g. `noise@5s`, `dead@10s`, `drop:0.2@0s` (sim source; repeatable).
     #[arg(long = "degrade")]
     pub degrade: Vec<String>,

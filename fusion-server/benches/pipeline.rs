@@ -173,6 +173,10 @@ async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
     .await?;
     let frames = (seconds * fps).round() as u64;
     let (sub, live) = subscribe_live(&client, frames as usize).await?;
+    // Both subscriptions (the server's on the cameras, ours on the live steps) are routed
+    // before the first frame is captured, so a set missing below is the server's.
+    mvsa_tests::wait_for_subscriber(&router, "cams/probe/probe").await?;
+    mvsa_tests::wait_for_subscriber(&router, "mvsa/state_action/probe").await?;
     let mut agents = Vec::new();
     for cam in ["front", "side", "top"] {
         let mut args = mvsa_edge_agent::Args::sim_client(cam, router.endpoint())?;
@@ -226,8 +230,9 @@ async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
         })
         .unwrap_or_default();
     println!(
-        "live {fps} FPS x 3 cameras, {seconds:.0} s: frames captured {captured} ({} per camera), steps {steps} (complete {complete}), sync {}, intake drops {drops:?}, refused {}",
+        "live {fps} FPS x 3 cameras, {seconds:.0} s: frames captured {captured} ({} per camera), steps received live {steps} (complete {complete}), stored {}, sync {}, intake drops {drops:?}, refused {}",
         captured / 3,
+        status["steps_stored"],
         status["sync"],
         status["rejected"],
     );

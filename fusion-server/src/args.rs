@@ -59,6 +59,17 @@ pub struct Args {
     /// Re-encode all frames of each action window instead of caching encodings (benchmarks).
     #[arg(long)]
     pub recompute_window: bool,
+    /// Detector directory (`detector.onnx` + `detector.json`, from `mvsa-trainer detector`)
+    /// for domains with several experts (default: models/detectors/<domain> when it exists).
+    #[arg(long)]
+    pub detector: Option<PathBuf>,
+    /// The detector class the experts are.
+    #[arg(long, default_value = crate::experts::DEFAULT_EXPERT_CLASS)]
+    pub expert_class: String,
+    /// Tracker configuration, a JSON file of `mvsa_model::track::TrackingConfig` (thresholds,
+    /// per-view initial assignment); default: its defaults (experts assigned left to right).
+    #[arg(long)]
+    pub tracking: Option<PathBuf>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -131,6 +142,29 @@ impl Args {
         };
         if self.recompute_window {
             config.encoder_mode = EncoderMode::RecomputeWindow;
+        }
+        if config.spec.n_experts() > 1 {
+            let default = PathBuf::from("models/detectors").join(&config.spec.name);
+            let dir = match &self.detector {
+                Some(d) => Some(d.clone()),
+                None => default.join(crate::experts::CARD_FILE).is_file().then_some(default),
+            };
+            if let Some(dir) = dir {
+                let mut experts = crate::experts::ExpertsConfig::new(dir);
+                experts.class.clone_from(&self.expert_class);
+                if let Some(path) = &self.tracking {
+                    let text = std::fs::read_to_string(path)
+                        .with_context(|| format!("--tracking {}", path.display()))?;
+                    experts.tracking = serde_json::from_str(&text)
+                        .with_context(|| format!("--tracking {}", path.display()))?;
+                }
+                config.experts = Some(experts);
+            }
+        } else if self.detector.is_some() || self.tracking.is_some() {
+            return Err(anyhow!(
+                "--detector and --tracking are for domains with several experts; {} has one",
+                config.spec.name
+            ));
         }
         Ok(config)
     }

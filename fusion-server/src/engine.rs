@@ -64,7 +64,28 @@ impl std::fmt::Debug for Graph {
     }
 }
 
-/// The loaded model and its per-view history.
+/// One expert's action history: the last `window` sets, per model view its encoding (cached
+/// mode) or its input (recompute mode). A domain with several experts keeps one per expert,
+/// so each expert's action is recognised from its own masked frames.
+#[derive(Debug, Clone, Default)]
+pub struct ActionHistory(VecDeque<Vec<Option<Arc<[f32]>>>>);
+
+impl ActionHistory {
+    /// Forgets the history (e.g. after a gap in the stream longer than a window).
+    pub fn clear(&mut self) {
+        self.0.clear();
+    }
+
+    /// Records a set in which the expert was seen by no view: its window restarts.
+    pub fn push_absent(&mut self, views: usize, window: usize) {
+        if self.0.len() == window {
+            self.0.pop_front();
+        }
+        self.0.push_back(vec![None; views]);
+    }
+}
+
+/// The loaded model and the history of its first (or only) expert.
 #[derive(Debug)]
 pub struct Engine {
     manifest: Manifest,
@@ -81,8 +102,8 @@ pub struct Engine {
     /// State variable names and class counts, spec order.
     heads: Vec<(String, usize)>,
     action_classes: usize,
-    /// The last `window` sets: per model view, its encoding (cached) or its input (recompute).
-    history: VecDeque<Vec<Option<Arc<[f32]>>>>,
+    /// The history [`Engine::step`] uses.
+    history: ActionHistory,
     mode: EncoderMode,
     zeros_frame: Vec<f32>,
     zeros_features: Vec<f32>,
@@ -173,7 +194,7 @@ impl Engine {
             zeros_frame: vec![0.0; frame_len],
             zeros_features: vec![0.0; feature_len],
             window_buf: vec![Vec::with_capacity(window * encoding_len); views.len()],
-            history: VecDeque::with_capacity(window),
+            history: ActionHistory(VecDeque::with_capacity(window)),
             manifest,
             state,
             encoder,
@@ -212,6 +233,18 @@ impl Engine {
     /// Runs the networks on one synchronized set: `frames[v]` is model view `v`'s
     /// preprocessed frame, `None` when the view is absent.
     pub fn step(&mut self, frames: &[Option<Input>]) -> Result<Inference, EngineError> {
+        let mut history = std::mem::take(&mut self.history);
+        let result = self.step_with(&mut history, frames);
+        self.history = history;
+        result
+    }
+
+    /// [`Engine::step`] with the action history of one expert, kept by the caller.
+    pub fn step_with(
+        &mut self,
+        history: &mut ActionHistory,
+        frames: &[Option<Input>],
+    ) -> Result<Inference, EngineError> {
         let n = self.views.len();
         if frames.len() != n {
             return Err(EngineError::Run {
@@ -276,23 +309,20 @@ impl Engine {
             EncoderMode::Cached => self.encode(frames)?,
             EncoderMode::RecomputeWindow => frames.to_vec(),
         };
-        if self.history.len() == self.manifest.window {
-            self.history.pop_front();
+        let history = &mut history.0;
+        if history.len() == self.manifest.window {
+            history.pop_front();
         }
-        self.history.push_back(slot);
+        history.push_back(slot);
         if self.mode == EncoderMode::RecomputeWindow {
             // Re-encode every frame of the window, as a server without the cache would.
-            let inputs = self.history.clone();
-            let mut encoded = VecDeque::with_capacity(inputs.len());
-            for set in &inputs {
+            let mut encoded = VecDeque::with_capacity(history.len());
+            for set in history.iter() {
                 encoded.push_back(self.encode(set)?);
             }
             return self.finish(states, state_weights, &features, &present, &encoded);
         }
-        let history = std::mem::take(&mut self.history);
-        let result = self.finish(states, state_weights, &features, &present, &history);
-        self.history = history;
-        result
+        self.finish(states, state_weights, &features, &present, history)
     }
 
     fn encode(&mut self, frames: &[Option<Input>]) -> Result<Vec<Option<Arc<[f32]>>>, EngineError> {

@@ -3,6 +3,7 @@
 //!
 //! - [`intake`]: bounded per-camera queues, wire and image decode, validation.
 //! - [`sync`]: approximate-time synchronization with a maximum wait.
+//! - [`experts`]: detector, trackers and per-expert masking for domains with several experts.
 //! - [`engine`]: the state graph, the cached action encoder, the temporal head, the decision.
 //! - [`store`]: the durable step store.
 //! - [`query`]: `mvsa/trajectory` parameters and formats.
@@ -13,6 +14,7 @@
 pub mod args;
 pub mod client;
 pub mod engine;
+pub mod experts;
 pub mod intake;
 pub mod metrics;
 pub mod query;

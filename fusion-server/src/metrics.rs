@@ -107,6 +107,10 @@ pub struct Metrics {
     pub rejected: Mutex<BTreeMap<(String, &'static str), u64>>,
     pub steps: AtomicU64,
     pub step_errors: AtomicU64,
+    /// Frames the detector failed on (multi-expert domains); their experts count as unseen.
+    pub detector_errors: AtomicU64,
+    /// Per expert (domain order): steps in which no view found the expert (stored `unknown`).
+    pub experts_unseen: Mutex<BTreeMap<String, u64>>,
     pub store_errors: AtomicU64,
     pub publish_errors: AtomicU64,
     /// (key, result) -> count.
@@ -127,6 +131,8 @@ impl Metrics {
             rejected: Mutex::new(BTreeMap::new()),
             steps: AtomicU64::new(0),
             step_errors: AtomicU64::new(0),
+            detector_errors: AtomicU64::new(0),
+            experts_unseen: Mutex::new(BTreeMap::new()),
             store_errors: AtomicU64::new(0),
             publish_errors: AtomicU64::new(0),
             queries: Mutex::new(BTreeMap::new()),
@@ -257,6 +263,22 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "Sets that failed in inference.",
         vec![(String::new(), m.step_errors.load(Ordering::Relaxed))],
     );
+    counter(
+        "mvsa_detector_errors_total",
+        "Frames the detector failed on; their experts count as not found.",
+        vec![(String::new(), m.detector_errors.load(Ordering::Relaxed))],
+    );
+    let unseen = m.experts_unseen.lock().map(|u| u.clone()).unwrap_or_default();
+    if !unseen.is_empty() {
+        counter(
+            "mvsa_expert_unseen_steps_total",
+            "Steps in which no view found the expert (every label unknown).",
+            unseen
+                .into_iter()
+                .map(|(e, n)| (format!("{{expert=\"{e}\"}}"), n))
+                .collect(),
+        );
+    }
     counter(
         "mvsa_store_errors_total",
         "Steps the store failed to write.",

@@ -28,7 +28,8 @@ use zenoh::qos::{CongestionControl, Priority};
 use zenoh::query::Query;
 use zenoh::sample::SampleKind;
 
-use crate::engine::{EncoderMode, Engine, Inference, Input};
+use crate::engine::{ActionHistory, EncoderMode, Engine, Inference, Input};
+use crate::experts::{ExpertSplitter, ExpertsConfig};
 use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
@@ -51,6 +52,8 @@ pub struct Config {
     pub ort_dylib: Option<PathBuf>,
     pub session: SessionOptions,
     pub encoder_mode: EncoderMode,
+    /// The detector stage; required by domains with several experts, unused otherwise.
+    pub experts: Option<ExpertsConfig>,
     pub zenoh: zenoh::Config,
 }
 
@@ -70,6 +73,7 @@ impl Config {
             ort_dylib: None,
             session: SessionOptions::default(),
             encoder_mode: EncoderMode::Cached,
+            experts: None,
             zenoh,
         }
     }
@@ -92,14 +96,17 @@ struct CameraState {
     last_seq: Option<u64>,
 }
 
+/// One camera's frame, ready for inference: per expert (domain order) its preprocessed frame,
+/// `None` where the detector did not find that expert (single-expert domains: always `Some`).
 #[derive(Debug)]
 struct Prepared {
-    input: Input,
+    inputs: Vec<Option<Input>>,
 }
 
 struct Shared {
     spec: DomainSpec,
-    expert: ExpertId,
+    /// The domain's experts, in its order.
+    experts: Vec<ExpertId>,
     cameras: Vec<CameraId>,
     views: Vec<String>,
     prefix: CamPrefix,
@@ -177,7 +184,7 @@ pub struct Server {
 impl std::fmt::Debug for Server {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Server")
-            .field("expert", &self.shared.expert)
+            .field("experts", &self.shared.experts)
             .finish()
     }
 }
@@ -186,16 +193,27 @@ impl Server {
     /// Loads and checks the model, opens the store, connects to Zenoh and starts serving.
     pub async fn start(config: Config) -> Result<Self> {
         let spec = config.spec.clone();
-        if spec.n_experts() > 1 {
+        let multi = spec.n_experts() > 1;
+        if multi && config.experts.is_none() {
             return Err(anyhow!(
-                "domain {} has {} experts ({}): one masked stream per expert needs the detector stage, which this server does not have yet",
+                "domain {} has {} experts ({}): one masked stream per expert needs a detector; give --detector DIR (a directory written by `mvsa-trainer detector`)",
                 spec.name,
                 spec.n_experts(),
                 spec.experts.names.join(", ")
             ));
         }
-        let expert = ExpertId::new(spec.experts.names.first().cloned().unwrap_or_default())
-            .map_err(|e| anyhow!("domain {}: expert name: {e}", spec.name))?;
+        let experts: Vec<ExpertId> = spec
+            .experts
+            .names
+            .iter()
+            .map(|n| {
+                ExpertId::new(n.clone())
+                    .map_err(|e| anyhow!("domain {}: expert name {n:?}: {e}", spec.name))
+            })
+            .collect::<Result<_>>()?;
+        if experts.is_empty() {
+            return Err(anyhow!("domain {} names no expert", spec.name));
+        }
         let env = runtime::environment(config.ort_dylib.as_deref())?;
         let engine = Engine::load(
             &config.models,
@@ -220,6 +238,13 @@ impl Server {
             })
             .collect::<Result<_>>()?;
         let preprocessing = engine.manifest().preprocessing.clone();
+        let splitter = match (&config.experts, multi) {
+            (Some(experts), true) => Some(
+                ExpertSplitter::open(experts, &spec, &views, env, config.session)
+                    .with_context(|| format!("detector {}", experts.detector.display()))?,
+            ),
+            _ => None,
+        };
         let mut store_config = StoreConfig::new(config.data_dir.clone());
         store_config.durability = config.durability;
         let store = StepStore::open(store_config)
@@ -238,7 +263,7 @@ impl Server {
             .map(|c| Validator::new(c.as_str(), &preprocessing, config.max_clock_skew_ns))
             .collect();
         let shared = Arc::new(Shared {
-            expert: expert.clone(),
+            experts: experts.clone(),
             views: views.clone(),
             prefix: config.cams_prefix.clone(),
             model_id: engine.manifest().model_id.clone(),
@@ -262,26 +287,31 @@ impl Server {
         let session = zenoh::open(config.zenoh.clone())
             .await
             .map_err(|e| anyhow!("zenoh: {e}"))?;
-        let live = session
-            .declare_publisher(keys::state_action(&expert))
-            .encoding(Encoding::APPLICATION_JSON)
-            .congestion_control(CongestionControl::Block)
-            .priority(Priority::DataHigh)
-            .await
-            .map_err(|e| anyhow!("zenoh: {e}"))?;
+        let mut lives = Vec::with_capacity(experts.len());
+        for expert in &experts {
+            lives.push(
+                session
+                    .declare_publisher(keys::state_action(expert))
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .congestion_control(CongestionControl::Block)
+                    .priority(Priority::DataHigh)
+                    .await
+                    .map_err(|e| anyhow!("zenoh: {e}"))?,
+            );
+        }
 
         let mut threads = Vec::new();
         let s = shared.clone();
         threads.push(
             std::thread::Builder::new()
                 .name("mvsa-decode".into())
-                .spawn(move || decode_loop(&s))?,
+                .spawn(move || decode_loop(&s, splitter))?,
         );
         let s = shared.clone();
         threads.push(
             std::thread::Builder::new()
                 .name("mvsa-infer".into())
-                .spawn(move || infer_loop(&s, engine, live))?,
+                .spawn(move || infer_loop(&s, engine, lives))?,
         );
 
         let s = shared.clone();
@@ -300,12 +330,19 @@ impl Server {
             .map_err(|e| anyhow!("zenoh: {e}"))?;
 
         let mut tasks = Vec::new();
-        let mut trajectory_keys = vec![keys::TRAJECTORY.to_owned(), keys::trajectory(&expert)];
-        trajectory_keys.dedup();
-        for key in trajectory_keys {
+        // One expert: `mvsa/trajectory` and `mvsa/trajectory/<expert>` serve it. Several:
+        // each expert's own key, and `mvsa/trajectory` answers with an error naming them.
+        let mut trajectory_keys: Vec<(String, Option<usize>)> = experts
+            .iter()
+            .enumerate()
+            .map(|(k, e)| (keys::trajectory(e), Some(k)))
+            .collect();
+        trajectory_keys.push((keys::TRAJECTORY.to_owned(), (!multi).then_some(0)));
+        for (key, expert) in trajectory_keys {
             tasks.push(
-                serve(&session, key.clone(), shared.clone(), move |s, q| {
-                    answer_trajectory(s, q, &key)
+                serve(&session, key.clone(), shared.clone(), move |s, q| match expert {
+                    Some(k) => answer_trajectory(s, q, &key, k),
+                    None => refuse_ambiguous(s, q, &key),
                 })
                 .await?,
             );
@@ -331,7 +368,7 @@ impl Server {
         );
         tracing::info!(
             domain = %shared.spec.name,
-            expert = %expert.as_str(),
+            experts = ?experts.iter().map(ExpertId::as_str).collect::<Vec<_>>(),
             model = %shared.model_id,
             cameras = ?shared.cameras.iter().map(CameraId::as_str).collect::<Vec<_>>(),
             stored = recovery.steps,
@@ -346,9 +383,9 @@ impl Server {
         })
     }
 
-    /// Steps stored so far for the server's expert.
+    /// Steps stored so far, all experts together.
     pub fn stored(&self) -> u64 {
-        lock(&self.shared.store).len(self.shared.expert.as_str())
+        total_stored(&self.shared)
     }
 
     /// Stops intake, lets the threads finish, syncs the store and closes the session.
@@ -374,11 +411,8 @@ impl Server {
         })
         .await
         .map_err(|e| anyhow!("joining the server threads: {e}"))?;
-        let stored = {
-            let mut store = lock(&shared.store);
-            store.flush()?;
-            store.len(shared.expert.as_str())
-        };
+        lock(&shared.store).flush()?;
+        let stored = total_stored(&shared);
         session.close().await.map_err(|e| anyhow!("zenoh: {e}"))?;
         let rejected = shared.metrics.rejected_by_cause();
         Ok(Summary {
@@ -388,6 +422,11 @@ impl Server {
             rejected,
         })
     }
+}
+
+fn total_stored(s: &Shared) -> u64 {
+    let store = lock(&s.store);
+    s.experts.iter().map(|e| store.len(e.as_str())).sum()
 }
 
 async fn serve(
@@ -422,7 +461,31 @@ fn reply(s: &Shared, q: &Query, key: &str, body: Vec<u8>, encoding: &'static str
     }
 }
 
-fn answer_trajectory(s: &Shared, q: Query, key: &str) {
+/// `mvsa/trajectory` on a domain with several experts: which one is meant is not said.
+fn refuse_ambiguous(s: &Shared, q: Query, key: &str) {
+    s.metrics.query(key, "ambiguous_expert");
+    let keys: Vec<String> = s.experts.iter().map(keys::trajectory).collect();
+    let body = serde_json::json!({
+        "error": format!(
+            "domain {} has {} experts; query one of {}",
+            s.spec.name,
+            s.experts.len(),
+            keys.join(", ")
+        ),
+        "cause": "ambiguous_expert",
+        "experts": s.experts.iter().map(ExpertId::as_str).collect::<Vec<_>>(),
+        "keys": keys,
+    });
+    let _ = q
+        .reply_err(body.to_string())
+        .encoding(Encoding::APPLICATION_JSON)
+        .wait();
+}
+
+fn answer_trajectory(s: &Shared, q: Query, key: &str, expert: usize) {
+    let Some(expert) = s.experts.get(expert) else {
+        return;
+    };
     let parsed = match query::parse(q.parameters().as_str()) {
         Ok(p) => p,
         Err(e) => {
@@ -437,7 +500,7 @@ fn answer_trajectory(s: &Shared, q: Query, key: &str) {
             return;
         }
     };
-    let plan = lock(&s.store).plan(s.expert.as_str(), parsed.range);
+    let plan = lock(&s.store).plan(expert.as_str(), parsed.range);
     let page = match plan.read() {
         Ok(page) => page,
         Err(e) => {
@@ -453,7 +516,7 @@ fn answer_trajectory(s: &Shared, q: Query, key: &str) {
     };
     let page = TrajectoryPage {
         domain: s.spec.name.clone(),
-        expert: Some(s.expert.clone()),
+        expert: Some(expert.clone()),
         steps: page.steps,
         truncated: page.truncated,
     };
@@ -542,7 +605,7 @@ fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
     s.sync_ready.notify_one();
 }
 
-fn decode_loop(s: &Shared) {
+fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
     let frame_len = s.preprocessing.frame_len();
     loop {
         let next = {
@@ -566,11 +629,26 @@ fn decode_loop(s: &Shared) {
         let checked = lock(&s.validators)[index].check(&key, &raw.bytes, raw.received_ns);
         let prepared = checked.and_then(|frame| {
             let pixels = decode_pixels(&frame)?;
-            let mut input = vec![0.0f32; frame_len];
-            s.preprocessing.apply(&pixels, &mut input);
-            Ok((frame.capture_ns, frame.seq, input))
+            let inputs = match splitter.as_mut() {
+                Some(splitter) => {
+                    let (inputs, error) = splitter.split(index, &pixels, &s.preprocessing);
+                    if let Some(e) = error {
+                        s.metrics.detector_errors.fetch_add(1, Ordering::Relaxed);
+                        if let Some(suppressed) = s.log.check("detector") {
+                            tracing::error!(suppressed, camera, "detector failed: {e}");
+                        }
+                    }
+                    inputs
+                }
+                None => {
+                    let mut input = vec![0.0f32; frame_len];
+                    s.preprocessing.apply(&pixels, &mut input);
+                    vec![Some(Input::from(input))]
+                }
+            };
+            Ok((frame.capture_ns, frame.seq, inputs))
         });
-        let (capture_ns, seq, input) = match prepared {
+        let (capture_ns, seq, inputs) = match prepared {
             Ok(p) => p,
             Err(r) => {
                 s.reject(camera, &r);
@@ -581,9 +659,7 @@ fn decode_loop(s: &Shared) {
             index,
             capture_ns,
             unix_now_ns(),
-            Prepared {
-                input: Arc::from(input),
-            },
+            Prepared { inputs },
         );
         match pushed {
             Ok(()) => {
@@ -615,8 +691,9 @@ fn decode_loop(s: &Shared) {
     }
 }
 
-fn infer_loop(s: &Shared, mut engine: Engine, live: zenoh::pubsub::Publisher<'static>) {
+fn infer_loop(s: &Shared, mut engine: Engine, lives: Vec<zenoh::pubsub::Publisher<'static>>) {
     let period_ns = s.spec.frame_period_ns();
+    let mut histories = vec![ActionHistory::default(); s.experts.len()];
     let mut last_set_ns: Option<u64> = None;
     loop {
         let set = {
@@ -638,48 +715,69 @@ fn infer_loop(s: &Shared, mut engine: Engine, live: zenoh::pubsub::Publisher<'st
         if let Some(last) = last_set_ns
             && set.time_ns.saturating_sub(last) > period_ns * (engine.manifest().window as u64 + 1)
         {
-            engine.reset_history();
+            histories.iter_mut().for_each(ActionHistory::clear);
         }
         last_set_ns = Some(set.time_ns);
-        process_set(s, &mut engine, &live, set);
+        for (k, (history, live)) in histories.iter_mut().zip(&lives).enumerate() {
+            process_set(s, &mut engine, history, k, live, &set);
+        }
     }
 }
 
+/// Recognises expert `k`'s step in one synchronized set, stores it, then publishes it.
 fn process_set(
     s: &Shared,
     engine: &mut Engine,
+    history: &mut ActionHistory,
+    k: usize,
     live: &zenoh::pubsub::Publisher<'_>,
-    set: SyncSet<Prepared>,
+    set: &SyncSet<Prepared>,
 ) {
     let started = Instant::now();
     let inputs: Vec<Option<Input>> = set
         .frames
         .iter()
-        .map(|f| f.as_ref().map(|(_, p)| p.input.clone()))
+        .map(|f| f.as_ref().and_then(|(_, p)| p.inputs.get(k).cloned().flatten()))
         .collect();
-    let inference = match engine.step(&inputs) {
-        Ok(i) => i,
-        Err(e) => {
-            s.metrics.step_errors.fetch_add(1, Ordering::Relaxed);
-            if let Some(suppressed) = s.log.check("inference") {
-                tracing::error!(suppressed, "inference failed, set skipped: {e}");
+    // An expert no view found: every label unknown, as in the paper, and its action window
+    // restarts. (Single-expert domains always have their present views' frames.)
+    let inference = if inputs.iter().all(Option::is_none) {
+        history.push_absent(inputs.len(), engine.manifest().window);
+        let mut unseen = lock(&s.metrics.experts_unseen);
+        *unseen.entry(s.experts[k].as_str().to_owned()).or_default() += 1;
+        None
+    } else {
+        match engine.step_with(history, &inputs) {
+            Ok(i) => Some(i),
+            Err(e) => {
+                s.metrics.step_errors.fetch_add(1, Ordering::Relaxed);
+                if let Some(suppressed) = s.log.check("inference") {
+                    tracing::error!(suppressed, "inference failed, set skipped: {e}");
+                }
+                return;
             }
-            return;
         }
     };
     crate::metrics::Metrics::observe(&s.metrics.inference, started.elapsed().as_secs_f64());
+    // A view contributes to an expert's step when it delivered a frame in which it was seen.
     let captures: Vec<Option<u64>> = set
         .frames
         .iter()
-        .map(|f| f.as_ref().map(|(c, _)| *c))
+        .zip(&inputs)
+        .map(|(f, input)| match (f, input) {
+            (Some((capture, _)), Some(_)) => Some(*capture),
+            _ => None,
+        })
         .collect();
+    let expert = &s.experts[k];
     let mut store = lock(&s.store);
     let step = build_step(
         s,
-        store.next_seq(s.expert.as_str()),
-        &set,
+        expert,
+        store.next_seq(expert.as_str()),
+        set,
         &captures,
-        &inference,
+        inference.as_ref(),
     );
     if let Err(e) = store.append(&step) {
         drop(store);
@@ -732,21 +830,36 @@ fn prediction(name: &str, classes: &[String], fused: Option<&Fused>) -> Predicti
     }
 }
 
+/// `inference` is `None` for an expert no view found: every label `unknown`.
 fn build_step(
     s: &Shared,
+    expert: &ExpertId,
     seq: u64,
     set: &SyncSet<Prepared>,
     captures: &[Option<u64>],
-    inference: &Inference,
+    inference: Option<&Inference>,
 ) -> Step {
     let states = s
         .spec
         .state
         .iter()
-        .zip(&inference.states)
-        .map(|(var, f)| prediction(&var.name, &var.classes, Some(f)))
+        .enumerate()
+        .map(|(i, var)| {
+            prediction(
+                &var.name,
+                &var.classes,
+                inference.and_then(|inf| inf.states.get(i)),
+            )
+        })
         .collect();
-    let action = prediction("action", &s.spec.action.classes, inference.action.as_ref());
+    let action = prediction(
+        "action",
+        &s.spec.action.classes,
+        inference.and_then(|i| i.action.as_ref()),
+    );
+    let weight = |w: fn(&Inference) -> &Vec<f32>, i: usize| {
+        inference.and_then(|inf| w(inf).get(i).copied()).unwrap_or(0.0)
+    };
     let views = s
         .spec
         .views
@@ -755,8 +868,8 @@ fn build_step(
             Some(i) => ViewContribution {
                 view: v.name.clone(),
                 present: captures[i].is_some(),
-                state_weight: inference.state_weights[i],
-                action_weight: inference.action_weights[i],
+                state_weight: weight(|inf| &inf.state_weights, i),
+                action_weight: weight(|inf| &inf.action_weights, i),
                 capture_ns: captures[i],
             },
             None => ViewContribution {
@@ -769,7 +882,7 @@ fn build_step(
         })
         .collect();
     Step {
-        expert: s.expert.clone(),
+        expert: expert.clone(),
         seq,
         time_ns: set.time_ns,
         span_ns: set.span_ns,
@@ -793,6 +906,17 @@ struct CameraStatus {
     intake_dropped: u64,
 }
 
+#[derive(Debug, Serialize)]
+struct ExpertStatus {
+    expert: String,
+    stored: u64,
+    last_seq: Option<u64>,
+    last_time_ns: Option<u64>,
+    /// Steps since start in which no view found this expert (multi-expert domains).
+    unseen_since_start: u64,
+}
+
+/// All experts together.
 #[derive(Debug, Serialize)]
 struct StepsStatus {
     stored: u64,
@@ -823,7 +947,7 @@ struct ModelStatus {
 #[derive(Debug, Serialize)]
 struct Status {
     domain: String,
-    expert: String,
+    experts: Vec<ExpertStatus>,
     uptime_s: f64,
     cameras: Vec<CameraStatus>,
     steps: StepsStatus,
@@ -836,19 +960,33 @@ fn status(s: &Shared) -> Status {
     let snap = s.snapshot();
     let states = lock(&s.camera_state).clone();
     let config = *lock(&s.sync).config();
-    let (stored, last_seq, last_time) = {
+    let unseen = lock(&s.metrics.experts_unseen).clone();
+    let experts: Vec<ExpertStatus> = {
         let store = lock(&s.store);
-        let last = store.last(s.expert.as_str());
-        (
-            store.len(s.expert.as_str()),
-            last.map(|l| l.seq),
-            last.map(|l| l.time_ns),
-        )
+        s.experts
+            .iter()
+            .map(|e| {
+                let last = store.last(e.as_str());
+                ExpertStatus {
+                    expert: e.as_str().to_owned(),
+                    stored: store.len(e.as_str()),
+                    last_seq: last.map(|l| l.seq),
+                    last_time_ns: last.map(|l| l.time_ns),
+                    unseen_since_start: unseen.get(e.as_str()).copied().unwrap_or(0),
+                }
+            })
+            .collect()
     };
+    let stored = experts.iter().map(|e| e.stored).sum();
+    let last = experts.iter().max_by_key(|e| e.last_time_ns);
+    let (last_seq, last_time) = (
+        last.and_then(|e| e.last_seq),
+        last.and_then(|e| e.last_time_ns),
+    );
     let rejected = s.metrics.rejected_by_cause();
     Status {
         domain: s.spec.name.clone(),
-        expert: s.expert.as_str().to_owned(),
+        experts,
         uptime_s: s.started.elapsed().as_secs_f64(),
         cameras: s
             .cameras

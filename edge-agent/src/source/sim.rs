@@ -27,6 +27,7 @@ impl SimConfig {
             width: args.width,
             height: args.height,
             occlusion_rate: args.occlusion_rate,
+            episode_s: args.episode_s,
             ..WorldParams::default()
         };
         for spec in &args.degrade {

@@ -37,8 +37,16 @@ pub fn spec() -> DomainSpec {
     DomainSpec::builtin("onion_sorting").unwrap()
 }
 
+/// The episode length of the shipped model's training data (`scripts/reproduce-models.sh`):
+/// live accuracy is compared with the held-out figure on episodes of the same kind.
+pub const EPISODE_S: f64 = 20.0;
+
 pub fn world() -> World {
-    World::from_name("onion_sorting", SEED, WorldParams::default()).unwrap()
+    let params = WorldParams {
+        episode_s: Some(EPISODE_S),
+        ..WorldParams::default()
+    };
+    World::from_name("onion_sorting", SEED, params).unwrap()
 }
 
 /// A running in-process sim edge agent.
@@ -54,6 +62,7 @@ impl Agent {
         args.zenoh = router.client_args();
         args.seed = SEED;
         args.epoch_ns = epoch_ns();
+        args.episode_s = Some(EPISODE_S);
         args.fps = Some(10.0);
         args.stats_interval_s = 0.0;
         // Lossless, as the training datasets are stored (the demo does the same).
