@@ -34,6 +34,59 @@ pub enum Command {
     Evaluate(EvaluateArgs),
     /// Export a checkpoint written by `train --checkpoint` to a model directory.
     Export(ExportArgs),
+    /// Train the object detector on the dataset's ground-truth boxes, export <out>/detector.onnx
+    /// (YOLOv8 layout), score mAP@0.5 per class on held-out episodes, write <out>/detector.json.
+    Detector(DetectorArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct DetectorArgs {
+    /// Built-in domain (onion_sorting, patrol) or a domain spec file.
+    #[arg(long)]
+    pub domain: String,
+    /// Dataset directory (as written by `mvsa-sim generate`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output directory (detector.onnx, detector.json).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Adam steps.
+    #[arg(long, default_value_t = crate::detector::train::DEFAULT_STEPS)]
+    pub steps: usize,
+    /// Images per step.
+    #[arg(long, default_value_t = crate::detector::train::DEFAULT_BATCH)]
+    pub batch: usize,
+    /// Peak learning rate (cosine decay to 5 % of it).
+    #[arg(long, default_value_t = crate::detector::train::DEFAULT_LEARNING_RATE)]
+    pub learning_rate: f64,
+    #[arg(long, default_value_t = 1e-4)]
+    pub weight_decay: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Hold out every K-th episode (1-based K-th, 2K-th, ...) for scoring; 0 holds out none.
+    #[arg(long, default_value_t = 5)]
+    pub holdout_every: usize,
+    /// Comma-separated classes in output order (default: the domain's built-in list).
+    #[arg(long, value_delimiter = ',')]
+    pub classes: Option<Vec<String>>,
+    /// Network input WIDTHxHEIGHT, multiples of 8 (default: the first camera's size rounded up).
+    #[arg(long, value_parser = parse_size)]
+    pub input: Option<[usize; 2]>,
+    /// Hide the progress bar even on a terminal.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn parse_size(s: &str) -> Result<[usize; 2], String> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("{s:?} is not WIDTHxHEIGHT"))?;
+    let num = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .map_err(|e| format!("{s:?} is not WIDTHxHEIGHT: {e}"))
+    };
+    Ok([num(w)?, num(h)?])
 }
 
 #[derive(Debug, clap::Args)]
@@ -187,7 +240,40 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train_command(&args),
         Command::Evaluate(args) => evaluate_command(&args),
         Command::Export(args) => export_command(&args),
+        Command::Detector(args) => detector_command(&args),
     }
+}
+
+fn detector_command(args: &DetectorArgs) -> anyhow::Result<()> {
+    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
+    let dataset = Dataset::open(&args.data)
+        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let cfg = crate::detector::DetectorRunConfig {
+        classes: args.classes.clone(),
+        input: args.input,
+        train: crate::detector::train::DetTrainConfig {
+            steps: args.steps,
+            batch: args.batch,
+            learning_rate: args.learning_rate,
+            weight_decay: args.weight_decay,
+            seed: args.seed,
+        },
+        holdout_every: args.holdout_every,
+        progress: !args.quiet,
+        command: command_line(),
+        dataset: describe(&args.data, &dataset),
+    };
+    let card = crate::detector::run(&spec, &dataset, &cfg, &args.out)?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "out": args.out.display().to_string(),
+            "classes": card.classes,
+            "metrics": card.metrics,
+            "train": card.training.stats,
+        }))?
+    );
+    Ok(())
 }
 
 fn export_command(args: &ExportArgs) -> anyhow::Result<()> {

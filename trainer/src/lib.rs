@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod cv;
 pub mod data;
+pub mod detector;
 pub mod export;
 pub mod nets;
 pub mod run;

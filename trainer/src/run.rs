@@ -42,7 +42,7 @@ pub fn forward_runs(
     window: usize,
 ) -> RunOut {
     let total = frames.first().map(|f| f.dims()[0]).unwrap_or(0);
-    let runs = if len == 0 { 0 } else { total / len };
+    let runs = total.checked_div(len).unwrap_or(0);
     let samples = (len + 1).saturating_sub(window);
     // Rows `offset..offset + samples` of every run, concatenated in run order.
     let pick = |t: &Tensor<4>, offset: usize| -> Tensor<4> {

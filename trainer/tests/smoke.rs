@@ -314,7 +314,9 @@ fn training_learns_beyond_the_majority_class() {
     let scores = train::evaluate(&valid, &s.net, &loaded, &episodes, None, 0).unwrap();
     // The majority-class rate of each head over the same samples.
     let window = spec.window;
-    let mut labels: Vec<(Vec<usize>, usize)> = Vec::new();
+    // (state classes, action class) of every scored sample.
+    type Labels = (Vec<usize>, usize);
+    let mut labels: Vec<Labels> = Vec::new();
     for &e in &episodes {
         let ep = &loaded.episodes[e];
         for t in window - 1..ep.len() {
@@ -324,7 +326,7 @@ fn training_learns_beyond_the_majority_class() {
         }
     }
     assert_eq!(labels.len(), scores.samples);
-    let majority = |class_of: &dyn Fn(&(Vec<usize>, usize)) -> usize| {
+    let majority = |class_of: &dyn Fn(&Labels) -> usize| {
         let mut counts = BTreeMap::new();
         for l in &labels {
             *counts.entry(class_of(l)).or_insert(0usize) += 1;
