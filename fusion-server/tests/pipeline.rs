@@ -168,6 +168,17 @@ async fn steps_flow_survive_a_lost_camera_and_a_server_restart() -> anyhow::Resu
     router.close().await
 }
 
+/// The episode `mvsa-trainer train` held out of the shipped model (`--holdout-every 5`: the
+/// fifth, `ep000004`) and the world its dataset was rendered from
+/// (`scripts/reproduce-models.sh`: seed 0, 20 s episodes, the default cameras and noise).
+const HELD_OUT_EPISODE: u64 = 4;
+const TRAINING_SEED: u64 = 0;
+
+/// The live pipeline scores what the trainer scored: the simulated cameras play the held-out
+/// episode itself (the renderer is a pure function of world, camera and time), live through
+/// the router and the server, and the accuracy of the stored steps over that episode is
+/// compared with the manifest's held-out figure (the same 196 windows, up to the cameras'
+/// capture phase and the synchronizer's choice of frames).
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<()> {
     init_tracing();
@@ -186,15 +197,36 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
         })
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let agents = agents(&router, &CAMERAS)?;
-    let seconds: u64 = std::env::var("MVSA_ACCURACY_SECONDS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(40);
+    mvsa_tests::wait_for_subscriber(&router, "cams/probe/probe").await?;
+    mvsa_tests::wait_for_subscriber(&router, "mvsa/state_action/sorter").await?;
+
+    let world = mvsa_sim::World::from_name(
+        "onion_sorting",
+        TRAINING_SEED,
+        mvsa_sim::WorldParams {
+            episode_s: Some(EPISODE_S),
+            ..mvsa_sim::WorldParams::default()
+        },
+    )?;
+    let period = world.spec().frame_period_ns();
+    let window = world.spec().window as u64;
+    let start = world.episode_start_ns(HELD_OUT_EPISODE) as u64;
+    let end = world.episode_start_ns(HELD_OUT_EPISODE + 1) as u64;
+    // World time `start` is 2 s from now: the cameras start in the episode before it.
+    let lead = 2_000_000_000;
+    let epoch = mvsa_fusion_server::server::unix_now_ns() + lead - start;
+    let agents: Vec<Agent> = CAMERAS
+        .iter()
+        .map(|c| Agent::start_world(&router, "onion_sorting", c, TRAINING_SEED, epoch))
+        .collect::<anyhow::Result<_>>()?;
+    let last_needed = epoch + end;
     eventually_async(
-        Duration::from_secs(seconds + 30),
-        "steps for the accuracy run",
-        || async { (stored(&client).await >= seconds * 10).then_some(()) },
+        Duration::from_secs((lead + end - start) / 1_000_000_000 + 30),
+        "steps past the end of the held-out episode",
+        || async {
+            let steps = all_steps(&client).await.ok()?;
+            (steps.last()?.time_ns + period >= last_needed).then_some(())
+        },
     )
     .await?;
     for a in agents {
@@ -205,31 +237,31 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
     drop(live);
     let live_steps = live_steps.lock().unwrap().clone();
     let steps = all_steps(&client).await?;
-    // Live publications are the stored steps.
-    assert!(
-        live_steps.len() * 10 >= steps.len() * 9,
-        "{} live of {}",
-        live_steps.len(),
-        steps.len()
-    );
-    for s in &live_steps {
-        assert_eq!(
-            &steps[s.seq as usize], s,
-            "live step {} is the stored one",
-            s.seq
-        );
+    // Every stored step was published live, in order, as stored.
+    assert_eq!(live_steps.len(), steps.len(), "live steps received");
+    for (live, stored) in live_steps.iter().zip(&steps) {
+        assert_eq!(live, stored, "live step {} is the stored one", live.seq);
     }
 
-    let world = world();
-    let tally = score(&world, &steps);
+    // The trainer scores the windows t = 4..200 of the episode: steps whose set time is in the
+    // episode, at least a window's length from its start.
+    let scored: Vec<Step> = steps
+        .iter()
+        .filter(|s| {
+            let t = s.time_ns.saturating_sub(epoch);
+            t + period / 2 >= start + (window - 1) * period && t < end
+        })
+        .cloned()
+        .collect();
+    let expected = ((end - start) / period - (window - 1)) as usize;
+    assert!(
+        scored.len() + 2 >= expected,
+        "{} of the episode's {expected} windows became steps",
+        scored.len()
+    );
+    let tally = score_at(&world, &scored, 0, epoch);
     let held = held_out()?;
-    // A 40 s live run is a small, strongly autocorrelated sample of one world: the CI bound
-    // is loose (15 points); `MVSA_ACCURACY_SECONDS=600` with `MVSA_ACCURACY_POINTS=2` checks
-    // the acceptance bound (see the crate README for the figures).
-    let points: f64 = std::env::var("MVSA_ACCURACY_POINTS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(15.0);
+    let points = 2.0;
     let mut report = Vec::new();
     let mut failed = Vec::new();
     for ((name, held), (correct, n)) in held.iter().zip(&tally) {
@@ -239,7 +271,7 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
             live * 100.0,
             held * 100.0
         );
-        if *n == 0 || ((live - held).abs() * 100.0 > points && live < *held) {
+        if *n == 0 || (live - held).abs() * 100.0 > points {
             failed.push(row.clone());
         }
         report.push(row);
@@ -247,7 +279,7 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
     println!("{}", report.join("\n"));
     assert!(
         failed.is_empty(),
-        "more than {points} points below held-out: {failed:?}\n{}",
+        "more than {points} points from held-out: {failed:?}\n{}",
         report.join("\n")
     );
     server.stop().await?;

@@ -58,10 +58,27 @@ pub struct Agent {
 
 impl Agent {
     pub fn start(router: &TestRouter, camera: &str) -> Result<Self> {
+        Self::start_in(router, "onion_sorting", camera)
+    }
+
+    /// An agent of `domain`'s simulated world (same seed, epoch and episode length).
+    pub fn start_in(router: &TestRouter, domain: &str, camera: &str) -> Result<Self> {
+        Self::start_world(router, domain, camera, SEED, epoch_ns())
+    }
+
+    /// An agent of the world `(domain, seed)` whose time zero is `epoch_ns`.
+    pub fn start_world(
+        router: &TestRouter,
+        domain: &str,
+        camera: &str,
+        seed: u64,
+        epoch_ns: u64,
+    ) -> Result<Self> {
         let mut args = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
+        args.domain = domain.to_owned();
         args.zenoh = router.client_args();
-        args.seed = SEED;
-        args.epoch_ns = epoch_ns();
+        args.seed = seed;
+        args.epoch_ns = epoch_ns;
         args.episode_s = Some(EPISODE_S);
         args.fps = Some(10.0);
         args.stats_interval_s = 0.0;
@@ -149,11 +166,21 @@ pub async fn all_steps(session: &zenoh::Session) -> Result<Vec<Step>> {
 /// Per state variable and the action: (correct, scored) against the simulator's truth.
 /// Steps before a full action window are not scored for the action, as in training.
 pub fn score(world: &World, steps: &[Step]) -> Vec<(u64, u64)> {
-    let spec = spec();
+    score_expert(world, steps, 0)
+}
+
+/// [`score`] for expert `k` of the world's domain (an `unknown` state counts wrong).
+pub fn score_expert(world: &World, steps: &[Step], k: usize) -> Vec<(u64, u64)> {
+    score_at(world, steps, k, epoch_ns())
+}
+
+/// [`score_expert`] for a world whose time zero is `epoch_ns`.
+pub fn score_at(world: &World, steps: &[Step], k: usize, epoch_ns: u64) -> Vec<(u64, u64)> {
+    let spec = world.spec().clone();
     let mut tally = vec![(0u64, 0u64); spec.state.len() + 1];
     for step in steps {
-        let truth = world.labels_at(step.time_ns.saturating_sub(epoch_ns()) as i64);
-        let expert = &truth.experts[0];
+        let truth = world.labels_at(step.time_ns.saturating_sub(epoch_ns) as i64);
+        let expert = &truth.experts[k];
         for (v, p) in step.states.iter().enumerate() {
             tally[v].1 += 1;
             tally[v].0 += u64::from(p.index == Some(expert.state[v] as u32));
@@ -169,8 +196,12 @@ pub fn score(world: &World, steps: &[Step]) -> Vec<(u64, u64)> {
 
 /// The held-out accuracy the trainer recorded in the model's manifest, per head.
 pub fn held_out() -> Result<Vec<(String, f64)>> {
-    let manifest = mvsa_model::manifest::Manifest::read(&models().join("manifest.json"))?;
-    let spec = spec();
+    held_out_in(&models(), &spec())
+}
+
+/// [`held_out`] of any model directory.
+pub fn held_out_in(models: &std::path::Path, spec: &DomainSpec) -> Result<Vec<(String, f64)>> {
+    let manifest = mvsa_model::manifest::Manifest::read(&models.join("manifest.json"))?;
     spec.state
         .iter()
         .map(|v| v.name.clone())
