@@ -37,6 +37,33 @@ pub enum Command {
     /// Train the object detector on the dataset's ground-truth boxes, export <out>/detector.onnx
     /// (YOLOv8 layout), score mAP@0.5 per class on held-out episodes, write <out>/detector.json.
     Detector(DetectorArgs),
+    /// Onion status from the detector by the paper's rules against the ground truth and beside
+    /// the classifier head's held-out accuracy; writes <out>/status_rules.json and .md.
+    OnionStatus(OnionStatusArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct OnionStatusArgs {
+    /// Onion-sorting dataset directory (as written by `mvsa-sim generate`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Detector directory (detector.onnx, detector.json).
+    #[arg(long)]
+    pub detector: PathBuf,
+    /// MVSA-Net model directory whose manifest holds the status head's `test/status`.
+    #[arg(long)]
+    pub models: PathBuf,
+    /// Report directory (status_rules.json, status_rules.md).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Comma-separated episode ids (default: the detector card's held-out episodes, else every
+    /// 5th).
+    #[arg(long, value_delimiter = ',')]
+    pub episodes: Option<Vec<String>>,
+    /// JSON `OnionStatusConfig` for the rules (default: the simulated cameras' conveyor ends;
+    /// class indices always come from the detector card).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -241,7 +268,51 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Evaluate(args) => evaluate_command(&args),
         Command::Export(args) => export_command(&args),
         Command::Detector(args) => detector_command(&args),
+        Command::OnionStatus(args) => onion_status_command(&args),
     }
+}
+
+fn onion_status_command(args: &OnionStatusArgs) -> anyhow::Result<()> {
+    let dataset = Dataset::open(&args.data)
+        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let (rules, rules_source) = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("--config: cannot read {}", path.display()))?;
+            let config = serde_json::from_str(&text).with_context(|| {
+                format!(
+                    "--config: not an onion status configuration: {}",
+                    path.display()
+                )
+            })?;
+            (Some(config), path.display().to_string())
+        }
+        None => (
+            None,
+            "built-in for the simulated cameras, mvsa_trainer::detector::status::sim_config".into(),
+        ),
+    };
+    let cfg = crate::detector::status::StatusRunConfig {
+        episodes: args.episodes.clone(),
+        rules,
+        rules_source,
+        command: command_line(),
+        dataset: describe(&args.data, &dataset),
+    };
+    let report =
+        crate::detector::status::run(&dataset, &args.detector, &args.models, &cfg, &args.out)?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "out": args.out.display().to_string(),
+            "episodes": report.episodes,
+            "steps": report.scored.steps,
+            "rules_accuracy": report.scored.accuracy(),
+            "head_accuracy": report.classifier.accuracy,
+            "same_steps": report.classifier.same_steps,
+        }))?
+    );
+    Ok(())
 }
 
 fn detector_command(args: &DetectorArgs) -> anyhow::Result<()> {

@@ -344,8 +344,28 @@ pub fn run(
     let text = serde_json::to_string_pretty(&report).map_err(|e| io_err(&json, e))?;
     std::fs::write(&json, text).map_err(|e| io_err(&json, e))?;
     let md = out.join("report.md");
-    std::fs::write(&md, markdown(&report)).map_err(|e| io_err(&md, e))?;
+    let text = markdown(&report) + &status_rules_section(out);
+    std::fs::write(&md, text).map_err(|e| io_err(&md, e))?;
     Ok(report)
+}
+
+/// The onion-status comparison `mvsa-trainer onion-status` wrote into `out`, as a report
+/// section; empty when there is none (a file that does not parse is left out with a warning).
+fn status_rules_section(out: &Path) -> String {
+    use crate::detector::status;
+    if !out.join(status::JSON_FILE).is_file() {
+        return String::new();
+    }
+    match status::read(out) {
+        Ok(r) => format!(
+            "\n## Onion status: detector rules against the classifier head\n\n{}",
+            r.summary_markdown()
+        ),
+        Err(e) => {
+            tracing::warn!(error = %e, "the onion-status comparison is left out of report.md");
+            String::new()
+        }
+    }
 }
 
 /// One `evaluate` run that computed fold results (`<out>/results/runs.json`), so a report

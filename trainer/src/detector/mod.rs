@@ -12,6 +12,7 @@ pub mod data;
 pub mod export;
 pub mod map;
 pub mod net;
+pub mod status;
 pub mod train;
 
 use std::path::{Path, PathBuf};
