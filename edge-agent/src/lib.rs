@@ -456,11 +456,16 @@ pub async fn run(
         );
         let period = Duration::from_secs_f64(1.0 / fps);
         let max_frames = config.max_frames;
+        // A simulated camera ticks on its world's frame grid (epoch + k * period).
+        let grid = match &config.source {
+            SourceConfig::Sim(sim) => Some(sim.epoch_ns),
+            _ => None,
+        };
         std::thread::Builder::new()
             .name("capture".into())
             .spawn(move || {
                 capture_loop(
-                    source, period, max_frames, &stats, &stop, &queue, &pool, &warn,
+                    source, period, grid, max_frames, &stats, &stop, &queue, &pool, &warn,
                 )
             })
             .map_err(|e| AgentError::Thread(e.to_string()))?
@@ -591,10 +596,19 @@ fn recycle(pool: &std::sync::Mutex<Vec<RgbdFrame>>, frame: RgbdFrame) {
     }
 }
 
+/// The grid instant `epoch_ns + k * period` nearest `now_ns`.
+fn snap_to_grid(now_ns: u64, epoch_ns: u64, period: Duration) -> u64 {
+    let p = i128::from(u64::try_from(period.as_nanos()).unwrap_or(u64::MAX).max(1));
+    let since = i128::from(now_ns) - i128::from(epoch_ns);
+    let k = (since + p / 2).div_euclid(p);
+    u64::try_from(i128::from(epoch_ns) + k * p).unwrap_or(now_ns)
+}
+
 #[allow(clippy::too_many_arguments)] // The loop's shared state, each passed once at spawn.
 fn capture_loop(
     mut source: Box<dyn Source>,
     period: Duration,
+    grid: Option<u64>,
     max_frames: Option<u64>,
     stats: &Stats,
     stop: &AtomicBool,
@@ -602,7 +616,10 @@ fn capture_loop(
     pool: &std::sync::Mutex<Vec<RgbdFrame>>,
     warn: &RateLimitedWarn,
 ) -> Result<CaptureEnd, SourceError> {
-    let mut pacer = Pacer::new(period);
+    let mut pacer = match grid {
+        Some(epoch_ns) => Pacer::aligned(period, epoch_ns, unix_now_ns()),
+        None => Pacer::new(period),
+    };
     let mut seq = 0u64;
     let mut captured = 0u64;
     loop {
@@ -621,7 +638,12 @@ fn capture_loop(
         }
         let missed = pacer.advance(Instant::now());
         stats.missed_ticks.fetch_add(missed, Ordering::Relaxed);
-        let capture_ns = unix_now_ns();
+        // A simulated camera on its world's grid exposes at the grid instant it woke for
+        // (a real one stamps when it captured).
+        let capture_ns = match grid {
+            Some(epoch_ns) => snap_to_grid(unix_now_ns(), epoch_ns, period),
+            None => unix_now_ns(),
+        };
         let mut frame = pool
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -656,5 +678,29 @@ fn capture_loop(
         if max_frames.is_some_and(|max| captured >= max) {
             return Ok(CaptureEnd::MaxFrames);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::snap_to_grid;
+
+    #[test]
+    fn capture_times_snap_to_the_nearest_grid_instant() {
+        let p = Duration::from_millis(100);
+        let e = 1_000_000_000;
+        assert_eq!(
+            snap_to_grid(e + 300_000_000 + 700_000, e, p),
+            e + 300_000_000
+        );
+        assert_eq!(
+            snap_to_grid(e + 300_000_000 - 700_000, e, p),
+            e + 300_000_000
+        );
+        assert_eq!(snap_to_grid(e + 349_000_000, e, p), e + 300_000_000);
+        // Before the epoch the grid continues backwards.
+        assert_eq!(snap_to_grid(e - 99_000_000, e, p), e - 100_000_000);
     }
 }

@@ -18,6 +18,20 @@ impl Pacer {
         }
     }
 
+    /// Ticks on the grid `epoch_ns + k * period` of the host clock (ns since the Unix epoch)
+    /// from the next grid point on: every camera of one simulated world, each on its own host,
+    /// captures at the same instants, as hardware-triggered cameras do.
+    pub fn aligned(period: Duration, epoch_ns: u64, now_ns: u64) -> Self {
+        let p = period.as_nanos().max(1);
+        let phase = (i128::from(now_ns) - i128::from(epoch_ns)).rem_euclid(p as i128) as u128;
+        let wait = if phase == 0 { 0 } else { p - phase };
+        Self {
+            start: Instant::now() + Duration::from_nanos(wait as u64),
+            period,
+            next_tick: 0,
+        }
+    }
+
     /// When the next tick is due.
     pub fn next_deadline(&self) -> Instant {
         self.start
@@ -44,6 +58,34 @@ impl Pacer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn aligned_ticks_start_at_the_next_grid_point() {
+        let period = Duration::from_millis(100);
+        let before = Instant::now();
+        // 30 ms past a grid point: the first tick is 70 ms away.
+        let p = Pacer::aligned(
+            period,
+            1_000_000_000,
+            1_000_000_000 + 5 * 100_000_000 + 30_000_000,
+        );
+        let wait = p.next_deadline().saturating_duration_since(before);
+        let after = Instant::now().saturating_duration_since(before);
+        // `before` <= the pacer's own now <= `after`.
+        assert!(wait >= Duration::from_millis(70), "{wait:?}");
+        assert!(wait <= Duration::from_millis(70) + after, "{wait:?}");
+        // An epoch in the future still defines the grid.
+        let p = Pacer::aligned(period, 2_000_000_000, 1_000_000_000 + 10_000_000);
+        let wait = p.next_deadline().saturating_duration_since(before);
+        let after = Instant::now().saturating_duration_since(before);
+        assert!(
+            wait >= Duration::from_millis(90) && wait <= Duration::from_millis(90) + after,
+            "{wait:?}"
+        );
+        // On a grid point: now.
+        let p = Pacer::aligned(period, 0, 7 * 100_000_000);
+        assert!(p.next_deadline() <= Instant::now());
+    }
 
     #[test]
     fn deadlines_are_multiples_of_the_period() {

@@ -14,7 +14,7 @@ use mvsa_fusion_server::experts::ExpertsConfig;
 use mvsa_fusion_server::{Config, Server};
 use mvsa_sim::{World, WorldParams};
 use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing};
-use support::{Agent, EPISODE_S, SEED, get, get_json, held_out_in, score_expert};
+use support::{Agent, EPISODE_S, get, get_json, held_out_in, score_at};
 
 fn repo(path: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -41,31 +41,47 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
     let server = Server::start(config).await?;
     let client = router.client().await?;
     mvsa_tests::wait_for_subscriber(&router, "cams/probe/probe").await?;
+    // The cameras play the episode the shipped patrol model held out (seed 0, `ep000004`), so
+    // the live figures compare with the manifest's, which were scored with ground-truth boxes.
+    let world = World::from_name(
+        "patrol",
+        0,
+        WorldParams {
+            episode_s: Some(EPISODE_S),
+            ..WorldParams::default()
+        },
+    )?;
+    let start = world.episode_start_ns(4) as u64;
+    let end = world.episode_start_ns(5) as u64;
+    // The episode starts 300 ms from now, about when the agents' first frames go out: the
+    // trackers start on this episode's robots, not on the previous episode's (the simulator
+    // moves both robots to new start poses at an episode boundary, which no real scene does).
+    let lead = 300_000_000;
+    let epoch = mvsa_fusion_server::server::unix_now_ns() + lead - start;
     let agents: Vec<Agent> = ["cam1", "cam2"]
         .iter()
-        .map(|c| Agent::start_in(&router, "patrol", c))
+        .map(|c| Agent::start_world(&router, "patrol", c, 0, epoch))
         .collect::<anyhow::Result<_>>()?;
-    let seconds: u64 = std::env::var("MVSA_ACCURACY_SECONDS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(40);
-    let stored = |status: &serde_json::Value| -> Vec<u64> {
+    let seconds = (lead + end - start) / 1_000_000_000;
+    // Until both robots have a step past the end of the episode.
+    let last_needed = epoch + end - world.spec().frame_period_ns();
+    let newest = |status: &serde_json::Value| -> Vec<u64> {
         status["experts"]
             .as_array()
             .map(|e| {
                 e.iter()
-                    .map(|e| e["stored"].as_u64().unwrap_or(0))
+                    .map(|e| e["last_time_ns"].as_u64().unwrap_or(0))
                     .collect()
             })
             .unwrap_or_default()
     };
     eventually_async(
         Duration::from_secs(seconds + 60),
-        "steps of both robots",
+        "steps of both robots past the episode's end",
         || async {
             let status = get_json(&client, "mvsa/status").await.ok()?;
-            let stored = stored(&status);
-            (stored.len() == 2 && stored.iter().all(|n| *n >= seconds * 10)).then_some(())
+            let newest = newest(&status);
+            (newest.len() == 2 && newest.iter().all(|t| *t >= last_needed)).then_some(())
         },
     )
     .await?;
@@ -78,23 +94,25 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
     assert!(ambiguous.contains("ambiguous_expert"), "{ambiguous}");
     assert!(ambiguous.contains("mvsa/trajectory/robot_b"), "{ambiguous}");
 
-    let world = World::from_name(
-        "patrol",
-        SEED,
-        WorldParams {
-            episode_s: Some(EPISODE_S),
-            ..WorldParams::default()
-        },
-    )?;
     let held = held_out_in(&models, &spec)?;
     let mut report = Vec::new();
     let mut per_expert = Vec::new();
     for (k, expert) in spec.experts.names.iter().enumerate() {
         let key = format!("mvsa/trajectory/{expert}");
-        let steps = mvsa_fusion_server::client::fetch_trajectory(&client, &key).await?;
+        let all = mvsa_fusion_server::client::fetch_trajectory(&client, &key).await?;
+        let period = world.spec().frame_period_ns();
+        let steps: Vec<_> = all
+            .iter()
+            .filter(|s| {
+                let t = s.time_ns.saturating_sub(epoch);
+                t + period / 2 >= start + 4 * period && t < end
+            })
+            .cloned()
+            .collect();
+        // The episode's 196 scored windows, less a couple the capture phase may cost.
         assert!(
-            steps.len() as u64 >= seconds * 10,
-            "{key}: {} steps",
+            steps.len() >= 194,
+            "{key}: {} steps in the episode",
             steps.len()
         );
         assert!(steps.iter().all(|s| s.expert.as_str() == expert), "{key}");
@@ -107,7 +125,7 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
             .iter()
             .filter(|s| s.states.iter().all(|p| p.label == "unknown"))
             .count();
-        let tally = score_expert(&world, &steps, k);
+        let tally = score_at(&world, &steps, k, epoch);
         for ((name, held), (correct, n)) in held.iter().zip(&tally) {
             report.push(format!(
                 "{expert} {name}: live {:.1} % of {n}, held-out {:.1} %",
@@ -121,7 +139,6 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
         ));
         per_expert.push((steps, tally));
     }
-    println!("{}", report.join("\n"));
     // The two robots' trajectories are recognised separately: they are not one stream copied.
     let (a, b) = (&per_expert[0].0, &per_expert[1].0);
     let differing = a
@@ -139,24 +156,27 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
         "{differing} of {} steps differ",
         a.len()
     );
-    // Each robot's position is recognised far above chance (12 x and 8 y cells): the detector
-    // found it, the tracker kept its identity, and the masked frames carried it.
-    let points: f64 = std::env::var("MVSA_ACCURACY_POINTS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(25.0);
+    // Both robots together against the manifest's held-out figure, which was scored on the
+    // same episode's windows of both robots with the simulator's ground-truth boxes: the
+    // detector and the trackers replace those boxes at a cost of at most 5 points per head.
+    let points = 5.0;
     let mut failed = Vec::new();
-    for (k, (_, tally)) in per_expert.iter().enumerate() {
-        for ((name, held), (correct, n)) in held.iter().zip(tally) {
-            let live = *correct as f64 / (*n).max(1) as f64;
-            if *n == 0 || (held - live) * 100.0 > points {
-                failed.push(format!(
-                    "{} {name}: {live:.3} vs {held:.3}",
-                    spec.experts.names[k]
-                ));
-            }
+    for (h, (name, held)) in held.iter().enumerate() {
+        let (correct, n) = per_expert
+            .iter()
+            .fold((0, 0), |(c, n), (_, t)| (c + t[h].0, n + t[h].1));
+        let live = correct as f64 / n.max(1) as f64;
+        let row = format!(
+            "both robots {name}: live {:.1} % of {n}, held-out {:.1} % (ground-truth boxes)",
+            live * 100.0,
+            held * 100.0
+        );
+        if n == 0 || (held - live) * 100.0 > points {
+            failed.push(row.clone());
         }
+        report.push(row);
     }
+    println!("{}", report.join("\n"));
     assert!(
         failed.is_empty(),
         "more than {points} points below held-out: {failed:?}\n{}",

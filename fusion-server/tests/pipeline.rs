@@ -259,6 +259,11 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
         "{} of the episode's {expected} windows became steps",
         scored.len()
     );
+    let partial = scored
+        .iter()
+        .filter(|s| s.views.iter().any(|v| !v.present))
+        .count();
+    println!("{} steps scored, {partial} with a view absent", scored.len());
     let tally = score_at(&world, &scored, 0, epoch);
     let held = held_out()?;
     let points = 2.0;

@@ -163,33 +163,27 @@ pub async fn all_steps(session: &zenoh::Session) -> Result<Vec<Step>> {
     mvsa_fusion_server::client::fetch_trajectory(session, "mvsa/trajectory").await
 }
 
-/// Per state variable and the action: (correct, scored) against the simulator's truth.
-/// Steps before a full action window are not scored for the action, as in training.
-pub fn score(world: &World, steps: &[Step]) -> Vec<(u64, u64)> {
-    score_expert(world, steps, 0)
-}
-
-/// [`score`] for expert `k` of the world's domain (an `unknown` state counts wrong).
-pub fn score_expert(world: &World, steps: &[Step], k: usize) -> Vec<(u64, u64)> {
-    score_at(world, steps, k, epoch_ns())
-}
-
-/// [`score_expert`] for a world whose time zero is `epoch_ns`.
+/// Per state variable and the action: (correct, scored) against the simulator's truth for
+/// expert `k`, in a world whose time zero is `epoch_ns`. As the trainer scores: every step
+/// counts for every head, and `unknown` (no view found the expert, or no full action window
+/// yet) counts wrong.
 pub fn score_at(world: &World, steps: &[Step], k: usize, epoch_ns: u64) -> Vec<(u64, u64)> {
     let spec = world.spec().clone();
     let mut tally = vec![(0u64, 0u64); spec.state.len() + 1];
     for step in steps {
-        let truth = world.labels_at(step.time_ns.saturating_sub(epoch_ns) as i64);
+        // The sim cameras tick on the world's frame grid (capture a fraction of a ms after
+        // each grid instant): the truth is the grid instant's, as in the recorded datasets.
+        let period = spec.frame_period_ns().max(1);
+        let t = step.time_ns.saturating_sub(epoch_ns);
+        let truth = world.labels_at(((t + period / 2) / period * period) as i64);
         let expert = &truth.experts[k];
         for (v, p) in step.states.iter().enumerate() {
             tally[v].1 += 1;
             tally[v].0 += u64::from(p.index == Some(expert.state[v] as u32));
         }
-        if step.action.label != "unknown" {
-            let a = spec.state.len();
-            tally[a].1 += 1;
-            tally[a].0 += u64::from(step.action.index == Some(expert.action as u32));
-        }
+        let a = spec.state.len();
+        tally[a].1 += 1;
+        tally[a].0 += u64::from(step.action.index == Some(expert.action as u32));
     }
     tally
 }
