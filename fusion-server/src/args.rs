@@ -147,7 +147,10 @@ impl Args {
             let default = PathBuf::from("models/detectors").join(&config.spec.name);
             let dir = match &self.detector {
                 Some(d) => Some(d.clone()),
-                None => default.join(crate::experts::CARD_FILE).is_file().then_some(default),
+                None => default
+                    .join(crate::experts::CARD_FILE)
+                    .is_file()
+                    .then_some(default),
             };
             if let Some(dir) = dir {
                 let mut experts = crate::experts::ExpertsConfig::new(dir);

@@ -268,7 +268,11 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "Frames the detector failed on; their experts count as not found.",
         vec![(String::new(), m.detector_errors.load(Ordering::Relaxed))],
     );
-    let unseen = m.experts_unseen.lock().map(|u| u.clone()).unwrap_or_default();
+    let unseen = m
+        .experts_unseen
+        .lock()
+        .map(|u| u.clone())
+        .unwrap_or_default();
     if !unseen.is_empty() {
         counter(
             "mvsa_expert_unseen_steps_total",

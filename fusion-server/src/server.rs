@@ -340,10 +340,15 @@ impl Server {
         trajectory_keys.push((keys::TRAJECTORY.to_owned(), (!multi).then_some(0)));
         for (key, expert) in trajectory_keys {
             tasks.push(
-                serve(&session, key.clone(), shared.clone(), move |s, q| match expert {
-                    Some(k) => answer_trajectory(s, q, &key, k),
-                    None => refuse_ambiguous(s, q, &key),
-                })
+                serve(
+                    &session,
+                    key.clone(),
+                    shared.clone(),
+                    move |s, q| match expert {
+                        Some(k) => answer_trajectory(s, q, &key, k),
+                        None => refuse_ambiguous(s, q, &key),
+                    },
+                )
                 .await?,
             );
         }
@@ -655,12 +660,7 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                 continue;
             }
         };
-        let pushed = lock(&s.sync).push(
-            index,
-            capture_ns,
-            unix_now_ns(),
-            Prepared { inputs },
-        );
+        let pushed = lock(&s.sync).push(index, capture_ns, unix_now_ns(), Prepared { inputs });
         match pushed {
             Ok(()) => {
                 s.metrics.accepted[index].fetch_add(1, Ordering::Relaxed);
@@ -737,7 +737,10 @@ fn process_set(
     let inputs: Vec<Option<Input>> = set
         .frames
         .iter()
-        .map(|f| f.as_ref().and_then(|(_, p)| p.inputs.get(k).cloned().flatten()))
+        .map(|f| {
+            f.as_ref()
+                .and_then(|(_, p)| p.inputs.get(k).cloned().flatten())
+        })
         .collect();
     // An expert no view found: every label unknown, as in the paper, and its action window
     // restarts. (Single-expert domains always have their present views' frames.)
@@ -858,7 +861,9 @@ fn build_step(
         inference.and_then(|i| i.action.as_ref()),
     );
     let weight = |w: fn(&Inference) -> &Vec<f32>, i: usize| {
-        inference.and_then(|inf| w(inf).get(i).copied()).unwrap_or(0.0)
+        inference
+            .and_then(|inf| w(inf).get(i).copied())
+            .unwrap_or(0.0)
     };
     let views = s
         .spec

@@ -263,7 +263,10 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
         .iter()
         .filter(|s| s.views.iter().any(|v| !v.present))
         .count();
-    println!("{} steps scored, {partial} with a view absent", scored.len());
+    println!(
+        "{} steps scored, {partial} with a view absent",
+        scored.len()
+    );
     let tally = score_at(&world, &scored, 0, epoch);
     let held = held_out()?;
     let points = 2.0;

@@ -163,6 +163,9 @@ pub struct EvaluateArgs {
     pub view_dropout: f64,
     #[arg(long, default_value_t = 0.3)]
     pub aux_weight: f32,
+    /// Probability that a training run has one view degraded (noise or exposure).
+    #[arg(long, default_value_t = train::DEFAULT_DEGRADE_PROB)]
+    pub degrade_prob: f64,
     /// Fold k trains with seed `seed + k`.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -206,6 +209,9 @@ pub struct TrainArgs {
     pub view_dropout: f64,
     #[arg(long, default_value_t = 0.3)]
     pub aux_weight: f32,
+    /// Probability that a training run has one view degraded (noise or exposure).
+    #[arg(long, default_value_t = train::DEFAULT_DEGRADE_PROB)]
+    pub degrade_prob: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Hold out every K-th episode (1-based K-th, 2K-th, ...) for scoring; 0 holds out none.
@@ -407,6 +413,7 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
             weight_decay: args.weight_decay,
             view_dropout: args.view_dropout,
             aux_weight: args.aux_weight,
+            degrade_prob: args.degrade_prob,
             seed: args.seed,
         },
         depth_clip_m: args.depth_clip_m,
@@ -445,6 +452,7 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
         weight_decay: args.weight_decay,
         view_dropout: args.view_dropout,
         aux_weight: args.aux_weight,
+        degrade_prob: args.degrade_prob,
         seed: args.seed,
     };
     tracing::info!(variant = %variant, episodes = n, steps = tc.steps, "training");

@@ -928,7 +928,8 @@ pub fn markdown(report: &Report) -> String {
     );
     s.push_str(&format!(
         "Dataset: {}. Training per fold: {} Adam steps of {} runs x {} samples, lr {}, \
-         weight decay {}, view dropout {}, auxiliary per-view loss weight {}, seed {} + fold.\n\n",
+         weight decay {}, view dropout {}, auxiliary per-view loss weight {}, one view degraded \
+         (noise or exposure) in a fraction {} of the training runs, seed {} + fold.\n\n",
         report.dataset,
         t.steps,
         t.runs_per_step,
@@ -937,6 +938,7 @@ pub fn markdown(report: &Report) -> String {
         t.weight_decay,
         t.view_dropout,
         t.aux_weight,
+        t.degrade_prob,
         t.seed,
     ));
     let jobs: Vec<String> = report.runs.iter().map(|r| r.jobs.to_string()).collect();

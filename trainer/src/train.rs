@@ -44,6 +44,11 @@ pub struct TrainConfig {
     pub view_dropout: f64,
     /// Weight of the per-view auxiliary NLL (gated variants).
     pub aux_weight: f32,
+    /// Probability that one view of a training run is degraded throughout the run (random
+    /// Gaussian noise or exposure, see [`training_degradation`]), so the gating learns to
+    /// weight a corrupted view down as view dropout teaches it to do without an absent one.
+    #[serde(default)]
+    pub degrade_prob: f64,
     pub seed: u64,
 }
 
@@ -55,6 +60,8 @@ pub const DEFAULT_STEPS: usize = 400;
 /// (runs of consecutive frames are near duplicates, so more runs beat longer ones).
 pub const DEFAULT_RUNS_PER_STEP: usize = 4;
 pub const DEFAULT_SAMPLES_PER_RUN: usize = 3;
+/// One run in three has a degraded view.
+pub const DEFAULT_DEGRADE_PROB: f64 = 0.3;
 /// Adam's learning rate; 1e-3 reached a lower training loss than SA-Net's 3e-4 in a 100-step
 /// probe (README), and a budget of a few dozen steps needs the larger steps.
 pub const DEFAULT_LEARNING_RATE: f64 = 1e-3;
@@ -69,6 +76,7 @@ impl Default for TrainConfig {
             weight_decay: 1e-4,
             view_dropout: 0.25,
             aux_weight: 0.3,
+            degrade_prob: DEFAULT_DEGRADE_PROB,
             seed: 0,
         }
     }
@@ -116,6 +124,9 @@ pub enum Degrade {
     Noise { sigma: f32 },
     /// RGB pushed towards white: `min(1, 0.4 + 2 x)`.
     Overexpose,
+    /// RGB through `min(1, offset + gain x)` (training's family of exposures; [`Degrade::Overexpose`]
+    /// is offset 0.4, gain 2).
+    Exposure { offset: f32, gain: f32 },
     /// The camera delivers nothing: the view is absent.
     Dead,
 }
@@ -192,16 +203,47 @@ fn apply_degrade(
                 *v = (*v + sigma * rng.normal()).clamp(0.0, 1.0);
             }
         }
-        Degrade::Overexpose => {
+        Degrade::Overexpose => apply_degrade(
+            values,
+            Degrade::Exposure {
+                offset: 0.4,
+                gain: 2.0,
+            },
+            channels,
+            frame_len,
+            rng,
+        ),
+        Degrade::Exposure { offset, gain } => {
             // The first three planes of each frame are R, G, B.
             let rgb = frame_len / channels.max(1) * channels.min(3);
             for frame in values.chunks_mut(frame_len) {
                 for v in frame.iter_mut().take(rgb) {
-                    *v = (0.4 + 2.0 * *v).min(1.0);
+                    *v = (offset + gain * *v).clamp(0.0, 1.0);
                 }
             }
         }
         Degrade::Dead => values.fill(0.0),
+    }
+}
+
+/// A random degradation of the training family: Gaussian noise of sigma in [0.03, 0.2], or an
+/// exposure change `offset + gain x` with offset in [0.1, 0.6] and gain in [1.2, 2.8] (brighter)
+/// or offset 0 and gain in [0.2, 0.6] (darker). The robustness study's conditions (noise 0.1,
+/// overexposure 0.4 + 2x) lie inside these ranges; it tests other episodes than it trains on.
+pub fn training_degradation(rng: &mut Rng) -> Degrade {
+    let u = |rng: &mut Rng, lo: f64, hi: f64| (lo + (hi - lo) * rng.unit()) as f32;
+    match rng.below(3) {
+        0 => Degrade::Noise {
+            sigma: u(rng, 0.03, 0.2),
+        },
+        1 => Degrade::Exposure {
+            offset: u(rng, 0.1, 0.6),
+            gain: u(rng, 1.2, 2.8),
+        },
+        _ => Degrade::Exposure {
+            offset: 0.0,
+            gain: u(rng, 0.2, 0.6),
+        },
     }
 }
 
@@ -261,6 +303,9 @@ pub fn train(
         let mut labels = Vec::with_capacity(tc.runs_per_step * tc.samples_per_run);
         for _ in 0..tc.runs_per_step {
             let (e, start) = runs[rng.below(runs.len())];
+            let degrade = (rng.unit() < tc.degrade_prob)
+                .then(|| (rng.below(cfg.views), training_degradation(&mut rng)));
+            let mut noise_rng = Rng::new(rng.next_u64());
             let mut drop_rng = rng.clone();
             let inputs = run_inputs(
                 data,
@@ -270,7 +315,7 @@ pub fn train(
                 window,
                 &device,
                 |_, _, present| present && drop_rng.unit() >= tc.view_dropout,
-                None,
+                degrade.map(|(v, kind)| (v, kind, &mut noise_rng)),
             );
             rng = drop_rng;
             let mut mask = inputs.mask;

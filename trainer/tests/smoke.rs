@@ -300,6 +300,7 @@ fn training_learns_beyond_the_majority_class() {
     let tc = TrainConfig {
         steps: 60,
         view_dropout: 0.0,
+        degrade_prob: 0.0,
         ..TrainConfig::default()
     };
     let episodes = [0, 1];
