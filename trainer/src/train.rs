@@ -60,8 +60,9 @@ pub const DEFAULT_STEPS: usize = 400;
 /// (runs of consecutive frames are near duplicates, so more runs beat longer ones).
 pub const DEFAULT_RUNS_PER_STEP: usize = 4;
 pub const DEFAULT_SAMPLES_PER_RUN: usize = 3;
-/// One run in three has a degraded view.
-pub const DEFAULT_DEGRADE_PROB: f64 = 0.3;
+/// Off by default: at 400 steps its effect is smaller than the seed's (trainer README,
+/// "Default configuration"); `--degrade-prob 0.3` is what was measured.
+pub const DEFAULT_DEGRADE_PROB: f64 = 0.0;
 /// Adam's learning rate; 1e-3 reached a lower training loss than SA-Net's 3e-4 in a 100-step
 /// probe (README), and a budget of a few dozen steps needs the larger steps.
 pub const DEFAULT_LEARNING_RATE: f64 = 1e-3;
@@ -303,9 +304,12 @@ pub fn train(
         let mut labels = Vec::with_capacity(tc.runs_per_step * tc.samples_per_run);
         for _ in 0..tc.runs_per_step {
             let (e, start) = runs[rng.below(runs.len())];
-            let degrade = (rng.unit() < tc.degrade_prob)
+            // Without augmentation the random stream is exactly what it was before it existed,
+            // so results computed then are reproduced.
+            let augment = tc.degrade_prob > 0.0;
+            let degrade = (augment && rng.unit() < tc.degrade_prob)
                 .then(|| (rng.below(cfg.views), training_degradation(&mut rng)));
-            let mut noise_rng = Rng::new(rng.next_u64());
+            let mut noise_rng = Rng::new(if augment { rng.next_u64() } else { 0 });
             let mut drop_rng = rng.clone();
             let inputs = run_inputs(
                 data,

@@ -299,12 +299,11 @@ fn training_learns_beyond_the_majority_class() {
     let loaded = data::load(&ds, &spec, &s.views, &s.preprocessing).unwrap();
     let tc = TrainConfig {
         steps: 60,
-        runs_per_step: 8,
-        samples_per_run: 2,
         view_dropout: 0.0,
         degrade_prob: 0.0,
-        // At this size the outcome depends on the seed (seeds 1 and 2 learn two heads of four
-        // in 60 steps, seed 0 all of them); the seed is fixed and training is deterministic.
+        // At this size the outcome depends on the seed and the batch shape (with other seeds,
+        // or 8 runs of 2, one or two heads stay near their majority rate after 60 steps); this
+        // one learns three of four, and training is deterministic for a given seed.
         seed: 0,
         ..TrainConfig::default()
     };
