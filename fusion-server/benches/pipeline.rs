@@ -232,7 +232,7 @@ async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
     println!(
         "live {fps} FPS x 3 cameras, {seconds:.0} s: frames captured {captured} ({} per camera), steps received live {steps} (complete {complete}), stored {}, sync {}, intake drops {drops:?}, refused {}",
         captured / 3,
-        status["steps_stored"],
+        status["steps"]["stored"],
         status["sync"],
         status["rejected"],
     );
