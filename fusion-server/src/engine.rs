@@ -225,11 +225,6 @@ impl Engine {
         self.zeros_frame.len()
     }
 
-    /// Forgets the action history (e.g. after a gap in the stream longer than a window).
-    pub fn reset_history(&mut self) {
-        self.history.clear();
-    }
-
     /// Runs the networks on one synchronized set: `frames[v]` is model view `v`'s
     /// preprocessed frame, `None` when the view is absent.
     pub fn step(&mut self, frames: &[Option<Input>]) -> Result<Inference, EngineError> {

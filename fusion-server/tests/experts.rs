@@ -14,7 +14,7 @@ use mvsa_fusion_server::experts::ExpertsConfig;
 use mvsa_fusion_server::{Config, Server};
 use mvsa_sim::{World, WorldParams};
 use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing};
-use support::{Agent, EPISODE_S, get, get_json, held_out_in, score_at};
+use support::{Agent, EPISODE_S, compare_with_held_out, get, get_json, held_out_in, score_at};
 
 fn repo(path: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -126,13 +126,9 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
             .filter(|s| s.states.iter().all(|p| p.label == "unknown"))
             .count();
         let tally = score_at(&world, &steps, k, epoch);
-        for ((name, held), (correct, n)) in held.iter().zip(&tally) {
-            report.push(format!(
-                "{expert} {name}: live {:.1} % of {n}, held-out {:.1} %",
-                *correct as f64 * 100.0 / (*n).max(1) as f64,
-                held * 100.0
-            ));
-        }
+        // Per robot for the record; the check is on both together, below.
+        let (rows, _) = compare_with_held_out(&format!("{expert} "), &held, &tally, 0.0, true, "");
+        report.extend(rows);
         report.push(format!(
             "{expert}: {} steps, {unknown} with the robot found by no view",
             steps.len()
@@ -160,22 +156,22 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
     // same episode's windows of both robots with the simulator's ground-truth boxes: the
     // detector and the trackers replace those boxes at a cost of at most 5 points per head.
     let points = 5.0;
-    let mut failed = Vec::new();
-    for (h, (name, held)) in held.iter().enumerate() {
-        let (correct, n) = per_expert
-            .iter()
-            .fold((0, 0), |(c, n), (_, t)| (c + t[h].0, n + t[h].1));
-        let live = correct as f64 / n.max(1) as f64;
-        let row = format!(
-            "both robots {name}: live {:.1} % of {n}, held-out {:.1} % (ground-truth boxes)",
-            live * 100.0,
-            held * 100.0
-        );
-        if n == 0 || (held - live) * 100.0 > points {
-            failed.push(row.clone());
-        }
-        report.push(row);
-    }
+    let both: Vec<(u64, u64)> = (0..held.len())
+        .map(|h| {
+            per_expert
+                .iter()
+                .fold((0, 0), |(c, n), (_, t)| (c + t[h].0, n + t[h].1))
+        })
+        .collect();
+    let (rows, failed) = compare_with_held_out(
+        "both robots ",
+        &held,
+        &both,
+        points,
+        true,
+        " (ground-truth boxes)",
+    );
+    report.extend(rows);
     println!("{}", report.join("\n"));
     assert!(
         failed.is_empty(),

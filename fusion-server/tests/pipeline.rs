@@ -270,20 +270,7 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
     let tally = score_at(&world, &scored, 0, epoch);
     let held = held_out()?;
     let points = 2.0;
-    let mut report = Vec::new();
-    let mut failed = Vec::new();
-    for ((name, held), (correct, n)) in held.iter().zip(&tally) {
-        let live = *correct as f64 / (*n).max(1) as f64;
-        let row = format!(
-            "{name}: live {:.1} % of {n}, held-out {:.1} %",
-            live * 100.0,
-            held * 100.0
-        );
-        if *n == 0 || (live - held).abs() * 100.0 > points {
-            failed.push(row.clone());
-        }
-        report.push(row);
-    }
+    let (report, failed) = compare_with_held_out("", &held, &tally, points, false, "");
     println!("{}", report.join("\n"));
     assert!(
         failed.is_empty(),

@@ -435,7 +435,8 @@ fn run_loss(
     loss
 }
 
-fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {
+/// A progress bar on stderr when it is a terminal and `enabled`; hidden otherwise.
+pub(crate) fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {
     if !enabled || !std::io::stderr().is_terminal() {
         return indicatif::ProgressBar::hidden();
     }

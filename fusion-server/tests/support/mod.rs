@@ -188,6 +188,39 @@ pub fn score_at(world: &World, steps: &[Step], k: usize, epoch_ns: u64) -> Vec<(
     tally
 }
 
+/// One report row per head, `"<label><head>: live x % of n, held-out y %<note>"`, and those of
+/// them that fail: no step scored, or live accuracy more than `points` from the held-out
+/// figure (only below it when `below_only`).
+pub fn compare_with_held_out(
+    label: &str,
+    held: &[(String, f64)],
+    tally: &[(u64, u64)],
+    points: f64,
+    below_only: bool,
+    note: &str,
+) -> (Vec<String>, Vec<String>) {
+    let mut rows = Vec::new();
+    let mut failed = Vec::new();
+    for ((name, held), (correct, n)) in held.iter().zip(tally) {
+        let live = *correct as f64 / (*n).max(1) as f64;
+        let row = format!(
+            "{label}{name}: live {:.1} % of {n}, held-out {:.1} %{note}",
+            live * 100.0,
+            held * 100.0
+        );
+        let off = if below_only {
+            held - live
+        } else {
+            (live - held).abs()
+        };
+        if *n == 0 || off * 100.0 > points {
+            failed.push(row.clone());
+        }
+        rows.push(row);
+    }
+    (rows, failed)
+}
+
 /// The held-out accuracy the trainer recorded in the model's manifest, per head.
 pub fn held_out() -> Result<Vec<(String, f64)>> {
     held_out_in(&models(), &spec())

@@ -1,7 +1,6 @@
 //! Training the detector (random images, Adam with a cosine learning-rate decay) and running it
 //! (burn's forward pass or the exported ONNX graph, both through the same post-processing).
 
-use std::io::IsTerminal as _;
 use std::path::Path;
 
 use burn::optim::decay::WeightDecayConfig;
@@ -135,7 +134,7 @@ pub fn train(
         .init();
     let [h, w] = arch.input;
     let plane = 3 * h * w;
-    let bar = progress_bar(tc.steps as u64, progress);
+    let bar = crate::train::progress_bar(tc.steps as u64, progress);
     let started = std::time::Instant::now();
     let mut losses: Vec<(f32, f32)> = Vec::with_capacity(tc.steps);
     let mut input = vec![0.0f32; tc.batch * plane];
@@ -177,19 +176,6 @@ pub fn train(
         images: losses.len() * tc.batch,
     };
     Ok((net, stats))
-}
-
-fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {
-    if !enabled || !std::io::stderr().is_terminal() {
-        return indicatif::ProgressBar::hidden();
-    }
-    let bar = indicatif::ProgressBar::new(len);
-    if let Ok(style) = indicatif::ProgressStyle::with_template(
-        "{elapsed_precise} [{bar:30}] {pos}/{len} {msg} (eta {eta})",
-    ) {
-        bar.set_style(style.progress_chars("=> "));
-    }
-    bar
 }
 
 /// Detections of `net` (a validation module, see `Module::valid`) on every image, in image
