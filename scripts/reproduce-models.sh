@@ -33,6 +33,15 @@ dataset_args() {
   esac
 }
 
+# Multi-expert domains are masked with the shipped detector and trackers (as the fusion server
+# runs them), never with the simulator's ground-truth boxes, in training and in scoring.
+mask_args() {
+  case "$1" in
+    patrol) echo "--detector models/detectors/patrol" ;;
+    *) echo "" ;;
+  esac
+}
+
 has_stage() { [[ " $stages " == *" $1 "* ]]; }
 
 bash scripts/setup-ort.sh
@@ -67,7 +76,9 @@ for domain in $domains; do
     rm -rf "$model"
     # Every 5th episode is held out; its accuracies land in the manifest's metrics (test/*).
     SECONDS=0
-    nice -n "$nice_level" "$trainer" train --domain "$domain" --data "$data" --out "$model" --quiet
+    # shellcheck disable=SC2046 # the recipe is a list of arguments
+    nice -n "$nice_level" "$trainer" train --domain "$domain" --data "$data" --out "$model" \
+      $(mask_args "$domain") --quiet
     echo "model $domain trained and exported in ${SECONDS} s"
   fi
 done
@@ -77,8 +88,9 @@ for domain in $domains; do
   if has_stage reports; then
     echo "== report $domain -> reports/$domain"
     SECONDS=0
+    # shellcheck disable=SC2046 # the recipe is a list of arguments
     nice -n "$nice_level" "$trainer" evaluate --domain "$domain" --data "$data" \
-      --out "reports/$domain" --jobs "$jobs" --quiet >/dev/null
+      --out "reports/$domain" --jobs "$jobs" $(mask_args "$domain") --quiet >/dev/null
     echo "report $domain written in ${SECONDS} s: reports/$domain/report.md"
   fi
 done

@@ -29,8 +29,13 @@ pub struct DemoArgs {
     pub seconds: f64,
     #[arg(long, default_value_t = 10.0)]
     pub fps: f64,
+    /// World seed; the shipped models were trained on seed 0, so seed 1 is a world they have not
+    /// seen.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Episode length: 20 s, as in the shipped models' training episodes.
+    #[arg(long, default_value_t = 20.0)]
+    pub episode_s: f64,
     /// Where the in-process router listens [default: an ephemeral port on 127.0.0.1].
     #[arg(long)]
     pub listen: Option<String>,
@@ -132,7 +137,10 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     .map_err(|e| anyhow!("router on {endpoint}: {e}"))?;
     println!("zenoh router: {endpoint}");
 
-    let params = WorldParams::default();
+    let params = WorldParams {
+        episode_s: Some(args.episode_s),
+        ..WorldParams::default()
+    };
     let world = Arc::new(World::from_name(&args.domain, args.seed, params.clone())?);
     let spec = world.spec().clone();
     let cameras: Vec<String> = world
@@ -238,6 +246,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         let mut flags = mvsa_edge_agent::Args::sim_client(camera, &endpoint)?;
         flags.domain.clone_from(&args.domain);
         flags.seed = args.seed;
+        flags.episode_s = Some(args.episode_s);
         flags.fps = Some(args.fps);
         flags.max_frames = Some(max_frames);
         flags.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;

@@ -67,7 +67,8 @@ pub struct Args {
     #[arg(long, default_value = crate::experts::DEFAULT_EXPERT_CLASS)]
     pub expert_class: String,
     /// Tracker configuration, a JSON file of `mvsa_model::track::TrackingConfig` (thresholds,
-    /// per-view initial assignment); default: its defaults (experts assigned left to right).
+    /// per-view initial assignment); default: the detector card's recommendation (each expert's
+    /// reference colour), else the defaults (experts assigned left to right).
     #[arg(long)]
     pub tracking: Option<PathBuf>,
     #[command(flatten)]
@@ -158,8 +159,10 @@ impl Args {
                 if let Some(path) = &self.tracking {
                     let text = std::fs::read_to_string(path)
                         .with_context(|| format!("--tracking {}", path.display()))?;
-                    experts.tracking = serde_json::from_str(&text)
-                        .with_context(|| format!("--tracking {}", path.display()))?;
+                    experts.tracking = Some(
+                        serde_json::from_str(&text)
+                            .with_context(|| format!("--tracking {}", path.display()))?,
+                    );
                 }
                 config.experts = Some(experts);
             }

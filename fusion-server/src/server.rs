@@ -644,6 +644,9 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                         }
                     }
                     inputs
+                        .into_iter()
+                        .map(|m| m.map(|m| Input::from(m.input)))
+                        .collect()
                 }
                 None => {
                     let mut input = vec![0.0f32; frame_len];

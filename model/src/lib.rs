@@ -3,6 +3,7 @@
 
 pub mod decision;
 pub mod detect;
+pub mod experts;
 pub mod manifest;
 pub mod onion_status;
 pub mod onnx_writer;

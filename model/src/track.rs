@@ -15,13 +15,21 @@
 //!    the measured displacement per frame); an unmatched one coasts, and is dropped once it has
 //!    been missed for more than `max_missed_frames` frames in a row;
 //! 4. a detection left over goes to a free expert (one without a track) by the configured
-//!    [`InitialAssignment`]: left to right in the expert list's order, or the free expert whose
-//!    configured start position is nearest.
+//!    [`InitialAssignment`]: left to right in the expert list's order, the free expert whose
+//!    configured start position is nearest, or by appearance.
+//!
+//! With [`InitialAssignment::Appearance`] each expert has a reference colour (mean chromaticity
+//! of its boxes, [`box_colour`]) and a detection whose colour is within `max_distance` of one
+//! reference, and nearer to it than to any other, is that expert's: it can match only that
+//! expert's track, and starts (or replaces a coasting) track of it. Identity then holds across
+//! views and across an expert leaving and re-entering the view, which no motion model can give
+//! (a lone robot entering a view is not "the leftmost one"). Detections no reference claims are
+//! tracked by motion and assigned left to right.
 //!
 //! An expert without a detection this frame (coasting or without a track) gets `None`: the
-//! server reports `unknown` for it, as the paper does when YOLOv5 misses a robot. Identity across
-//! views comes from each view's own initial assignment (the start positions are per view);
-//! there is no cross-view geometry.
+//! server reports `unknown` for it, as the paper does when YOLOv5 misses a robot. Without
+//! appearance, identity across views comes from each view's own initial assignment (the start
+//! positions are per view); there is no cross-view geometry.
 
 use std::collections::BTreeMap;
 
@@ -61,6 +69,14 @@ pub enum InitialAssignment {
     /// to free experts nearest pair first.
     NearestStart {
         positions: BTreeMap<String, [f32; 2]>,
+    },
+    /// Each expert's reference colour (chromaticity `[r, g, b] / (r + g + b)`, see
+    /// [`box_colour`]); a detection within `max_distance` (Euclidean) of its nearest reference
+    /// belongs to that expert. Needs the detections' colours ([`Tracker::update_with_colours`]);
+    /// without them it assigns left to right.
+    Appearance {
+        colours: BTreeMap<String, [f32; 3]>,
+        max_distance: f32,
     },
 }
 
@@ -127,6 +143,43 @@ impl TrackerConfig {
                 "finite and not negative",
                 self.max_centre_distance.to_string(),
             );
+        }
+        if let InitialAssignment::Appearance {
+            colours,
+            max_distance,
+        } = &self.initial
+        {
+            if !(max_distance.is_finite() && *max_distance > 0.0) {
+                return bad(
+                    "initial.max_distance",
+                    "finite and positive",
+                    max_distance.to_string(),
+                );
+            }
+            if let Some(missing) = experts.iter().find(|e| !colours.contains_key(*e)) {
+                return bad(
+                    &format!("initial.colours.{missing}"),
+                    "set for every expert",
+                    "nothing".into(),
+                );
+            }
+            if let Some(extra) = colours.keys().find(|p| !experts.contains(p)) {
+                return bad(
+                    "initial.colours",
+                    "keyed by the domain's expert names",
+                    format!("{extra:?}"),
+                );
+            }
+            if let Some((name, c)) = colours
+                .iter()
+                .find(|(_, c)| !c.iter().all(|v| v.is_finite()))
+            {
+                return bad(
+                    &format!("initial.colours.{name}"),
+                    "finite",
+                    format!("{c:?}"),
+                );
+            }
         }
         if let InitialAssignment::NearestStart { positions } = &self.initial {
             if let Some(missing) = experts.iter().find(|e| !positions.contains_key(*e)) {
@@ -237,16 +290,30 @@ impl Tracker {
     /// Takes one frame's detections; returns, in expert order, each expert's detection in this
     /// frame or `None` when it was not found.
     pub fn update(&mut self, detections: &[Detection]) -> Vec<Option<Detection>> {
+        self.update_with_colours(detections, None)
+    }
+
+    /// [`Tracker::update`] with each detection's colour ([`box_colour`], `None` where it could
+    /// not be measured), which [`InitialAssignment::Appearance`] uses.
+    pub fn update_with_colours(
+        &mut self,
+        detections: &[Detection],
+        colours: Option<&[Option<[f32; 3]>]>,
+    ) -> Vec<Option<Detection>> {
         let config = &self.config;
-        let candidates: Vec<Detection> = detections
+        let (candidates, owners): (Vec<Detection>, Vec<Option<usize>>) = detections
             .iter()
-            .filter(|d| {
+            .enumerate()
+            .filter(|(_, d)| {
                 config.class.is_none_or(|c| c == d.class)
                     && d.score >= config.min_score
                     && d.bbox.iter().all(|v| v.is_finite())
             })
-            .copied()
-            .collect();
+            .map(|(i, d)| {
+                let colour = colours.and_then(|c| c.get(i).copied().flatten());
+                (*d, colour.and_then(|c| self.owner_by_colour(c)))
+            })
+            .unzip();
         let mut found: Vec<Option<Detection>> = vec![None; self.experts.len()];
         let mut taken = vec![false; candidates.len()];
 
@@ -259,6 +326,9 @@ impl Tracker {
                 .hypot(predicted[3] - predicted[1])
                 .max(f32::EPSILON);
             for (j, d) in candidates.iter().enumerate() {
+                if owners[j].is_some_and(|o| o != e) {
+                    continue;
+                }
                 let overlap = iou(&predicted, &d.bbox);
                 let [cx, cy] = d.centre();
                 let offset = (cx - px).hypot(cy - py) / diagonal;
@@ -309,9 +379,27 @@ impl Tracker {
             }
         }
 
-        let fresh: Vec<usize> = (0..candidates.len())
+        let mut fresh: Vec<usize> = (0..candidates.len())
             .filter(|&j| !taken[j] && candidates[j].score >= config.new_track_min_score)
             .collect();
+        // A detection its colour gives to an expert not found this frame starts that expert's
+        // track, replacing a coasting one (the expert re-entered elsewhere); the most confident
+        // first when several claim one expert.
+        fresh.sort_by(|&a, &b| candidates[b].score.total_cmp(&candidates[a].score));
+        fresh.retain(|&j| match owners[j] {
+            Some(e) if found[e].is_none() => {
+                found[e] = Some(candidates[j]);
+                self.tracks[e] = Some(Track {
+                    bbox: candidates[j].bbox,
+                    velocity: [0.0, 0.0],
+                    missed: 0,
+                    hits: 1,
+                });
+                false
+            }
+            Some(_) => false,
+            None => true,
+        });
         let free: Vec<usize> = (0..self.experts.len())
             .filter(|&e| self.tracks[e].is_none() && found[e].is_none())
             .collect();
@@ -327,6 +415,29 @@ impl Tracker {
         found
     }
 
+    /// The expert a colour belongs to under [`InitialAssignment::Appearance`]: its nearest
+    /// reference, if within `max_distance`.
+    fn owner_by_colour(&self, colour: [f32; 3]) -> Option<usize> {
+        let InitialAssignment::Appearance {
+            colours,
+            max_distance,
+        } = &self.config.initial
+        else {
+            return None;
+        };
+        let distance = |r: &[f32; 3]| {
+            let d: f32 = (0..3).map(|k| (colour[k] - r[k]).powi(2)).sum();
+            d.sqrt()
+        };
+        self.experts
+            .iter()
+            .enumerate()
+            .filter_map(|(e, name)| colours.get(name).map(|r| (distance(r), e)))
+            .filter(|(d, _)| d <= max_distance)
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, e)| e)
+    }
+
     /// `(expert, detection)` pairs for new tracks by the initial-assignment rule.
     fn initial_pairs(
         &self,
@@ -335,7 +446,8 @@ impl Tracker {
         free: Vec<usize>,
     ) -> Vec<(usize, usize)> {
         match &self.config.initial {
-            InitialAssignment::LeftToRight => {
+            // Detections no colour claimed: left to right.
+            InitialAssignment::LeftToRight | InitialAssignment::Appearance { .. } => {
                 fresh.sort_by(|&a, &b| {
                     let (ca, cb) = (candidates[a].centre(), candidates[b].centre());
                     ca[0].total_cmp(&cb[0]).then(ca[1].total_cmp(&cb[1]))
@@ -419,12 +531,29 @@ impl MultiViewTracker {
         view: usize,
         detections: &[Detection],
     ) -> Result<Vec<Option<Detection>>, TrackError> {
+        self.update_with_colours(view, detections, None)
+    }
+
+    /// One view's frame; see [`Tracker::update_with_colours`].
+    pub fn update_with_colours(
+        &mut self,
+        view: usize,
+        detections: &[Detection],
+        colours: Option<&[Option<[f32; 3]>]>,
+    ) -> Result<Vec<Option<Detection>>, TrackError> {
         let views = self.views.len();
         let (_, tracker) = self
             .views
             .get_mut(view)
             .ok_or(TrackError::ViewIndex { view, views })?;
-        Ok(tracker.update(detections))
+        Ok(tracker.update_with_colours(detections, colours))
+    }
+
+    /// Whether any view's tracker uses the detections' colours.
+    pub fn uses_colours(&self) -> bool {
+        self.views
+            .iter()
+            .any(|(_, t)| matches!(t.config.initial, InitialAssignment::Appearance { .. }))
     }
 
     pub fn view(&self, view: usize) -> Option<&Tracker> {
@@ -440,6 +569,36 @@ impl MultiViewTracker {
             t.reset();
         }
     }
+}
+
+/// Pixels darker than this (sum of R, G and B) carry no usable chromaticity.
+const DARK_SUM: u32 = 30;
+
+/// The mean chromaticity `[r, g, b] / (r + g + b)` of the pixels of an RGB8 image (`width x
+/// height`, row-major) inside `bbox`, skipping near-black pixels; `None` when the box holds none.
+/// Chromaticity leaves out brightness, so lighting changes move it little.
+pub fn box_colour(rgb: &[u8], width: u32, height: u32, bbox: [f32; 4]) -> Option<[f32; 3]> {
+    let [x0, y0, x1, y1] = mask_box(bbox, width, height)?;
+    if rgb.len() < width as usize * height as usize * 3 {
+        return None;
+    }
+    let mut sum = [0.0f64; 3];
+    let mut n = 0usize;
+    for y in y0..y1 {
+        let row = (y * width) as usize * 3;
+        for x in x0..x1 {
+            let p = &rgb[row + x as usize * 3..row + x as usize * 3 + 3];
+            let total = u32::from(p[0]) + u32::from(p[1]) + u32::from(p[2]);
+            if total < DARK_SUM {
+                continue;
+            }
+            for k in 0..3 {
+                sum[k] += f64::from(p[k]) / f64::from(total);
+            }
+            n += 1;
+        }
+    }
+    (n > 0).then(|| sum.map(|v| (v / n as f64) as f32))
 }
 
 /// A detection box as the integer `[x0, y0, x1, y1)` box
@@ -670,6 +829,109 @@ mod tests {
         .unwrap();
         assert_eq!(config.max_missed_frames, 3);
         Tracker::new(&experts(), config).unwrap();
+    }
+
+    const RED: [f32; 3] = [0.6, 0.2, 0.2];
+    const BLUE: [f32; 3] = [0.2, 0.25, 0.55];
+
+    fn by_colour() -> TrackerConfig {
+        TrackerConfig {
+            initial: InitialAssignment::Appearance {
+                colours: BTreeMap::from([
+                    ("robot_a".to_owned(), RED),
+                    ("robot_b".to_owned(), BLUE),
+                ]),
+                max_distance: 0.2,
+            },
+            ..TrackerConfig::default()
+        }
+    }
+
+    #[test]
+    fn a_lone_robot_is_named_by_its_colour_not_its_position() {
+        let mut t = Tracker::new(&experts(), by_colour()).unwrap();
+        // Robot b alone: left to right would call it robot_a.
+        let got = t.update_with_colours(&[robot(30.0, 50.0)], Some(&[Some(BLUE)]));
+        assert_eq!((cx(&got[0]), cx(&got[1])), (None, Some(30.0)));
+        // Robot a enters to its right; each keeps its own.
+        let got = t.update_with_colours(
+            &[robot(150.0, 50.0), robot(32.0, 50.0)],
+            Some(&[Some(RED), Some(BLUE)]),
+        );
+        assert_eq!((cx(&got[0]), cx(&got[1])), (Some(150.0), Some(32.0)));
+        // Without colours the same rule falls back to left to right.
+        let mut t = Tracker::new(&experts(), by_colour()).unwrap();
+        let got = t.update(&[robot(30.0, 50.0)]);
+        assert_eq!((cx(&got[0]), cx(&got[1])), (Some(30.0), None));
+    }
+
+    #[test]
+    fn colour_overrides_motion_and_replaces_a_coasting_track() {
+        let mut t = Tracker::new(&experts(), by_colour()).unwrap();
+        t.update_with_colours(&[robot(100.0, 50.0)], Some(&[Some(RED)]));
+        // A blue box where robot a's track predicts it: it cannot take robot a's track.
+        let got = t.update_with_colours(&[robot(101.0, 50.0)], Some(&[Some(BLUE)]));
+        assert_eq!((cx(&got[0]), cx(&got[1])), (None, Some(101.0)));
+        assert!(t.is_tracked(0), "robot a coasts");
+        // Robot a re-enters far away: its colour gives it back its identity at once.
+        let got = t.update_with_colours(
+            &[robot(400.0, 50.0), robot(102.0, 50.0)],
+            Some(&[Some(RED), Some(BLUE)]),
+        );
+        assert_eq!((cx(&got[0]), cx(&got[1])), (Some(400.0), Some(102.0)));
+        // A colour near neither reference is tracked by motion.
+        let grey = [0.33, 0.33, 0.34];
+        let got = t.update_with_colours(
+            &[robot(403.0, 50.0), robot(103.0, 50.0)],
+            Some(&[Some(grey), None]),
+        );
+        assert_eq!((cx(&got[0]), cx(&got[1])), (Some(403.0), Some(103.0)));
+    }
+
+    #[test]
+    fn appearance_configuration_is_checked() {
+        let mut config = by_colour();
+        if let InitialAssignment::Appearance { colours, .. } = &mut config.initial {
+            colours.remove("robot_b");
+        }
+        let err = Tracker::new(&experts(), config).unwrap_err().to_string();
+        assert!(err.contains("initial.colours.robot_b"), "{err}");
+        let mut config = by_colour();
+        if let InitialAssignment::Appearance { max_distance, .. } = &mut config.initial {
+            *max_distance = 0.0;
+        }
+        let err = Tracker::new(&experts(), config).unwrap_err().to_string();
+        assert!(err.contains("initial.max_distance"), "{err}");
+        let config: TrackerConfig = serde_json::from_str(
+            r#"{"initial": {"rule": "appearance", "max_distance": 0.1, "colours": {"robot_a": [0.5, 0.3, 0.2], "robot_b": [0.2, 0.3, 0.5]}}}"#,
+        )
+        .unwrap();
+        Tracker::new(&experts(), config).unwrap();
+    }
+
+    #[test]
+    fn box_colour_is_the_mean_chromaticity_inside_the_box() {
+        // 4x2 image: left half red (200, 50, 50), right half dark; one blue pixel at (3, 1).
+        let mut rgb = vec![0u8; 4 * 2 * 3];
+        for y in 0..2 {
+            for x in 0..2 {
+                rgb[(y * 4 + x) * 3..(y * 4 + x) * 3 + 3].copy_from_slice(&[200, 50, 50]);
+            }
+        }
+        rgb[(4 + 3) * 3..(4 + 3) * 3 + 3].copy_from_slice(&[0, 0, 100]);
+        let red = box_colour(&rgb, 4, 2, [0.0, 0.0, 2.0, 2.0]).unwrap();
+        assert!((red[0] - 200.0 / 300.0).abs() < 1e-6 && (red[2] - 50.0 / 300.0).abs() < 1e-6);
+        // The whole image: the dark pixels are skipped, the blue one counts.
+        let all = box_colour(&rgb, 4, 2, [0.0, 0.0, 4.0, 2.0]).unwrap();
+        assert!(
+            (all[2] - (4.0 * 50.0 / 300.0 + 1.0) / 5.0).abs() < 1e-6,
+            "{all:?}"
+        );
+        // Only dark pixels, or nothing inside the image: no colour.
+        assert_eq!(box_colour(&rgb, 4, 2, [2.0, 0.0, 3.0, 1.0]), None);
+        assert_eq!(box_colour(&rgb, 4, 2, [10.0, 10.0, 12.0, 12.0]), None);
+        // A short buffer is refused, not indexed past its end.
+        assert_eq!(box_colour(&rgb[..5], 4, 2, [0.0, 0.0, 2.0, 2.0]), None);
     }
 
     #[test]

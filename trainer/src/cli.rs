@@ -37,9 +37,28 @@ pub enum Command {
     /// Train the object detector on the dataset's ground-truth boxes, export <out>/detector.onnx
     /// (YOLOv8 layout), score mAP@0.5 per class on held-out episodes, write <out>/detector.json.
     Detector(DetectorArgs),
+    /// Measure each expert's reference colour on the dataset's labelled boxes and write it into
+    /// a detector card as its recommended tracker configuration (the appearance rule).
+    ExpertColours(ExpertColoursArgs),
     /// Onion status from the detector by the paper's rules against the ground truth and beside
     /// the classifier head's held-out accuracy; writes <out>/status_rules.json and .md.
     OnionStatus(OnionStatusArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ExpertColoursArgs {
+    /// Built-in domain (patrol) or a domain spec file.
+    #[arg(long)]
+    pub domain: String,
+    /// Dataset directory (as written by `mvsa-sim generate`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Detector directory whose detector.json gets the colours.
+    #[arg(long)]
+    pub detector: PathBuf,
+    /// Measure on every episode but every K-th (1-based), scored on those; 0 uses all.
+    #[arg(long, default_value_t = 5)]
+    pub holdout_every: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -149,28 +168,8 @@ pub struct EvaluateArgs {
     /// no_state_action.
     #[arg(long, default_value = "all")]
     pub variants: String,
-    #[arg(long, default_value_t = train::DEFAULT_STEPS)]
-    pub steps: usize,
-    #[arg(long, default_value_t = train::DEFAULT_RUNS_PER_STEP)]
-    pub runs_per_step: usize,
-    #[arg(long, default_value_t = train::DEFAULT_SAMPLES_PER_RUN)]
-    pub samples_per_run: usize,
-    #[arg(long, default_value_t = train::DEFAULT_LEARNING_RATE)]
-    pub learning_rate: f64,
-    #[arg(long, default_value_t = 1e-4)]
-    pub weight_decay: f64,
-    #[arg(long, default_value_t = 0.25)]
-    pub view_dropout: f64,
-    #[arg(long, default_value_t = 0.3)]
-    pub aux_weight: f32,
-    /// Probability that a training run has one view degraded (noise or exposure).
-    #[arg(long, default_value_t = train::DEFAULT_DEGRADE_PROB)]
-    pub degrade_prob: f64,
-    /// Fold k trains with seed `seed + k`.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    #[arg(long, default_value_t = 4.0)]
-    pub depth_clip_m: f32,
+    #[command(flatten)]
+    pub training: TrainingFlags,
     /// Skip the robustness study.
     #[arg(long)]
     pub no_robustness: bool,
@@ -195,6 +194,25 @@ pub struct TrainArgs {
     /// mvsa, no_gating, no_depth, no_state_action or single_view:<view>.
     #[arg(long, default_value = "mvsa")]
     pub variant: String,
+    #[command(flatten)]
+    pub training: TrainingFlags,
+    /// Hold out every K-th episode (1-based K-th, 2K-th, ...) for scoring; 0 holds out none.
+    #[arg(long, default_value_t = 5)]
+    pub holdout_every: usize,
+    /// Fixed batch size of the exported graphs.
+    #[arg(long, default_value_t = 1)]
+    pub export_batch: usize,
+    /// Also save the trained weights here (`<path>.bpk` + `<path>.json`), for `export`.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Hide the progress bar even on a terminal.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// The training flags `train` and `evaluate` share.
+#[derive(Debug, clap::Args)]
+pub struct TrainingFlags {
     #[arg(long, default_value_t = train::DEFAULT_STEPS)]
     pub steps: usize,
     #[arg(long, default_value_t = train::DEFAULT_RUNS_PER_STEP)]
@@ -212,23 +230,47 @@ pub struct TrainArgs {
     /// Probability that a training run has one view degraded (noise or exposure).
     #[arg(long, default_value_t = train::DEFAULT_DEGRADE_PROB)]
     pub degrade_prob: f64,
+    /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Hold out every K-th episode (1-based K-th, 2K-th, ...) for scoring; 0 holds out none.
-    #[arg(long, default_value_t = 5)]
-    pub holdout_every: usize,
     /// Depth beyond this many metres is clipped.
     #[arg(long, default_value_t = 4.0)]
     pub depth_clip_m: f32,
-    /// Fixed batch size of the exported graphs.
-    #[arg(long, default_value_t = 1)]
-    pub export_batch: usize,
-    /// Also save the trained weights here (`<path>.bpk` + `<path>.json`), for `export`.
+    /// Multi-expert domains: mask each expert with this detector (a directory with
+    /// detector.onnx and detector.json) and one tracker per view, as the fusion server does,
+    /// instead of the simulator's ground-truth boxes.
     #[arg(long)]
-    pub checkpoint: Option<PathBuf>,
-    /// Hide the progress bar even on a terminal.
-    #[arg(long)]
-    pub quiet: bool,
+    pub detector: Option<PathBuf>,
+    /// The detector class of an expert (with --detector).
+    #[arg(long, default_value = mvsa_model::experts::DEFAULT_EXPERT_CLASS, requires = "detector")]
+    pub expert_class: String,
+}
+
+impl TrainingFlags {
+    pub fn config(&self) -> TrainConfig {
+        TrainConfig {
+            steps: self.steps,
+            runs_per_step: self.runs_per_step,
+            samples_per_run: self.samples_per_run,
+            learning_rate: self.learning_rate,
+            weight_decay: self.weight_decay,
+            view_dropout: self.view_dropout,
+            aux_weight: self.aux_weight,
+            degrade_prob: self.degrade_prob,
+            seed: self.seed,
+        }
+    }
+
+    pub fn masking(&self) -> data::Masking {
+        match &self.detector {
+            Some(dir) => {
+                let mut c = mvsa_model::experts::ExpertsConfig::new(dir.clone());
+                c.class = self.expert_class.clone();
+                data::Masking::Detector(c)
+            }
+            None => data::Masking::GroundTruth,
+        }
+    }
 }
 
 /// This process's command line, the program named `mvsa-trainer` whatever path started it.
@@ -275,6 +317,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Export(args) => export_command(&args),
         Command::Detector(args) => detector_command(&args),
         Command::OnionStatus(args) => onion_status_command(&args),
+        Command::ExpertColours(args) => expert_colours_command(&args),
     }
 }
 
@@ -318,6 +361,25 @@ fn onion_status_command(args: &OnionStatusArgs) -> anyhow::Result<()> {
             "same_steps": report.classifier.same_steps,
         }))?
     );
+    Ok(())
+}
+
+fn expert_colours_command(args: &ExpertColoursArgs) -> anyhow::Result<()> {
+    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
+    let dataset = Dataset::open(&args.data)
+        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    anyhow::ensure!(
+        dataset.spec().digest() == spec.digest(),
+        "the dataset is for domain {:?}, --domain is {:?}",
+        dataset.spec().name,
+        spec.name
+    );
+    let n = dataset.episodes().len();
+    let (held_out, train): (Vec<usize>, Vec<usize>) =
+        (0..n).partition(|&e| args.holdout_every > 0 && (e + 1).is_multiple_of(args.holdout_every));
+    let report = crate::detector::identity::measure(&dataset, &spec, &train, &held_out)?;
+    crate::detector::identity::write_into_card(&args.detector, &report)?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }
 
@@ -405,18 +467,9 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
     let cfg = crate::cv::CvConfig {
         folds: args.folds,
         variants,
-        train: TrainConfig {
-            steps: args.steps,
-            runs_per_step: args.runs_per_step,
-            samples_per_run: args.samples_per_run,
-            learning_rate: args.learning_rate,
-            weight_decay: args.weight_decay,
-            view_dropout: args.view_dropout,
-            aux_weight: args.aux_weight,
-            degrade_prob: args.degrade_prob,
-            seed: args.seed,
-        },
-        depth_clip_m: args.depth_clip_m,
+        train: args.training.config(),
+        masking: args.training.masking(),
+        depth_clip_m: args.training.depth_clip_m,
         robustness: !args.no_robustness,
         progress: !args.quiet,
         command: command_line(),
@@ -431,10 +484,17 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
 fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let variant = parse_variant(&args.variant).context("--variant")?;
-    let setup = setup(&spec, &variant, args.depth_clip_m)?;
+    let setup = setup(&spec, &variant, args.training.depth_clip_m)?;
     let dataset = Dataset::open(&args.data)
         .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
-    let loaded = data::load(&dataset, &spec, &setup.views, &setup.preprocessing)?;
+    let masking = args.training.masking();
+    let loaded = data::load(
+        &dataset,
+        &spec,
+        &setup.views,
+        &setup.preprocessing,
+        &masking,
+    )?;
     let n = dataset.episodes().len();
     let held_out = |e: usize| args.holdout_every > 0 && (e + 1).is_multiple_of(args.holdout_every);
     let train_eps = loaded.select(|e| !held_out(e));
@@ -444,17 +504,7 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
         "no training episodes left after holding out every {}th of {n}; lower --holdout-every",
         args.holdout_every
     );
-    let tc = TrainConfig {
-        steps: args.steps,
-        runs_per_step: args.runs_per_step,
-        samples_per_run: args.samples_per_run,
-        learning_rate: args.learning_rate,
-        weight_decay: args.weight_decay,
-        view_dropout: args.view_dropout,
-        aux_weight: args.aux_weight,
-        degrade_prob: args.degrade_prob,
-        seed: args.seed,
-    };
+    let tc = args.training.config();
     tracing::info!(variant = %variant, episodes = n, steps = tc.steps, "training");
     let (net, stats) = train::train(&setup.net, &loaded, &train_eps, &tc, !args.quiet)?;
     let valid = net.valid();
@@ -462,8 +512,21 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
     metrics.insert("train/first_loss".into(), f64::from(stats.first_loss));
     metrics.insert("train/last_loss".into(), f64::from(stats.last_loss));
     metrics.insert("train/seconds".into(), stats.seconds);
+    if spec.n_experts() > 1 {
+        let m = loaded.masking;
+        for (k, v) in [
+            ("frames", m.frames),
+            ("truth", m.truth),
+            ("found", m.found),
+            ("correct", m.correct),
+            ("swapped", m.swapped),
+            ("errors", m.errors),
+        ] {
+            metrics.insert(format!("masking/{k}"), v as f64);
+        }
+    }
     if !test_eps.is_empty() {
-        let scores = train::evaluate(&valid, &setup.net, &loaded, &test_eps, None, args.seed)?;
+        let scores = train::evaluate(&valid, &setup.net, &loaded, &test_eps, None, tc.seed)?;
         for (var, acc) in spec.state.iter().zip(&scores.state) {
             metrics.insert(format!("test/{}", var.name), *acc);
         }
@@ -473,12 +536,17 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
     let info = ExportInfo {
         variant,
         views: setup.view_names.clone(),
-        seed: args.seed,
+        seed: tc.seed,
         training: TrainingInfo {
             data: format!(
-                "{}; held out every {}th episode for test",
+                "{}; held out every {}th episode for test{}",
                 describe(&args.data, &dataset),
-                args.holdout_every
+                args.holdout_every,
+                if spec.n_experts() > 1 {
+                    format!("; experts masked with {}", masking.describe())
+                } else {
+                    String::new()
+                }
             ),
             episodes: train_eps.len(),
             frames: train_eps.iter().map(|&e| loaded.episodes[e].len()).sum(),
@@ -491,7 +559,7 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
             command: command_line(),
         },
         metrics: metrics.clone(),
-        depth_clip_m: args.depth_clip_m,
+        depth_clip_m: args.training.depth_clip_m,
         batch: args.export_batch,
     };
     if let Some(path) = &args.checkpoint {

@@ -33,6 +33,15 @@ pub enum CvError {
     Thread,
     #[error("cannot read or write a result: {reason}: {}", .path.display())]
     Io { path: PathBuf, reason: String },
+    #[error(
+        "{} was computed with another configuration ({stored}), this run's is {current}; delete it (or the whole results directory) to recompute it",
+        .path.display()
+    )]
+    Stale {
+        path: PathBuf,
+        stored: String,
+        current: String,
+    },
 }
 
 /// What to run.
@@ -41,6 +50,8 @@ pub struct CvConfig {
     pub folds: usize,
     pub variants: Vec<Variant>,
     pub train: TrainConfig,
+    /// Where a multi-expert domain's per-expert boxes come from.
+    pub masking: data::Masking,
     pub depth_clip_m: f32,
     /// Run the robustness study (every view noisy, overexposed, dead) on MVSA-Net.
     pub robustness: bool,
@@ -66,6 +77,33 @@ pub struct FoldResult {
     /// Wall time of this fold: training and every scoring pass.
     #[serde(default)]
     pub seconds: f64,
+    /// What it was computed with; a resumed run refuses a result whose setup differs from its
+    /// own. Absent in results written before it was recorded (those are reused with a warning).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub setup: Option<FoldSetup>,
+}
+
+/// The configuration a fold result depends on (the fold's own seed is `train.seed + fold`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FoldSetup {
+    pub train: TrainConfig,
+    pub depth_clip_m: f32,
+    /// [`data::Masking::describe`]; empty for single-expert domains.
+    pub masking: String,
+}
+
+impl FoldSetup {
+    fn of(spec: &DomainSpec, cfg: &CvConfig) -> Self {
+        Self {
+            train: cfg.train.clone(),
+            depth_clip_m: cfg.depth_clip_m,
+            masking: if spec.n_experts() > 1 {
+                cfg.masking.describe()
+            } else {
+                String::new()
+            },
+        }
+    }
 }
 
 /// Mean and standard deviation (over folds) of each head's accuracy, in percent.
@@ -129,6 +167,10 @@ pub struct Report {
     /// present, so every network counts them wrong; the majority reference does not).
     #[serde(default)]
     pub unseen_percent: Option<f64>,
+    /// Masking domains: how the per-expert boxes (every view, every episode) compare with the
+    /// ground truth (`results/masking.json`).
+    #[serde(default)]
+    pub masking: Option<StoredMasking>,
     /// Sum of the stored folds' own wall times (training + scoring), whichever run made them.
     pub fold_seconds: f64,
     /// Folds trained at once.
@@ -142,8 +184,56 @@ pub struct Report {
     pub notes: Vec<String>,
 }
 
+/// The masking statistics of a multi-expert dataset, as stored in `results/masking.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoredMasking {
+    /// [`data::Masking::describe`].
+    pub masking: String,
+    pub stats: data::MaskingStats,
+}
+
+/// The masking statistics over every view: from a loaded copy with every view, else stored,
+/// else measured by loading the dataset once more.
+fn masking_stats(
+    spec: &DomainSpec,
+    dataset: &Dataset,
+    cfg: &CvConfig,
+    out: &Path,
+    loaded: &[data::Loaded],
+) -> Result<Option<StoredMasking>, CvError> {
+    if spec.n_experts() < 2 {
+        return Ok(None);
+    }
+    let all: Vec<usize> = (0..spec.views.len()).collect();
+    let path = out.join("results").join("masking.json");
+    let masking = cfg.masking.describe();
+    let stats = match loaded.iter().find(|l| l.views == all) {
+        Some(l) => l.masking,
+        None => {
+            if let Ok(text) = std::fs::read_to_string(&path) {
+                let stored: StoredMasking =
+                    serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+                if stored.masking == masking {
+                    return Ok(Some(stored));
+                }
+            }
+            let s = setup(spec, &Variant::Mvsa, cfg.depth_clip_m)?;
+            data::load(dataset, spec, &s.views, &s.preprocessing, &cfg.masking)?.masking
+        }
+    };
+    let stored = StoredMasking { masking, stats };
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+    }
+    let text = serde_json::to_string_pretty(&stored).map_err(|e| io_err(&path, e))?;
+    std::fs::write(&path, text).map_err(|e| io_err(&path, e))?;
+    Ok(Some(stored))
+}
+
 /// Trains and scores one fold of one variant.
+#[allow(clippy::too_many_arguments)] // Private; `run`'s workers are its only caller.
 fn run_fold(
+    spec: &DomainSpec,
     variant: &Variant,
     s: &crate::variants::Setup,
     data: &crate::data::Loaded,
@@ -183,6 +273,7 @@ fn run_fold(
         clean,
         robustness,
         seconds: fold_started.elapsed().as_secs_f64(),
+        setup: Some(FoldSetup::of(spec, cfg)),
     })
 }
 
@@ -227,6 +318,7 @@ pub fn run(
         });
     }
     let splits = folds(n, cfg.folds);
+    let current = FoldSetup::of(spec, cfg);
     let mut results: BTreeMap<String, Vec<FoldResult>> = BTreeMap::new();
     let mut setups = Vec::with_capacity(cfg.variants.len());
     let mut tasks: Vec<(usize, usize)> = Vec::new();
@@ -239,6 +331,20 @@ pub fn run(
                 Ok(text) => {
                     let r: FoldResult =
                         serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+                    match &r.setup {
+                        Some(stored) if *stored != current => {
+                            return Err(CvError::Stale {
+                                path,
+                                stored: serde_json::to_string(stored).unwrap_or_default(),
+                                current: serde_json::to_string(&current).unwrap_or_default(),
+                            });
+                        }
+                        Some(_) => {}
+                        None => tracing::warn!(
+                            path = %path.display(),
+                            "reusing a fold result that does not record its configuration"
+                        ),
+                    }
                     results.entry(variant.to_string()).or_default().push(r);
                 }
                 Err(_) => tasks.push((i, fold)),
@@ -261,7 +367,13 @@ pub fn run(
         {
             Some(k) => k,
             None => {
-                loaded.push(data::load(dataset, spec, &s.views, &s.preprocessing)?);
+                loaded.push(data::load(
+                    dataset,
+                    spec,
+                    &s.views,
+                    &s.preprocessing,
+                    &cfg.masking,
+                )?);
                 loaded.len() - 1
             }
         };
@@ -284,6 +396,7 @@ pub fn run(
                     let variant = &cfg.variants[i];
                     let progress = cfg.progress && workers == 1;
                     let r = run_fold(
+                        spec,
                         variant,
                         &setups[i],
                         &loaded[data_of[i]],
@@ -338,6 +451,7 @@ pub fn run(
     report.runs = runs;
     report.reference = majority(spec, dataset, &splits, spec.window)?;
     report.unseen_percent = unseen(spec, dataset, spec.window);
+    report.masking = masking_stats(spec, dataset, cfg, out, &loaded)?;
     report.command = cfg.command.clone();
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
     let json = out.join("report.json");
@@ -584,12 +698,20 @@ pub fn aggregate(
     ];
     if spec.n_experts() > 1 {
         notes.push(format!(
-            "Masking paradigm: one masked frame per expert ({}), masked with the simulator's \
-             ground-truth boxes until the detector issue lands (no detector is integrated yet); \
-             each expert is one sample, and a step where no camera has a box for the expert has \
-             no view present and counts as wrong.",
-            spec.experts.names.join(", ")
+            "Masking paradigm: one masked frame per expert ({}), masked with {} in training \
+             and in scoring; each expert is one sample, and a step where no camera has a box for \
+             the expert has no view present and counts as wrong.",
+            spec.experts.names.join(", "),
+            cfg.masking.describe()
         ));
+        if let data::Masking::Detector(_) = &cfg.masking {
+            notes.push(
+                "The detector is trained once, not per fold: apart from the episodes its card \
+                 holds out, each fold's test episode was among its training images (boxes only; it \
+                 never sees a state or action label). The trackers start afresh at every episode."
+                    .to_owned(),
+            );
+        }
     }
     // Stored folds are reused as they are: say so if any was trained with another step count.
     let mut other_steps: Vec<String> = results
@@ -621,6 +743,7 @@ pub fn aggregate(
         runs: Vec::new(),
         reference: None,
         unseen_percent: None,
+        masking: None,
         fold_seconds,
         jobs: cfg.jobs,
         train: cfg.train.clone(),
@@ -969,6 +1092,27 @@ pub fn markdown(report: &Report) -> String {
         s.push_str(&format!(
             "No camera has a box for the expert in {p:.2} % of the scored expert steps: every \
              network counts those wrong, while the labels-only majority reference row does not.\n\n"
+        ));
+    }
+    if let Some(m) = &report.masking {
+        let st = &m.stats;
+        let pct = |n: usize, of: usize| 100.0 * n as f64 / of.max(1) as f64;
+        s.push_str(&format!(
+            "Masking with {}: of {} (expert, step, view) frames, the ground truth has the expert \
+             in {} ({:.1} %); the expert was found in {} ({:.1} % of the ground truth's), with \
+             the box on the right expert in {} ({:.1} % of those found) and on the other expert \
+             (an identity swap) in {} ({:.1} %); {} detector errors.\n\n",
+            m.masking,
+            st.frames,
+            st.truth,
+            pct(st.truth, st.frames),
+            st.found,
+            pct(st.found, st.truth),
+            st.correct,
+            pct(st.correct, st.found),
+            st.swapped,
+            pct(st.swapped, st.found),
+            st.errors
         ));
     }
     s.push_str("## Ours\n\n");

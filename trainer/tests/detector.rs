@@ -482,3 +482,108 @@ fn the_detector_learns_robots() {
     assert!(stats.last_loss < stats.first_loss, "{stats:?}");
     assert!(trained > 0.6, "robot AP@0.5 {trained} after 150 steps");
 }
+
+/// `detector` on a multi-expert dataset recommends the trackers' appearance rule, and
+/// `expert-colours` rewrites it: the robots' reference colours (the simulator paints robot_a red
+/// and robot_b blue) name the held-out episode's robot boxes, read back through the card the
+/// fusion server and the trainer's masking read.
+#[test]
+fn expert_colours_name_the_robots_and_land_in_the_card() {
+    use mvsa_model::track::InitialAssignment;
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = tmp.path().join("data");
+    tiny_dataset("patrol", &data_dir, 2, 20.0, 0);
+    let out = tmp.path().join("det");
+    let s = |v: &[&str]| -> Vec<String> { v.iter().map(|s| (*s).to_owned()).collect() };
+    let data = data_dir.to_str().unwrap();
+    let det = out.to_str().unwrap();
+    run(Cli::try_parse_from(s(&[
+        "mvsa-trainer",
+        "detector",
+        "--domain",
+        "patrol",
+        "--data",
+        data,
+        "--out",
+        det,
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--holdout-every",
+        "2",
+        "--quiet",
+    ]))
+    .unwrap())
+    .unwrap();
+    let card = DetectorCard::read(&out).unwrap();
+    let identity = card
+        .identity
+        .clone()
+        .expect("both robots are in the training episode");
+    let colours = &identity.colours;
+    let (a, b) = (colours["robot_a"], colours["robot_b"]);
+    assert!(a[0] > a[2] + 0.1, "robot_a is red: {a:?}");
+    assert!(b[2] > b[0] + 0.1, "robot_b is blue: {b:?}");
+    assert!(identity.held_out_boxes > 20, "{identity:?}");
+    assert_eq!(identity.held_out_other, 0, "{identity:?}");
+    assert!(
+        identity.held_out_own as f64 >= 0.95 * identity.held_out_boxes as f64,
+        "{identity:?}"
+    );
+
+    // The card as the runtime reads it recommends exactly those colours.
+    let runtime_card = mvsa_model::experts::DetectorCard::read(&out).unwrap();
+    let tracking = runtime_card.tracking.expect("a tracking recommendation");
+    match &tracking.default.initial {
+        InitialAssignment::Appearance {
+            colours: c,
+            max_distance,
+        } => {
+            assert_eq!(c, colours);
+            assert!((max_distance - identity.max_distance).abs() < 1e-6);
+        }
+        other => panic!("expected the appearance rule, got {other:?}"),
+    }
+
+    // expert-colours measured on every episode (no hold-out) rewrites both fields and keeps
+    // the rest of the card.
+    run(Cli::try_parse_from(s(&[
+        "mvsa-trainer",
+        "expert-colours",
+        "--domain",
+        "patrol",
+        "--data",
+        data,
+        "--detector",
+        det,
+        "--holdout-every",
+        "0",
+    ]))
+    .unwrap())
+    .unwrap();
+    let again = DetectorCard::read(&out).unwrap();
+    let measured = again.identity.clone().unwrap();
+    assert_eq!(measured.held_out_boxes, 0);
+    assert!(measured.training_boxes > identity.training_boxes);
+    assert_eq!(
+        (again.sha256.as_str(), &again.classes),
+        (card.sha256.as_str(), &card.classes)
+    );
+
+    // A single-expert domain has no identity to measure: a clear error, not a card change.
+    let err = run(Cli::try_parse_from(s(&[
+        "mvsa-trainer",
+        "expert-colours",
+        "--domain",
+        "onion_sorting",
+        "--data",
+        data,
+        "--detector",
+        det,
+    ]))
+    .unwrap())
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("dataset is for domain"), "{err}");
+}

@@ -10,6 +10,7 @@
 
 pub mod data;
 pub mod export;
+pub mod identity;
 pub mod map;
 pub mod net;
 pub mod status;
@@ -92,6 +93,12 @@ pub enum DetectorError {
     Export(#[from] crate::export::ExportError),
     #[error(transparent)]
     Detect(#[from] DetectError),
+    #[error("cannot read {}: {source}", .path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("cannot write {}: {source}", .path.display())]
     Io {
         path: PathBuf,
@@ -205,13 +212,20 @@ pub struct DetectorCard {
     /// `None` when no episode was held out.
     pub metrics: Option<DetectorMetrics>,
     pub training: DetectorTraining,
+    /// Multi-expert domains: the recommended tracker configuration (each expert's reference
+    /// colour, [`identity`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<mvsa_model::track::TrackingConfig>,
+    /// What the reference colours were measured on and how well they name held-out boxes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub identity: Option<identity::IdentityReport>,
 }
 
 impl DetectorCard {
     /// Reads a card written by [`run`].
     pub fn read(dir: &Path) -> Result<Self, DetectorError> {
         let path = dir.join(CARD_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|source| DetectorError::Io {
+        let text = std::fs::read_to_string(&path).map_err(|source| DetectorError::Read {
             path: path.clone(),
             source,
         })?;
@@ -427,7 +441,23 @@ pub fn run(
             ),
         })
     };
+    // The colours are a recommendation: a dataset they cannot be measured on (an expert never
+    // seen) still gets its detector, and a card without `tracking`.
+    let identity = if spec.n_experts() > 1 {
+        match identity::measure(dataset, spec, &train_eps, &test_eps) {
+            Ok(r) => Some(r),
+            Err(DetectorError::Config { reason, .. }) => {
+                tracing::warn!("the card recommends no expert colours: {reason}");
+                None
+            }
+            Err(e) => return Err(e),
+        }
+    } else {
+        None
+    };
     let card = DetectorCard {
+        tracking: identity.as_ref().map(identity::IdentityReport::tracking),
+        identity,
         format: CARD_FORMAT.into(),
         format_version: CARD_FORMAT_VERSION,
         domain: spec.name.clone(),
