@@ -5,5 +5,8 @@ set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
 bash scripts/setup-ort.sh
-# The dev profile is the one the tests use, so running both never builds the world twice.
-cargo run --locked -q -p mvsa-cli --bin mvsa -- demo "$@"
+# Exactly the test suite's build (dev profile, every workspace target): features unify the same
+# way, so running the demo and then the tests never compiles anything twice. (`cargo run -p
+# mvsa-cli` would resolve features for that one package and rebuild most dependencies.)
+cargo build --locked --workspace --all-targets
+exec "${CARGO_TARGET_DIR:-target}/debug/mvsa" demo "$@"

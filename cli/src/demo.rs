@@ -63,6 +63,7 @@ fn default_models(domain: &str) -> PathBuf {
 fn print_accuracy(
     world: &World,
     spec: &mvsa_domain::DomainSpec,
+    expert_index: usize,
     steps: &[Step],
     held_out: &std::collections::BTreeMap<String, f64>,
 ) {
@@ -75,7 +76,9 @@ fn print_accuracy(
     let action = spec.state.len();
     for step in steps {
         let truth = world.labels_at(step.time_ns as i64);
-        let expert = &truth.experts[0];
+        let Some(expert) = truth.experts.get(expert_index) else {
+            continue;
+        };
         for (v, p) in step.states.iter().enumerate() {
             rows[v].2 += 1;
             rows[v].1 += u64::from(p.index == Some(expert.state[v] as u32));
@@ -86,7 +89,8 @@ fn print_accuracy(
         }
     }
     println!(
-        "\n{} steps served; accuracy against the simulator's ground truth:",
+        "\n{}: {} steps served; accuracy against the simulator's ground truth:",
+        spec.experts.names[expert_index],
         steps.len()
     );
     println!("variable       live     held-out (trainer)   scored");
@@ -211,12 +215,21 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         Some(d) => d.clone(),
         None => std::env::temp_dir().join(format!("mvsa-demo-{}", std::process::id())),
     };
-    let server_config = mvsa_fusion_server::Config::new(
+    let mut server_config = mvsa_fusion_server::Config::new(
         spec.clone(),
         models.clone(),
         data_dir.clone(),
         mvsa_transport::ZenohArgs::client_of(std::slice::from_ref(&endpoint)).to_config()?,
     );
+    if spec.n_experts() > 1 {
+        // The shipped detector beside the shipped models (models/detectors/<domain>).
+        let detector = models
+            .parent()
+            .map_or_else(|| PathBuf::from("detectors"), |p| p.join("detectors"))
+            .join(&spec.name);
+        println!("detector: {}", detector.display());
+        server_config.experts = Some(mvsa_fusion_server::experts::ExpertsConfig::new(detector));
+    }
     let server = mvsa_fusion_server::Server::start(server_config).await?;
     let held_out = mvsa_model::manifest::Manifest::read(&models.join("manifest.json"))?.metrics;
     println!(
@@ -224,11 +237,10 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         models.display(),
         data_dir.display()
     );
-    let expert = spec.experts.names.first().cloned().unwrap_or_default();
     let live: Arc<Mutex<Vec<Step>>> = Arc::default();
     let live_sink = live.clone();
     let live_sub = watcher
-        .declare_subscriber(format!("mvsa/state_action/{expert}"))
+        .declare_subscriber("mvsa/state_action/*")
         .callback(move |sample| {
             if let Ok(step) = serde_json::from_slice::<Step>(&sample.payload().to_bytes()) {
                 live_sink
@@ -276,42 +288,64 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let mut ticker = tokio::time::interval(Duration::from_secs(1));
     while started.elapsed().as_secs_f64() < args.seconds {
         ticker.tick().await;
-        let latest = live
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .last()
-            .cloned();
-        let Some(step) = latest else {
+        // The newest step of each expert.
+        let latest: Vec<Step> = {
+            let live = live
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            spec.experts
+                .names
+                .iter()
+                .filter_map(|name| live.iter().rev().find(|s| s.expert.as_str() == name))
+                .cloned()
+                .collect()
+        };
+        if latest.is_empty() {
             println!(
                 "[{:5.1}s] waiting for the first step",
                 started.elapsed().as_secs_f64()
             );
             continue;
-        };
-        let truth = world.labels_at(step.time_ns as i64);
-        let expert = &truth.experts[0];
-        let mark = |ok: bool| if ok { "" } else { "(x)" };
-        let states: Vec<String> = step
-            .states
-            .iter()
-            .zip(&expert.state)
-            .map(|(p, &t)| format!("{}={}{}", p.name, p.label, mark(p.index == Some(t as u32))))
-            .collect();
-        let views: Vec<&str> = step
-            .views
-            .iter()
-            .filter(|v| v.present)
-            .map(|v| v.view.as_str())
-            .collect();
-        println!(
-            "[{:5.1}s] step {:>4} {} action={}{}  views {}",
-            started.elapsed().as_secs_f64(),
-            step.seq,
-            states.join(" "),
-            step.action.label,
-            mark(step.action.index == Some(expert.action as u32)),
-            views.join(",")
-        );
+        }
+        for step in latest {
+            let truth = world.labels_at(step.time_ns as i64);
+            let Some(expert) = spec
+                .experts
+                .names
+                .iter()
+                .position(|n| n == step.expert.as_str())
+                .and_then(|i| truth.experts.get(i))
+            else {
+                continue;
+            };
+            let mark = |ok: bool| if ok { "" } else { "(x)" };
+            let states: Vec<String> = step
+                .states
+                .iter()
+                .zip(&expert.state)
+                .map(|(p, &t)| format!("{}={}{}", p.name, p.label, mark(p.index == Some(t as u32))))
+                .collect();
+            let views: Vec<&str> = step
+                .views
+                .iter()
+                .filter(|v| v.present)
+                .map(|v| v.view.as_str())
+                .collect();
+            let who = if spec.n_experts() > 1 {
+                format!("{} ", step.expert.as_str())
+            } else {
+                String::new()
+            };
+            println!(
+                "[{:5.1}s] {who}step {:>4} {} action={}{}  views {}",
+                started.elapsed().as_secs_f64(),
+                step.seq,
+                states.join(" "),
+                step.action.label,
+                mark(step.action.index == Some(expert.action as u32)),
+                views.join(",")
+            );
+        }
     }
 
     for agent in agents {
@@ -321,23 +355,37 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     drop(sub);
     let _ = check_thread.join();
 
-    // The whole trajectory, through the queryable, scored against the simulator's truth.
-    let steps = mvsa_fusion_server::client::fetch_trajectory(&watcher, "mvsa/trajectory").await?;
+    // The whole trajectory of each expert, through the queryable, scored against the
+    // simulator's truth.
+    let mut trajectories = Vec::new();
+    for name in &spec.experts.names {
+        let key = if spec.n_experts() > 1 {
+            format!("mvsa/trajectory/{name}")
+        } else {
+            "mvsa/trajectory".to_owned()
+        };
+        trajectories.push(mvsa_fusion_server::client::fetch_trajectory(&watcher, &key).await?);
+    }
     drop(live_sub);
     let summary = server.stop().await?;
     watcher.close().await.map_err(|e| anyhow!("{e}"))?;
     router.close().await.map_err(|e| anyhow!("{e}"))?;
     let mut failures = 0;
-    if steps.is_empty() {
-        println!("\nno state-action steps were served");
-        failures += 1;
-    } else {
-        print_accuracy(&world, &spec, &steps, &held_out);
-        println!(
-            "sets {} ({} with a view absent), frames refused {:?}",
-            summary.sync.sets, summary.sync.partial_sets, summary.rejected
-        );
+    for (index, steps) in trajectories.iter().enumerate() {
+        if steps.is_empty() {
+            println!(
+                "\n{}: no state-action steps were served",
+                spec.experts.names[index]
+            );
+            failures += 1;
+        } else {
+            print_accuracy(&world, &spec, index, steps, &held_out);
+        }
     }
+    println!(
+        "sets {} ({} with a view absent), frames refused {:?}",
+        summary.sync.sets, summary.sync.partial_sets, summary.rejected
+    );
 
     println!("\ncamera   frames  lost  p50 ms  p99 ms  pixel-checked  mismatched");
     let tallies = tallies
