@@ -42,7 +42,8 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
     let client = router.client().await?;
     mvsa_tests::wait_for_subscriber(&router, "cams/probe/probe").await?;
     // The cameras play the episode the shipped patrol model held out (seed 0, `ep000004`), so
-    // the live figures compare with the manifest's, which were scored with ground-truth boxes.
+    // the live figures compare with the manifest's, which the trainer scored on frames masked by
+    // the same detector and trackers (`mvsa_model::experts`).
     let world = World::from_name(
         "patrol",
         0,
@@ -152,9 +153,11 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
         "{differing} of {} steps differ",
         a.len()
     );
-    // Both robots together against the manifest's held-out figure, which was scored on the
-    // same episode's windows of both robots with the simulator's ground-truth boxes: the
-    // detector and the trackers replace those boxes at a cost of at most 5 points per head.
+    // Both robots together against the manifest's held-out figure, scored on the same episode's
+    // windows of both robots masked by the same detector and trackers: within 5 points either
+    // way. (Measured: x, y and heading identical, the action 4 points below: live, the trackers
+    // and action histories carry the 300 ms lead of the previous episode into this one, the
+    // trainer starts them afresh.)
     let points = 5.0;
     let both: Vec<(u64, u64)> = (0..held.len())
         .map(|h| {
@@ -168,14 +171,14 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
         &held,
         &both,
         points,
-        true,
-        " (ground-truth boxes)",
+        false,
+        " (detector masks)",
     );
     report.extend(rows);
     println!("{}", report.join("\n"));
     assert!(
         failed.is_empty(),
-        "more than {points} points below held-out: {failed:?}\n{}",
+        "more than {points} points off held-out: {failed:?}\n{}",
         report.join("\n")
     );
     server.stop().await?;
