@@ -144,71 +144,62 @@ impl TrackerConfig {
                 self.max_centre_distance.to_string(),
             );
         }
-        if let InitialAssignment::Appearance {
-            colours,
-            max_distance,
-        } = &self.initial
-        {
-            if !(max_distance.is_finite() && *max_distance > 0.0) {
-                return bad(
-                    "initial.max_distance",
-                    "finite and positive",
-                    max_distance.to_string(),
-                );
+        match &self.initial {
+            InitialAssignment::LeftToRight => Ok(()),
+            InitialAssignment::NearestStart { positions } => {
+                per_expert_values("initial.positions", positions, experts)
             }
-            if let Some(missing) = experts.iter().find(|e| !colours.contains_key(*e)) {
-                return bad(
-                    &format!("initial.colours.{missing}"),
-                    "set for every expert",
-                    "nothing".into(),
-                );
-            }
-            if let Some(extra) = colours.keys().find(|p| !experts.contains(p)) {
-                return bad(
-                    "initial.colours",
-                    "keyed by the domain's expert names",
-                    format!("{extra:?}"),
-                );
-            }
-            if let Some((name, c)) = colours
-                .iter()
-                .find(|(_, c)| !c.iter().all(|v| v.is_finite()))
-            {
-                return bad(
-                    &format!("initial.colours.{name}"),
-                    "finite",
-                    format!("{c:?}"),
-                );
+            InitialAssignment::Appearance {
+                colours,
+                max_distance,
+            } => {
+                if !(max_distance.is_finite() && *max_distance > 0.0) {
+                    return bad(
+                        "initial.max_distance",
+                        "finite and positive",
+                        max_distance.to_string(),
+                    );
+                }
+                per_expert_values("initial.colours", colours, experts)
             }
         }
-        if let InitialAssignment::NearestStart { positions } = &self.initial {
-            if let Some(missing) = experts.iter().find(|e| !positions.contains_key(*e)) {
-                return bad(
-                    &format!("initial.positions.{missing}"),
-                    "set for every expert",
-                    "nothing".into(),
-                );
-            }
-            if let Some(extra) = positions.keys().find(|p| !experts.contains(p)) {
-                return bad(
-                    "initial.positions",
-                    "keyed by the domain's expert names",
-                    format!("{extra:?}"),
-                );
-            }
-            if let Some((name, p)) = positions
-                .iter()
-                .find(|(_, p)| !p.iter().all(|v| v.is_finite()))
-            {
-                return bad(
-                    &format!("initial.positions.{name}"),
-                    "finite",
-                    format!("{p:?}"),
-                );
-            }
-        }
-        Ok(())
     }
+}
+
+/// A per-expert table of the configuration (`field`): exactly the experts, finite values.
+fn per_expert_values<const N: usize>(
+    field: &str,
+    values: &BTreeMap<String, [f32; N]>,
+    experts: &[String],
+) -> Result<(), TrackError> {
+    let bad = |field: String, requirement: &'static str, value: String| {
+        Err(TrackError::Config {
+            field,
+            requirement,
+            value,
+        })
+    };
+    if let Some(missing) = experts.iter().find(|e| !values.contains_key(*e)) {
+        return bad(
+            format!("{field}.{missing}"),
+            "set for every expert",
+            "nothing".into(),
+        );
+    }
+    if let Some(extra) = values.keys().find(|p| !experts.contains(p)) {
+        return bad(
+            field.to_owned(),
+            "keyed by the domain's expert names",
+            format!("{extra:?}"),
+        );
+    }
+    if let Some((name, v)) = values
+        .iter()
+        .find(|(_, v)| !v.iter().all(|x| x.is_finite()))
+    {
+        return bad(format!("{field}.{name}"), "finite", format!("{v:?}"));
+    }
+    Ok(())
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
