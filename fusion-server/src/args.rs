@@ -50,6 +50,14 @@ pub struct Args {
     /// fdatasync the store at most every N ms instead of after every step (0 = every step).
     #[arg(long, default_value_t = 0)]
     pub fsync_interval_ms: u64,
+    /// Keep about this many hours of trajectory per expert (by capture time); older segments
+    /// are deleted whole, oldest first (default: keep everything).
+    #[arg(long)]
+    pub retain_hours: Option<f64>,
+    /// Keep at most about this many MiB of trajectory per expert (whole segments of 8 MiB are
+    /// deleted, oldest first; default: no limit).
+    #[arg(long)]
+    pub retain_mib: Option<u64>,
     /// ONNX Runtime library (default: ORT_DYLIB_PATH, then .cache/onnxruntime, then the exe dir).
     #[arg(long)]
     pub ort_dylib: Option<PathBuf>,
@@ -136,6 +144,20 @@ impl Args {
             0 => Durability::EveryStep,
             n => Durability::Interval(Duration::from_millis(n)),
         };
+        if let Some(h) = self.retain_hours {
+            if !(h.is_finite() && h > 0.0) {
+                return Err(anyhow!(
+                    "--retain-hours must be a positive number of hours, got {h}"
+                ));
+            }
+            config.retention.max_age = Some(Duration::from_secs_f64(h * 3600.0));
+        }
+        if let Some(mib) = self.retain_mib {
+            if mib == 0 {
+                return Err(anyhow!("--retain-mib must be at least 1"));
+            }
+            config.retention.max_bytes = Some(mib.saturating_mul(1 << 20));
+        }
         config.ort_dylib = self.ort_dylib.clone();
         config.session = SessionOptions {
             optimization: Optimization::All,
@@ -173,5 +195,38 @@ impl Args {
             ));
         }
         Ok(config)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser as _;
+
+    use super::*;
+    use crate::store::Retention;
+
+    fn parse(extra: &[&str]) -> Result<Config> {
+        let mut argv = vec!["fusion-server", "--domain", "onion_sorting"];
+        argv.extend_from_slice(extra);
+        Args::try_parse_from(argv)?.to_config()
+    }
+
+    #[test]
+    fn retention_flags_set_the_store_policy_and_bad_values_are_refused() {
+        let config = parse(&[]).unwrap();
+        assert_eq!(config.retention, Retention::default());
+        let config = parse(&["--retain-hours", "1.5", "--retain-mib", "64"]).unwrap();
+        assert_eq!(config.retention.max_age, Some(Duration::from_secs(5400)));
+        assert_eq!(config.retention.max_bytes, Some(64 << 20));
+        for bad in [
+            &["--retain-hours", "0"][..],
+            &["--retain-hours=-2"],
+            &["--retain-hours", "NaN"],
+            &["--retain-mib", "0"],
+        ] {
+            let err = parse(bad).unwrap_err().to_string();
+            let flag = bad[0].split('=').next().unwrap_or_default();
+            assert!(err.contains(flag), "{bad:?}: {err}");
+        }
     }
 }

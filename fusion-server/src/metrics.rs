@@ -176,6 +176,8 @@ pub struct Snapshot {
     pub intake_dropped: Vec<u64>,
     pub sync: crate::sync::SyncCounters,
     pub steps_stored: BTreeMap<String, u64>,
+    /// Deleted by the store's retention since it opened: segments, steps, bytes.
+    pub retired: crate::store::Retired,
 }
 
 /// The Prometheus text exposition of everything.
@@ -301,6 +303,16 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
             .iter()
             .map(|((k, r), n)| (format!("{{key=\"{k}\",result=\"{r}\"}}"), *n))
             .collect(),
+    );
+    counter(
+        "mvsa_store_retired_steps_total",
+        "Steps the store's retention deleted (whole segments, oldest first).",
+        vec![(String::new(), s.retired.steps)],
+    );
+    counter(
+        "mvsa_store_retired_bytes_total",
+        "Bytes of segments the store's retention deleted.",
+        vec![(String::new(), s.retired.bytes)],
     );
     let _ = writeln!(
         out,

@@ -33,7 +33,7 @@ use crate::experts::{ExpertSplitter, ExpertsConfig};
 use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
-use crate::store::{Durability, StepStore, StoreConfig};
+use crate::store::{Durability, Retention, StepStore, StoreConfig};
 use crate::sync::{PushError, SyncConfig, SyncSet, Synchronizer};
 
 /// Everything the server needs to start.
@@ -49,6 +49,8 @@ pub struct Config {
     pub intake_queue: usize,
     pub max_clock_skew_ns: u64,
     pub durability: Durability,
+    /// How much history the step store keeps per expert (default: all of it).
+    pub retention: Retention,
     pub ort_dylib: Option<PathBuf>,
     pub session: SessionOptions,
     pub encoder_mode: EncoderMode,
@@ -70,6 +72,7 @@ impl Config {
             intake_queue: 4,
             max_clock_skew_ns: 5_000_000_000,
             durability: Durability::EveryStep,
+            retention: Retention::default(),
             ort_dylib: None,
             session: SessionOptions::default(),
             encoder_mode: EncoderMode::Cached,
@@ -161,6 +164,7 @@ impl Shared {
                 .experts()
                 .map(|e| (e.to_owned(), store.len(e)))
                 .collect(),
+            retired: store.retired(),
         }
     }
 }
@@ -247,6 +251,7 @@ impl Server {
         };
         let mut store_config = StoreConfig::new(config.data_dir.clone());
         store_config.durability = config.durability;
+        store_config.retention = config.retention;
         let store = StepStore::open(store_config)
             .with_context(|| format!("data dir {}", config.data_dir.display()))?;
         let recovery = store.recovery().clone();

@@ -12,6 +12,13 @@
 //! At open, a torn record at the end of the newest segment (a crash mid-write) is cut off and
 //! counted; corruption inside an older segment stops the read of that segment there and is
 //! counted, without deleting anything.
+//!
+//! Retention ([`Retention`], off by default): whole closed segments are deleted, oldest first,
+//! once their newest step is older than `max_age` behind the expert's newest step (capture
+//! time, so no wall clock is involved), or while the expert's segments exceed `max_bytes`. The
+//! segment being written is never deleted. Sequence numbers go on; a query that reaches back
+//! past the oldest kept step simply starts there, and a read already planned over a segment
+//! that is deleted meanwhile skips it.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::fs::{self, File, OpenOptions};
@@ -42,6 +49,24 @@ pub struct StoreConfig {
     /// Newest steps per expert kept in memory for queries near now.
     pub recent_steps: usize,
     pub durability: Durability,
+    pub retention: Retention,
+}
+
+/// How much history each expert's log keeps; `None` fields do not limit.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Retention {
+    /// Delete a closed segment whose newest step is older than this behind the newest step.
+    pub max_age: Option<Duration>,
+    /// Delete closed segments, oldest first, while the log is larger than this.
+    pub max_bytes: Option<u64>,
+}
+
+/// What retention has deleted since the store opened.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Retired {
+    pub segments: u64,
+    pub steps: u64,
+    pub bytes: u64,
 }
 
 impl StoreConfig {
@@ -51,6 +76,7 @@ impl StoreConfig {
             segment_max_bytes: 8 << 20,
             recent_steps: 4096,
             durability: Durability::EveryStep,
+            retention: Retention::default(),
         }
     }
 }
@@ -94,6 +120,8 @@ pub struct Recovery {
 #[derive(Debug, Clone)]
 struct Segment {
     path: PathBuf,
+    /// Seq of its first step (from its name).
+    first_seq: u64,
     /// Valid bytes (readers never read past them).
     bytes: u64,
     count: u64,
@@ -135,6 +163,7 @@ pub struct StepStore {
     config: StoreConfig,
     experts: BTreeMap<String, ExpertLog>,
     recovery: Recovery,
+    retired: Retired,
 }
 
 impl StepStore {
@@ -146,6 +175,7 @@ impl StepStore {
             config,
             experts: BTreeMap::new(),
             recovery: Recovery::default(),
+            retired: Retired::default(),
         };
         let entries = fs::read_dir(&root).map_err(io_err(&root))?;
         let mut dirs = Vec::new();
@@ -159,10 +189,17 @@ impl StepStore {
         }
         dirs.sort();
         for name in dirs {
-            let log = store.open_expert(&root.join(&name))?;
+            let mut log = store.open_expert(&root.join(&name))?;
+            let retention = store.config.retention;
+            retire(&mut log, retention, &mut store.retired)?;
             store.experts.insert(name, log);
         }
         Ok(store)
+    }
+
+    /// What retention has deleted since the store opened.
+    pub fn retired(&self) -> Retired {
+        self.retired
     }
 
     fn open_expert(&mut self, dir: &Path) -> Result<ExpertLog, StoreError> {
@@ -190,7 +227,7 @@ impl StepStore {
             last_sync: Instant::now(),
         };
         let last = files.len().saturating_sub(1);
-        for (i, (_, path)) in files.into_iter().enumerate() {
+        for (i, (first_seq, path)) in files.into_iter().enumerate() {
             let scan = scan_segment(&path)?;
             if scan.bad_tail > 0 {
                 if i == last {
@@ -221,6 +258,7 @@ impl StepStore {
             }
             let seg = Segment {
                 path,
+                first_seq,
                 bytes: scan.valid_bytes,
                 count: scan.steps.len() as u64,
                 first_time_ns: scan.steps.first().map_or(u64::MAX, |s| s.time_ns),
@@ -323,6 +361,7 @@ impl StepStore {
             let path = log.dir.join(format!("seg-{:020}.log", step.seq));
             log.segments.push(Segment {
                 path,
+                first_seq: step.seq,
                 bytes: 0,
                 count: 0,
                 first_time_ns: u64::MAX,
@@ -371,6 +410,9 @@ impl StepStore {
             log.recent.pop_front();
         }
         log.recent.push_back(step.clone());
+        if rotate {
+            retire(log, config.retention, &mut self.retired)?;
+        }
         Ok(())
     }
 
@@ -418,6 +460,66 @@ impl StepStore {
     }
 }
 
+/// Deletes the closed segments `retention` no longer keeps, oldest first, and forgets their
+/// steps (also from the in-memory window).
+fn retire(
+    log: &mut ExpertLog,
+    retention: Retention,
+    retired: &mut Retired,
+) -> Result<(), StoreError> {
+    if retention == Retention::default() {
+        return Ok(());
+    }
+    let newest_ns = log
+        .segments
+        .iter()
+        .filter(|s| s.count > 0)
+        .map(|s| s.last_time_ns)
+        .max()
+        .unwrap_or(0);
+    let mut total: u64 = log.segments.iter().map(|s| s.bytes).sum();
+    let mut drop = 0;
+    // The last segment is the one being written: never deleted.
+    while drop + 1 < log.segments.len() {
+        let seg = &log.segments[drop];
+        let too_old = retention.max_age.is_some_and(|age| {
+            let age_ns = u64::try_from(age.as_nanos()).unwrap_or(u64::MAX);
+            seg.count == 0 || seg.last_time_ns < newest_ns.saturating_sub(age_ns)
+        });
+        let too_big = retention.max_bytes.is_some_and(|max| total > max);
+        if !(too_old || too_big) {
+            break;
+        }
+        total -= seg.bytes;
+        drop += 1;
+    }
+    for seg in log.segments.drain(..drop) {
+        match fs::remove_file(&seg.path) {
+            Ok(()) => {}
+            Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+            Err(e) => return Err(io_err(&seg.path)(e)),
+        }
+        retired.segments += 1;
+        retired.steps += seg.count;
+        retired.bytes += seg.bytes;
+        tracing::info!(
+            path = %seg.path.display(),
+            steps = seg.count,
+            "step store: segment retired"
+        );
+    }
+    if drop > 0 {
+        if let Ok(d) = File::open(&log.dir) {
+            let _ = d.sync_all();
+        }
+        let first_kept = log.segments.first().map_or(log.next_seq, |s| s.first_seq);
+        while log.recent.front().is_some_and(|s| s.seq < first_kept) {
+            log.recent.pop_front();
+        }
+    }
+    Ok(())
+}
+
 impl Drop for StepStore {
     fn drop(&mut self) {
         if let Err(e) = self.flush() {
@@ -444,7 +546,12 @@ impl ReadPlan {
             ReadPlan::Disk { extents, range } => {
                 let mut steps = Vec::new();
                 for (path, bytes) in extents {
-                    let file = File::open(&path).map_err(io_err(&path))?;
+                    let file = match File::open(&path) {
+                        Ok(f) => f,
+                        // Retired by retention after the plan was made: its steps are gone.
+                        Err(e) if e.kind() == io::ErrorKind::NotFound => continue,
+                        Err(e) => return Err(io_err(&path)(e)),
+                    };
                     let mut reader = BufReader::new(file.take(bytes));
                     while let Some(step) = read_record(&mut reader).map_err(io_err(&path))? {
                         if step.time_ns > range.until_ns {
@@ -741,5 +848,102 @@ mod tests {
         );
         assert_eq!(store.next_seq("robot_b"), 2);
         assert_eq!(store.last("robot_b").unwrap().seq, 1);
+    }
+
+    fn segment_files(dir: &Path, expert: &str) -> Vec<(u64, u64)> {
+        let mut out: Vec<(u64, u64)> = fs::read_dir(dir.join("steps").join(expert))
+            .unwrap()
+            .map(|e| {
+                let e = e.unwrap();
+                let name = e.file_name().into_string().unwrap();
+                let first = name[4..24].parse().unwrap();
+                (first, e.metadata().unwrap().len())
+            })
+            .collect();
+        out.sort();
+        out
+    }
+
+    #[test]
+    fn retention_by_size_deletes_the_oldest_closed_segments() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig::new(dir.path());
+        config.segment_max_bytes = 600;
+        config.recent_steps = 5;
+        config.retention.max_bytes = Some(1500);
+        let mut store = StepStore::open(config.clone()).unwrap();
+        // A read planned now, over segments retention will delete before it runs.
+        for seq in 0..10 {
+            store.append(&step("sorter", seq)).unwrap();
+        }
+        let early = store.plan(
+            "sorter",
+            Range {
+                since_ns: 0,
+                until_ns: u64::MAX,
+                limit: 3,
+            },
+        );
+        assert!(matches!(early, ReadPlan::Disk { .. }));
+        for seq in 10..200 {
+            store.append(&step("sorter", seq)).unwrap();
+        }
+        let files = segment_files(dir.path(), "sorter");
+        let bytes: u64 = files.iter().map(|f| f.1).sum();
+        assert!(bytes <= 1500 + 600, "{bytes} bytes kept in {files:?}");
+        assert!(files.len() >= 2, "{files:?}");
+        let first_kept = files[0].0;
+        assert!(first_kept > 100, "{files:?}");
+        let retired = store.retired();
+        assert_eq!(retired.steps, first_kept);
+        assert!(retired.segments > 0 && retired.bytes > 0, "{retired:?}");
+        // Sequence numbers go on; a query from the start begins at the oldest kept step.
+        assert_eq!(store.next_seq("sorter"), 200);
+        assert_eq!(store.len("sorter"), 200 - first_kept);
+        let page = store.plan("sorter", all(1000)).read().unwrap();
+        assert_eq!(page.steps.first().unwrap().seq, first_kept);
+        assert_eq!(page.steps.len() as u64, 200 - first_kept);
+        // The early plan's segments are gone: it reads nothing rather than failing.
+        assert!(early.read().unwrap().steps.is_empty());
+        drop(store);
+        // Reopened, the same steps are there and retention holds.
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.len("sorter"), 200 - first_kept);
+        assert_eq!(store.next_seq("sorter"), 200);
+    }
+
+    #[test]
+    fn retention_by_age_follows_capture_time() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig::new(dir.path());
+        config.segment_max_bytes = 600;
+        // Steps are 100 ns apart (see `step`): keep 5 us of history.
+        config.retention.max_age = Some(Duration::from_nanos(5_000));
+        {
+            let mut store = StepStore::open(config.clone()).unwrap();
+            for seq in 0..300 {
+                store.append(&step("sorter", seq)).unwrap();
+            }
+            let page = store.plan("sorter", all(1000)).read().unwrap();
+            let oldest = page.steps.first().unwrap().time_ns;
+            let newest = page.steps.last().unwrap().time_ns;
+            assert_eq!(page.steps.last().unwrap().seq, 299);
+            // Whole segments go: at most one segment's span (under 10 steps) beyond the age.
+            assert!(newest - oldest >= 5_000 - 100, "{oldest}..{newest}");
+            assert!(newest - oldest <= 5_000 + 10 * 100, "{oldest}..{newest}");
+        }
+        // Without retention nothing more is deleted on reopen; with a tighter one, at open.
+        let mut tighter = config.clone();
+        tighter.retention.max_age = Some(Duration::from_nanos(2_000));
+        let before = StepStore::open(StoreConfig {
+            retention: Retention::default(),
+            ..config
+        })
+        .unwrap()
+        .len("sorter");
+        let store = StepStore::open(tighter).unwrap();
+        assert!(store.len("sorter") < before);
+        assert!(store.retired().segments > 0);
+        assert_eq!(store.next_seq("sorter"), 300);
     }
 }
