@@ -30,7 +30,8 @@ fn the_demo_runs_end_to_end_and_scores_the_served_trajectory() {
         .find_map(|l| {
             l.strip_suffix(" steps served; accuracy against the simulator's ground truth:")
         })
-        .and_then(|n| n.trim().parse().ok())
+        // "<expert>: <n>"
+        .and_then(|n| n.rsplit(' ').next()?.trim().parse().ok())
         .unwrap_or(0);
     assert!(served >= 25, "{stdout}");
     for var in ["onion_loc", "eef_loc", "status", "action"] {

@@ -232,11 +232,24 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
     for a in agents {
         a.stop().await?;
     }
-    // A step is stored before it is published: every live step received so far is in the
-    // store, so stop listening first, then fetch.
+    // A step is stored before it is published, so the store may be a step or two ahead of what
+    // the subscriber has received: with the cameras stopped, wait until the two agree (a step
+    // stored and never published would time this out), then stop listening.
+    let steps = eventually_async(
+        Duration::from_secs(10),
+        "every stored step received live",
+        || {
+            let client = &client;
+            let live_steps = &live_steps;
+            async move {
+                let steps = all_steps(client).await.ok()?;
+                (live_steps.lock().unwrap().len() == steps.len()).then_some(steps)
+            }
+        },
+    )
+    .await?;
     drop(live);
     let live_steps = live_steps.lock().unwrap().clone();
-    let steps = all_steps(&client).await?;
     // Every stored step was published live, in order, as stored.
     assert_eq!(live_steps.len(), steps.len(), "live steps received");
     for (live, stored) in live_steps.iter().zip(&steps) {
