@@ -2,7 +2,7 @@
 # The docker-compose fault harness: builds the images (docker/build.sh), brings up the router,
 # three camera hosts and the fusion server, waits until trajectories flow, then kills, cuts off
 # and freezes camera hosts and restarts the fusion server and the router, checking from the host
-# (target/debug/mvsa get) that each fault is detected, recovered from by itself and loses no step
+# (a Zenoh client session through the router's published port) that each fault is detected, recovered from by itself and loses no step
 # already served. Prints a table; exits 1 on any failure.
 #
 #   bash docker/harness.sh [--no-build] [--keep] [--port N]
@@ -40,4 +40,10 @@ if [ "$build" = 1 ]; then
   bash docker/build.sh
 fi
 echo "docker harness: images ready after $((SECONDS - started)) s; compose: $compose"
-python3 docker/harness.py --compose "$compose" "${args[@]}"
+# The checks are a Rust binary of the test profile (tests/src/bin/mvsa-docker-harness.rs), built
+# by the same `cargo build --workspace --all-targets` as everything else.
+harness="${CARGO_TARGET_DIR:-target}/debug/mvsa-docker-harness"
+if [ ! -x "$harness" ]; then
+  cargo build --locked --workspace --all-targets
+fi
+"$harness" --compose "$compose" "${args[@]}"
