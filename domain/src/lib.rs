@@ -1,6 +1,7 @@
 //! Domain specifications and the on-disk dataset format shared by the simulator, recorders and the trainer.
 
 pub mod dataset;
+pub mod pixels;
 pub mod spec;
 
 pub use dataset::{

@@ -137,38 +137,9 @@ fn png(
     Ok(out)
 }
 
-/// Decodes a wire frame's images back into pixels, as a receiver would (used by tests and the
-/// recorder; the fusion server has its own path into tensors).
-pub fn decode_pixels(frame: &Frame) -> Result<RgbdFrame, image::ImageError> {
-    let (w, h) = (frame.width, frame.height);
-    let rgb = match frame.rgb_encoding {
-        RgbEncoding::RawRgb8 => frame.rgb.clone(),
-        RgbEncoding::Png | RgbEncoding::Jpeg => {
-            image::load_from_memory(&frame.rgb)?.into_rgb8().into_raw()
-        }
-    };
-    let depth = match &frame.depth {
-        None => vec![0; w as usize * h as usize],
-        Some(d) => match d.encoding {
-            DepthEncoding::RawU16 => d
-                .data
-                .chunks_exact(2)
-                .map(|b| u16::from_le_bytes([b[0], b[1]]))
-                .collect(),
-            DepthEncoding::Png16 => image::load_from_memory(&d.data)?.into_luma16().into_raw(),
-        },
-    };
-    Ok(RgbdFrame {
-        width: w,
-        height: h,
-        rgb,
-        depth,
-        depth_units_per_m: frame
-            .depth
-            .as_ref()
-            .map_or(0, |d| d.units_per_m.round() as u32),
-    })
-}
+/// Decodes a wire frame's images back into pixels, as a receiver would (tests, the recorder,
+/// the demo): the strict decoder the fusion server uses too.
+pub use mvsa_domain::pixels::decode_frame as decode_pixels;
 
 #[cfg(test)]
 mod tests {

@@ -6,7 +6,7 @@ use std::collections::VecDeque;
 
 use mvsa_domain::RgbdFrame;
 use mvsa_model::manifest::{Channel, Preprocessing};
-use mvsa_proto::{DecodeLimits, DepthEncoding, Frame, RgbEncoding, decode_frame};
+use mvsa_proto::{DecodeLimits, Frame, decode_frame};
 
 /// Why a frame was refused. [`Reject::cause`] is the metrics label.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -210,103 +210,20 @@ impl Validator {
     }
 }
 
-/// Decodes a frame's images (each as its declared encoding, at its declared size).
+/// Decodes a frame's images (each as its declared encoding, at its declared size):
+/// [`mvsa_domain::pixels::decode_frame`], refusals as [`Reject::Image`].
 pub fn decode_pixels(frame: &Frame) -> Result<RgbdFrame, Reject> {
-    let camera = frame.camera.as_str();
-    let image_err = |what: &'static str, reason: String| Reject::Image {
-        camera: camera.to_owned(),
-        what,
-        reason,
-    };
-    let (w, h) = (frame.width, frame.height);
-    let n = w as usize * h as usize;
-    let rgb = match frame.rgb_encoding {
-        RgbEncoding::RawRgb8 => {
-            if frame.rgb.len() != n * 3 {
-                return Err(image_err(
-                    "rgb",
-                    format!("{} bytes for {w}x{h} raw RGB", frame.rgb.len()),
-                ));
-            }
-            frame.rgb.clone()
-        }
-        RgbEncoding::Png | RgbEncoding::Jpeg => {
-            let format = if frame.rgb_encoding == RgbEncoding::Png {
-                image::ImageFormat::Png
-            } else {
-                image::ImageFormat::Jpeg
-            };
-            let img = image::load_from_memory_with_format(&frame.rgb, format)
-                .map_err(|e| image_err("rgb", e.to_string()))?;
-            if (img.width(), img.height()) != (w, h) {
-                return Err(image_err(
-                    "rgb",
-                    format!(
-                        "image is {}x{}, the frame says {w}x{h}",
-                        img.width(),
-                        img.height()
-                    ),
-                ));
-            }
-            img.into_rgb8().into_raw()
-        }
-    };
-    let (depth, units) = match &frame.depth {
-        None => (vec![0; n], 0),
-        Some(d) => {
-            let units = if d.units_per_m.is_finite() && d.units_per_m > 0.0 {
-                d.units_per_m.round() as u32
-            } else {
-                return Err(image_err(
-                    "depth",
-                    format!("units per metre {}", d.units_per_m),
-                ));
-            };
-            let px = match d.encoding {
-                DepthEncoding::RawU16 => {
-                    if d.data.len() != n * 2 {
-                        return Err(image_err(
-                            "depth",
-                            format!("{} bytes for {w}x{h} raw u16", d.data.len()),
-                        ));
-                    }
-                    d.data
-                        .chunks_exact(2)
-                        .map(|b| u16::from_le_bytes([b[0], b[1]]))
-                        .collect()
-                }
-                DepthEncoding::Png16 => {
-                    let img = image::load_from_memory_with_format(&d.data, image::ImageFormat::Png)
-                        .map_err(|e| image_err("depth", e.to_string()))?;
-                    if (img.width(), img.height()) != (w, h) {
-                        return Err(image_err(
-                            "depth",
-                            format!(
-                                "image is {}x{}, the frame says {w}x{h}",
-                                img.width(),
-                                img.height()
-                            ),
-                        ));
-                    }
-                    img.into_luma16().into_raw()
-                }
-            };
-            (px, units)
-        }
-    };
-    Ok(RgbdFrame {
-        width: w,
-        height: h,
-        rgb,
-        depth,
-        depth_units_per_m: units,
+    mvsa_domain::pixels::decode_frame(frame).map_err(|e| Reject::Image {
+        camera: frame.camera.as_str().to_owned(),
+        what: e.what,
+        reason: e.reason,
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mvsa_proto::{CameraId, Depth, encode_frame};
+    use mvsa_proto::{CameraId, Depth, DepthEncoding, RgbEncoding, encode_frame};
 
     fn frame(w: u32, h: u32) -> Frame {
         Frame {
