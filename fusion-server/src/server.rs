@@ -94,6 +94,9 @@ pub struct Summary {
 #[derive(Debug, Clone, Default)]
 struct CameraState {
     alive: bool,
+    /// The camera's liveliness token was withdrawn and not declared again: frames still in the
+    /// intake (stragglers sent before it went) do not make it alive again.
+    token_gone: bool,
     last_frame: Option<Instant>,
     last_capture_ns: Option<u64>,
     last_seq: Option<u64>,
@@ -604,7 +607,11 @@ fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
     };
     let alive = sample.kind() == SampleKind::Put;
     tracing::info!(camera = %camera.as_str(), alive, "camera liveliness");
-    lock(&s.camera_state)[index].alive = alive;
+    {
+        let mut st = lock(&s.camera_state);
+        st[index].alive = alive;
+        st[index].token_gone = !alive;
+    }
     lock(&s.sync).set_alive(index, alive);
     if !alive {
         // A camera that comes back may come back at another resolution.
@@ -676,7 +683,11 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                 st[index].last_frame = Some(Instant::now());
                 st[index].last_capture_ns = Some(capture_ns);
                 st[index].last_seq = Some(seq);
-                st[index].alive = true;
+                // Frames make a camera without a token alive (its token may arrive after its
+                // first frames); once its token is withdrawn only a new token does.
+                if !st[index].token_gone {
+                    st[index].alive = true;
+                }
                 drop(st);
                 s.sync_ready.notify_one();
             }
