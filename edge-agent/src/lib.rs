@@ -596,14 +596,6 @@ fn recycle(pool: &std::sync::Mutex<Vec<RgbdFrame>>, frame: RgbdFrame) {
     }
 }
 
-/// The grid instant `epoch_ns + k * period` nearest `now_ns`.
-fn snap_to_grid(now_ns: u64, epoch_ns: u64, period: Duration) -> u64 {
-    let p = i128::from(u64::try_from(period.as_nanos()).unwrap_or(u64::MAX).max(1));
-    let since = i128::from(now_ns) - i128::from(epoch_ns);
-    let k = (since + p / 2).div_euclid(p);
-    u64::try_from(i128::from(epoch_ns) + k * p).unwrap_or(now_ns)
-}
-
 #[allow(clippy::too_many_arguments)] // The loop's shared state, each passed once at spawn.
 fn capture_loop(
     mut source: Box<dyn Source>,
@@ -638,12 +630,9 @@ fn capture_loop(
         }
         let missed = pacer.advance(Instant::now());
         stats.missed_ticks.fetch_add(missed, Ordering::Relaxed);
-        // A simulated camera on its world's grid exposes at the grid instant it woke for
-        // (a real one stamps when it captured).
-        let capture_ns = match grid {
-            Some(epoch_ns) => snap_to_grid(unix_now_ns(), epoch_ns, period),
-            None => unix_now_ns(),
-        };
+        // A simulated camera on its world's grid exposes at the grid instant of the tick it
+        // woke for (a real one stamps when it captured).
+        let capture_ns = pacer.tick_ns().unwrap_or_else(unix_now_ns);
         let mut frame = pool
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -678,29 +667,5 @@ fn capture_loop(
         if max_frames.is_some_and(|max| captured >= max) {
             return Ok(CaptureEnd::MaxFrames);
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use std::time::Duration;
-
-    use super::snap_to_grid;
-
-    #[test]
-    fn capture_times_snap_to_the_nearest_grid_instant() {
-        let p = Duration::from_millis(100);
-        let e = 1_000_000_000;
-        assert_eq!(
-            snap_to_grid(e + 300_000_000 + 700_000, e, p),
-            e + 300_000_000
-        );
-        assert_eq!(
-            snap_to_grid(e + 300_000_000 - 700_000, e, p),
-            e + 300_000_000
-        );
-        assert_eq!(snap_to_grid(e + 349_000_000, e, p), e + 300_000_000);
-        // Before the epoch the grid continues backwards.
-        assert_eq!(snap_to_grid(e - 99_000_000, e, p), e - 100_000_000);
     }
 }

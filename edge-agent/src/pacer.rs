@@ -7,6 +7,8 @@ pub struct Pacer {
     start: Instant,
     period: Duration,
     next_tick: u64,
+    /// Aligned pacers: the host-clock time (ns since the Unix epoch) of tick 0, a grid point.
+    grid_start_ns: Option<u64>,
 }
 
 impl Pacer {
@@ -15,6 +17,7 @@ impl Pacer {
             start: Instant::now(),
             period,
             next_tick: 0,
+            grid_start_ns: None,
         }
     }
 
@@ -29,7 +32,18 @@ impl Pacer {
             start: Instant::now() + Duration::from_nanos(wait as u64),
             period,
             next_tick: 0,
+            grid_start_ns: Some(now_ns.saturating_add(wait as u64)),
         }
+    }
+
+    /// Aligned pacers: the grid instant (host clock, ns since the Unix epoch) of the tick the
+    /// last [`Pacer::advance`] consumed. Ticks only move forward, so these strictly increase
+    /// however late the host wakes (rounding the wake-up time to the nearest grid point gave
+    /// two frames one instant when a wake-up was more than half a period late).
+    pub fn tick_ns(&self) -> Option<u64> {
+        let tick = self.next_tick.checked_sub(1)?;
+        let period = u64::try_from(self.period.as_nanos()).unwrap_or(u64::MAX);
+        self.grid_start_ns?.checked_add(tick.checked_mul(period)?)
     }
 
     /// When the next tick is due.
@@ -85,6 +99,23 @@ mod tests {
         // On a grid point: now.
         let p = Pacer::aligned(period, 0, 7 * 100_000_000);
         assert!(p.next_deadline() <= Instant::now());
+    }
+
+    #[test]
+    fn aligned_tick_instants_strictly_increase_however_late_the_wake_up() {
+        let period = Duration::from_millis(100);
+        let mut p = Pacer::aligned(period, 0, 7 * 100_000_000);
+        assert_eq!(p.tick_ns(), None, "no tick consumed yet");
+        let start = p.next_deadline();
+        // On time, then 60 ms late (more than half a period, less than one), then on time for
+        // the next tick, then 250 ms late: instants 0.7 s, 0.8 s, 0.9 s, 1.2 s.
+        let mut got = Vec::new();
+        for late_ms in [0u64, 160, 200, 550] {
+            p.advance(start + Duration::from_millis(late_ms));
+            got.push(p.tick_ns().unwrap());
+        }
+        assert_eq!(got, [700_000_000, 800_000_000, 900_000_000, 1_200_000_000]);
+        assert!(Pacer::new(period).tick_ns().is_none());
     }
 
     #[test]
