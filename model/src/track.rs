@@ -215,6 +215,16 @@ struct Track {
 }
 
 impl Track {
+    /// A new track at its first detection, not moving yet.
+    fn start(bbox: [f32; 4]) -> Self {
+        Self {
+            bbox,
+            velocity: [0.0, 0.0],
+            missed: 0,
+            hits: 1,
+        }
+    }
+
     /// The box expected `missed + 1` frames after the last detection, i.e. in the current frame.
     fn predicted(&self) -> [f32; 4] {
         let steps = (self.missed + 1) as f32;
@@ -380,12 +390,7 @@ impl Tracker {
         fresh.retain(|&j| match owners[j] {
             Some(e) if found[e].is_none() => {
                 found[e] = Some(candidates[j]);
-                self.tracks[e] = Some(Track {
-                    bbox: candidates[j].bbox,
-                    velocity: [0.0, 0.0],
-                    missed: 0,
-                    hits: 1,
-                });
+                self.tracks[e] = Some(Track::start(candidates[j].bbox));
                 false
             }
             Some(_) => false,
@@ -396,12 +401,7 @@ impl Tracker {
             .collect();
         for (e, j) in self.initial_pairs(&candidates, fresh, free) {
             found[e] = Some(candidates[j]);
-            self.tracks[e] = Some(Track {
-                bbox: candidates[j].bbox,
-                velocity: [0.0, 0.0],
-                missed: 0,
-                hits: 1,
-            });
+            self.tracks[e] = Some(Track::start(candidates[j].bbox));
         }
         found
     }
