@@ -218,6 +218,13 @@ pub struct DatasetMeta {
     pub spec: DomainSpec,
 }
 
+impl DatasetMeta {
+    /// The camera ids, in view order (view `v` is `camera_names()[v]`).
+    pub fn camera_names(&self) -> Vec<String> {
+        self.cameras.iter().map(|c| c.camera.clone()).collect()
+    }
+}
+
 /// An image-space box of one object in one camera (pixels, `x0 <= x < x1`, `y0 <= y < y1`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -173,6 +173,9 @@ pub struct Report {
     pub masking: Option<StoredMasking>,
     /// Sum of the stored folds' own wall times (training + scoring), whichever run made them.
     pub fold_seconds: f64,
+    /// (variant, fold) results the tables are made of.
+    #[serde(default)]
+    pub stored_folds: usize,
     /// Folds trained at once.
     pub jobs: usize,
     /// Training hyper-parameters of every fold (the fold's seed is `seed + fold`).
@@ -663,12 +666,14 @@ pub fn aggregate(
     let mut rows = Vec::new();
     let mut robustness = Vec::new();
     let mut fold_seconds = 0.0;
+    let mut stored_folds = 0;
     for variant in &cfg.variants {
         let key = variant.to_string();
         let Some(folds) = results.get(&key) else {
             continue;
         };
         fold_seconds += folds.iter().map(|f| f.seconds).sum::<f64>();
+        stored_folds += folds.len();
         let clean: Vec<Vec<f64>> = folds.iter().map(|f| percent(&f.clean)).collect();
         rows.push(row(display_name(&key), &clean));
         let conditions: Vec<String> = folds
@@ -745,6 +750,7 @@ pub fn aggregate(
         unseen_percent: None,
         masking: None,
         fold_seconds,
+        stored_folds,
         jobs: cfg.jobs,
         train: cfg.train.clone(),
         folds: cfg.folds,
@@ -1065,16 +1071,39 @@ pub fn markdown(report: &Report) -> String {
         t.seed,
     ));
     let jobs: Vec<String> = report.runs.iter().map(|r| r.jobs.to_string()).collect();
+    let logged: usize = report.runs.iter().map(|r| r.folds_computed).sum();
+    // A run stopped before its end stores the folds it finished but not its wall time.
+    let unlogged = if report.stored_folds > logged {
+        format!(
+            "; at least {} of the {} stored results were computed by runs stopped before their \
+             end, whose wall time is not recorded",
+            report.stored_folds - logged,
+            report.stored_folds
+        )
+    } else {
+        String::new()
+    };
     s.push_str(&format!(
         "Time on this machine (2 cores, shared with other engineers' builds and jobs, nice 15): \
-         {} of wall time ({:.0} s) in {} run{} of `evaluate` that computed the stored fold results \
-         ({} fold{} at once); the folds' own wall times (training + scoring) sum to {} ({:.0} s).\n\n",
+         {} of wall time ({:.0} s) in {} run{} of `evaluate`, which computed {} fold result{} \
+         ({} fold{} at once){unlogged}; the folds' own wall times (training + scoring) sum to {} \
+         ({:.0} s).\n\n",
         hms(report.wall_seconds),
         report.wall_seconds,
         report.runs.len(),
         if report.runs.len() == 1 { "" } else { "s" },
-        if jobs.is_empty() { "-".to_owned() } else { jobs.join(", ") },
-        if jobs.len() == 1 && jobs[0] == "1" { "" } else { "s" },
+        logged,
+        if logged == 1 { "" } else { "s" },
+        if jobs.is_empty() {
+            "-".to_owned()
+        } else {
+            jobs.join(", ")
+        },
+        if jobs.len() == 1 && jobs[0] == "1" {
+            ""
+        } else {
+            "s"
+        },
         hms(report.fold_seconds),
         report.fold_seconds,
     ));
@@ -1090,8 +1119,12 @@ pub fn markdown(report: &Report) -> String {
     }
     if let Some(p) = report.unseen_percent {
         s.push_str(&format!(
-            "No camera has a box for the expert in {p:.2} % of the scored expert steps: every \
-             network counts those wrong, while the labels-only majority reference row does not.\n\n"
+            "The simulator's ground truth has no box for the expert in any camera in {p:.2} % \
+             of the scored expert steps. A step with no box in any view has no view present and \
+             every network counts it wrong, while the labels-only majority reference row scores \
+             it, so the networks' reachable accuracy is about {:.1} % (with a detector, its \
+             misses and false boxes move this a little).\n\n",
+            100.0 - p
         ));
     }
     if let Some(m) = &report.masking {

@@ -181,12 +181,7 @@ pub fn load(
     let frame_len = preprocessing.frame_len();
     let experts = spec.n_experts();
     let split = experts > 1;
-    let cameras: Vec<String> = dataset
-        .meta()
-        .cameras
-        .iter()
-        .map(|c| c.camera.clone())
-        .collect();
+    let cameras = dataset.meta().camera_names();
     // Trackers are per view and independent, so every domain view gets one and `split` is
     // indexed by the domain's view index whichever views this model uses.
     let mut splitter = match masking {

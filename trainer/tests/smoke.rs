@@ -242,6 +242,29 @@ fn cross_validation_writes_a_resumable_report() {
         serde_json::from_str(&std::fs::read_to_string(&kept).unwrap()).unwrap();
     assert_eq!(stored["clean"]["action"], 0.5);
     assert_eq!(stored["setup"]["train"]["steps"], 1);
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("in 2 runs of `evaluate`, which computed 5 fold results (2, 2 folds at once);"),
+        "{md}"
+    );
+
+    // A run stopped before its end leaves its fold results but no entry in runs.json.
+    std::fs::remove_file(out.join("results/runs.json")).unwrap();
+    std::fs::remove_file(&redone).unwrap();
+    run(Cli::parse_from(args)).unwrap();
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains(
+            "in 1 run of `evaluate`, which computed 1 fold result (2 folds at once); at least"
+        ),
+        "{md}"
+    );
+    assert!(
+        md.contains(
+            "at least 3 of the 4 stored results were computed by runs stopped before their end"
+        ),
+        "{md}"
+    );
 
     // A resumed run with another configuration refuses the stored results, naming the file.
     let mut other = args.to_vec();

@@ -53,12 +53,7 @@ fn expert_box_colours(
     spec: &DomainSpec,
     episodes: &[usize],
 ) -> Result<Vec<(usize, [f32; 3])>, DetectorError> {
-    let cameras: Vec<String> = dataset
-        .meta()
-        .cameras
-        .iter()
-        .map(|c| c.camera.clone())
-        .collect();
+    let cameras = dataset.meta().camera_names();
     let mut out = Vec::new();
     for &e in episodes {
         for step in dataset.steps(e) {
