@@ -74,7 +74,7 @@ fn print_accuracy(
         .chain(std::iter::once(("action".to_owned(), 0, 0)))
         .collect();
     let action = spec.state.len();
-    for step in steps {
+    for (n, step) in steps.iter().enumerate() {
         let truth = world.labels_at(step.time_ns as i64);
         let Some(expert) = truth.experts.get(expert_index) else {
             continue;
@@ -83,7 +83,9 @@ fn print_accuracy(
             rows[v].2 += 1;
             rows[v].1 += u64::from(p.index == Some(expert.state[v] as u32));
         }
-        if step.action.label != "unknown" {
+        // As the trainer scores: every step with a full action window (`unknown` is wrong),
+        // none before the first full window.
+        if n + 1 >= spec.window {
             rows[action].2 += 1;
             rows[action].1 += u64::from(step.action.index == Some(expert.action as u32));
         }
