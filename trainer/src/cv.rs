@@ -173,9 +173,6 @@ pub struct Report {
     pub masking: Option<StoredMasking>,
     /// Sum of the stored folds' own wall times (training + scoring), whichever run made them.
     pub fold_seconds: f64,
-    /// (variant, fold) results the tables are made of.
-    #[serde(default)]
-    pub stored_folds: usize,
     /// Folds trained at once.
     pub jobs: usize,
     /// Training hyper-parameters of every fold (the fold's seed is `seed + fold`).
@@ -666,14 +663,12 @@ pub fn aggregate(
     let mut rows = Vec::new();
     let mut robustness = Vec::new();
     let mut fold_seconds = 0.0;
-    let mut stored_folds = 0;
     for variant in &cfg.variants {
         let key = variant.to_string();
         let Some(folds) = results.get(&key) else {
             continue;
         };
         fold_seconds += folds.iter().map(|f| f.seconds).sum::<f64>();
-        stored_folds += folds.len();
         let clean: Vec<Vec<f64>> = folds.iter().map(|f| percent(&f.clean)).collect();
         rows.push(row(display_name(&key), &clean));
         let conditions: Vec<String> = folds
@@ -750,7 +745,6 @@ pub fn aggregate(
         unseen_percent: None,
         masking: None,
         fold_seconds,
-        stored_folds,
         jobs: cfg.jobs,
         train: cfg.train.clone(),
         folds: cfg.folds,
@@ -1073,12 +1067,13 @@ pub fn markdown(report: &Report) -> String {
     let jobs: Vec<String> = report.runs.iter().map(|r| r.jobs.to_string()).collect();
     let logged: usize = report.runs.iter().map(|r| r.folds_computed).sum();
     // A run stopped before its end stores the folds it finished but not its wall time.
-    let unlogged = if report.stored_folds > logged {
+    let stored: usize = report.rows.iter().map(|r| r.folds).sum();
+    let unlogged = if stored > logged {
         format!(
             "; at least {} of the {} stored results were computed by runs stopped before their \
              end, whose wall time is not recorded",
-            report.stored_folds - logged,
-            report.stored_folds
+            stored - logged,
+            stored
         )
     } else {
         String::new()
