@@ -143,9 +143,9 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     let mut sync = Synchronizer::new(cameras.len(), SyncConfig::for_rate(spec.frame_rate_hz));
     let now_ns = mvsa_edge_agent::unix_now_ns;
     for (view, frame) in std::mem::take(&mut first) {
-        let t = frame.capture_ns;
+        let (t, seq) = (frame.capture_ns, frame.seq);
         // The first frames are in order per camera by construction.
-        let _ = sync.push(view, t, now_ns(), frame);
+        let _ = sync.push(view, t, seq, now_ns(), frame);
     }
     let until = args
         .seconds
@@ -166,8 +166,8 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                         reject(&mut summary, "size_change");
                     }
                     Ok((view, frame)) => {
-                        let t = frame.capture_ns;
-                        if sync.push(view, t, now_ns(), frame).is_err() {
+                        let (t, seq) = (frame.capture_ns, frame.seq);
+                        if sync.push(view, t, seq, now_ns(), frame).is_err() {
                             reject(&mut summary, "out_of_order_or_late");
                         }
                     }

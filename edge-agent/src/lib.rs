@@ -417,11 +417,18 @@ pub async fn run(
         .await
         .map_err(|e| AgentError::Session(e.to_string()))?;
     // Live video: a stale frame is worth nothing, so congestion drops rather than blocks (a
-    // blocked put would stall the router's other traffic); express skips batching latency;
-    // DataHigh ranks frames above bulk data but below zenoh's control traffic.
+    // blocked put would stall the router's other traffic). A recording has no staleness and a
+    // dropped frame is data lost, so it blocks (and the agent's own queue, counted, absorbs the
+    // wait). Express skips batching latency; DataHigh ranks frames above bulk data but below
+    // zenoh's control traffic.
+    let congestion = if info.recording {
+        CongestionControl::Block
+    } else {
+        CongestionControl::Drop
+    };
     let publisher = session
         .declare_publisher(config.cams_prefix.frame(&config.camera))
-        .congestion_control(CongestionControl::Drop)
+        .congestion_control(congestion)
         .priority(Priority::DataHigh)
         .express(true)
         .await

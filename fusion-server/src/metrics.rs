@@ -256,6 +256,11 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         vec![(String::new(), sync.overflow)],
     );
     counter(
+        "mvsa_sync_seq_gap_frames_total",
+        "Frames missing from the cameras' sequence numbers (lost, dropped or refused).",
+        vec![(String::new(), sync.seq_gaps)],
+    );
+    counter(
         "mvsa_steps_total",
         "State-action steps stored and published since start.",
         vec![(String::new(), m.steps.load(Ordering::Relaxed))],

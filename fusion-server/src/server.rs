@@ -675,7 +675,7 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                 continue;
             }
         };
-        let pushed = lock(&s.sync).push(index, capture_ns, unix_now_ns(), Prepared { inputs });
+        let pushed = lock(&s.sync).push(index, capture_ns, seq, unix_now_ns(), Prepared { inputs });
         match pushed {
             Ok(()) => {
                 s.metrics.accepted[index].fetch_add(1, Ordering::Relaxed);
@@ -959,6 +959,8 @@ struct SyncStatus {
     late: u64,
     out_of_order: u64,
     overflow: u64,
+    /// Frames missing from the cameras' sequence numbers: lost, dropped or refused.
+    seq_gaps: u64,
 }
 
 #[derive(Debug, Serialize)]
@@ -1045,6 +1047,7 @@ fn status(s: &Shared) -> Status {
             late: snap.sync.late,
             out_of_order: snap.sync.out_of_order,
             overflow: snap.sync.overflow,
+            seq_gaps: snap.sync.seq_gaps,
         },
         rejected,
         model: ModelStatus {

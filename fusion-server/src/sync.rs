@@ -7,6 +7,12 @@
 //!   camera contributes its frame nearest the pivot, once a frame after the pivot has arrived
 //!   (so no later arrival could be nearer) or the wait has run out. A camera whose nearest frame
 //!   is more than the tolerance away is marked absent in that set.
+//! - a camera whose oldest frame follows a gap in its sequence numbers (frames lost in transit,
+//!   dropped or refused) may have missed the instant the others are at, so it does not set the
+//!   pivot while a camera without a gap can: the others' frames of that instant make a set with
+//!   it absent, instead of being passed over (one camera's lost frame costs its view, not the
+//!   step). Without gaps this is the rule above, which also thins a faster camera to the pace
+//!   of the slowest.
 //! - when some live camera has nothing pending, the others wait until their oldest frame has
 //!   waited `max_wait`, then a set is emitted with that camera absent.
 //! - a set consumes its frames and every older frame of the same camera (counted unmatched),
@@ -93,12 +99,17 @@ pub struct SyncCounters {
     pub out_of_order: u64,
     /// Frames dropped because their camera's queue was full.
     pub overflow: u64,
+    /// Frames missing from the cameras' sequence numbers between two queued frames: lost in
+    /// transit, dropped from a queue, or refused (here or before the synchronizer).
+    pub seq_gaps: u64,
 }
 
 #[derive(Debug)]
 struct Pending<T> {
     capture_ns: u64,
     arrived_ns: u64,
+    /// Frames of this camera are missing just before this one.
+    after_gap: bool,
     item: T,
 }
 
@@ -107,6 +118,7 @@ struct Stream<T> {
     queue: VecDeque<Pending<T>>,
     alive: bool,
     last_pushed_ns: Option<u64>,
+    last_seq: Option<u64>,
 }
 
 /// The synchronizer over a fixed list of cameras (by index).
@@ -128,6 +140,7 @@ impl<T> Synchronizer<T> {
                     queue: VecDeque::new(),
                     alive: true,
                     last_pushed_ns: None,
+                    last_seq: None,
                 })
                 .collect(),
             last_set_ns: None,
@@ -156,11 +169,13 @@ impl<T> Synchronizer<T> {
         }
     }
 
-    /// Queues a frame of `camera` captured at `capture_ns`, received at `now_ns`.
+    /// Queues frame `seq` (the camera's sequence number) of `camera`, captured at
+    /// `capture_ns`, received at `now_ns`.
     pub fn push(
         &mut self,
         camera: usize,
         capture_ns: u64,
+        seq: u64,
         now_ns: u64,
         item: T,
     ) -> Result<(), PushError> {
@@ -189,6 +204,14 @@ impl<T> Synchronizer<T> {
             });
         }
         stream.last_pushed_ns = Some(capture_ns);
+        // A sequence that restarts (a restarted agent) is a gap of unknown length: counted as
+        // none, but the frame still follows a gap.
+        let missing = stream
+            .last_seq
+            .map(|last| seq.wrapping_sub(last).wrapping_sub(1));
+        let after_gap = missing.is_some_and(|m| m != 0);
+        self.counters.seq_gaps += missing.filter(|&m| m < u64::MAX / 2).unwrap_or(0);
+        stream.last_seq = Some(seq);
         // A frame arriving from a camera marked gone means it is back.
         stream.alive = true;
         if stream.queue.len() >= self.config.queue_per_camera {
@@ -198,6 +221,7 @@ impl<T> Synchronizer<T> {
         stream.queue.push_back(Pending {
             capture_ns,
             arrived_ns: now_ns,
+            after_gap,
             item,
         });
         Ok(())
@@ -219,10 +243,13 @@ impl<T> Synchronizer<T> {
         if live_missing && !waited_out {
             return None;
         }
+        let head = |c: usize| &self.streams[c].queue[0];
         let pivot_ns = nonempty
             .iter()
-            .map(|&c| self.streams[c].queue[0].capture_ns)
-            .max()?;
+            .filter(|&&c| !head(c).after_gap)
+            .map(|&c| head(c).capture_ns)
+            .max()
+            .or_else(|| nonempty.iter().map(|&c| head(c).capture_ns).max())?;
         // Each camera's frame nearest the pivot; wait while a later arrival could be nearer.
         let mut chosen: Vec<Option<usize>> = vec![None; self.streams.len()];
         for &c in &nonempty {
@@ -244,7 +271,7 @@ impl<T> Synchronizer<T> {
                 chosen[c] = Some(best);
             }
         }
-        let partial = chosen.iter().zip(&self.streams).any(|(ch, _)| ch.is_none());
+        let partial = chosen.iter().any(Option::is_none);
         let mut frames = Vec::with_capacity(self.streams.len());
         let (mut lo, mut hi) = (u64::MAX, 0u64);
         for (c, stream) in self.streams.iter_mut().enumerate() {
@@ -299,6 +326,24 @@ mod tests {
         )
     }
 
+    impl<T> Synchronizer<T> {
+        /// `push` with the camera's next sequence number: a stream without gaps.
+        fn push_next(
+            &mut self,
+            camera: usize,
+            capture_ns: u64,
+            now_ns: u64,
+            item: T,
+        ) -> Result<(), PushError> {
+            let seq = self
+                .streams
+                .get(camera)
+                .and_then(|s| s.last_seq)
+                .map_or(0, |s| s + 1);
+            self.push(camera, capture_ns, seq, now_ns, item)
+        }
+    }
+
     fn times<T>(set: &SyncSet<T>) -> Vec<Option<u64>> {
         set.frames
             .iter()
@@ -319,9 +364,9 @@ mod tests {
         // Camera 1 runs 5 ms behind, camera 2 8 ms ahead.
         for k in 0..4u64 {
             let t = 100 * MS * (k + 1);
-            s.push(0, t, t, "a").unwrap();
-            s.push(1, t + 5 * MS, t, "b").unwrap();
-            s.push(2, t - 8 * MS, t, "c").unwrap();
+            s.push_next(0, t, t, "a").unwrap();
+            s.push_next(1, t + 5 * MS, t, "b").unwrap();
+            s.push_next(2, t - 8 * MS, t, "c").unwrap();
         }
         let mut sets = Vec::new();
         while let Some(set) = s.poll(400 * MS) {
@@ -345,13 +390,13 @@ mod tests {
         config.min_interval_ns = 50 * MS;
         let mut s = Synchronizer::new(3, config);
         let t = 100 * MS;
-        s.push(0, t, t, "a").unwrap();
-        s.push(1, t + 5 * MS, t + 5 * MS, "b").unwrap();
+        s.push_next(0, t, t, "a").unwrap();
+        s.push_next(1, t + 5 * MS, t + 5 * MS, "b").unwrap();
         assert!(
             s.poll(t + 5 * MS).is_none(),
             "camera 2 is alive and has nothing yet"
         );
-        s.push(2, t - 3 * MS, t + 6 * MS, "c").unwrap();
+        s.push_next(2, t - 3 * MS, t + 6 * MS, "c").unwrap();
         let set = s
             .poll(t + 6 * MS)
             .expect("no later frame can be nearer the pivot");
@@ -359,10 +404,10 @@ mod tests {
         // With a 10 ms bound a frame 15 ms before the pivot could still be beaten: wait.
         config.min_interval_ns = 10 * MS;
         let mut s = Synchronizer::new(2, config);
-        s.push(0, 300 * MS, 300 * MS, "a").unwrap();
-        s.push(1, 285 * MS, 300 * MS, "b").unwrap();
+        s.push_next(0, 300 * MS, 300 * MS, "a").unwrap();
+        s.push_next(1, 285 * MS, 300 * MS, "b").unwrap();
         assert!(s.poll(301 * MS).is_none());
-        s.push(1, 296 * MS, 302 * MS, "b2").unwrap();
+        s.push_next(1, 296 * MS, 302 * MS, "b2").unwrap();
         let set = s.poll(302 * MS).unwrap();
         assert_eq!(times(&set), vec![Some(300), Some(296)]);
         assert_eq!(s.counters().unmatched, 1);
@@ -381,7 +426,7 @@ mod tests {
         let mut used = std::collections::HashSet::new();
         let mut n = 0;
         for (t, camera, item) in arrivals {
-            s.push(camera, t, t, item).unwrap();
+            s.push_next(camera, t, t, item).unwrap();
             while let Some(set) = s.poll(t) {
                 for (_, item) in set.frames.iter().flatten() {
                     assert!(used.insert(*item), "frame {item} used twice");
@@ -396,9 +441,68 @@ mod tests {
     }
 
     #[test]
+    fn a_frame_one_camera_lost_costs_its_view_not_the_step() {
+        // Three cameras in phase at 10 FPS; camera 0 loses its frame 2 (its seq jumps 1 -> 3).
+        let mut s = sync(3);
+        let mut sets = Vec::new();
+        for k in 0..6u64 {
+            let t = 100 * MS * (k + 1);
+            for camera in 0..3 {
+                if (camera, k) != (0, 2) {
+                    s.push(camera, t, k, t, "f").unwrap();
+                }
+            }
+            while let Some(set) = s.poll(t) {
+                sets.push(set);
+            }
+        }
+        // Every instant is a set (passing over the others' frames at 300 would lose it).
+        let at: Vec<u64> = sets.iter().map(|set| set.time_ns / MS).collect();
+        assert_eq!(at, vec![100, 200, 300, 400, 500, 600]);
+        assert_eq!(times(&sets[2]), vec![None, Some(300), Some(300)]);
+        assert!(
+            sets.iter()
+                .enumerate()
+                .all(|(i, set)| set.partial == (i == 2))
+        );
+        assert_eq!(
+            (s.counters().seq_gaps, s.counters().unmatched),
+            (1, 0),
+            "{:?}",
+            s.counters()
+        );
+
+        // Two cameras: the same, and a sequence that restarts is a gap of unknown length.
+        let mut s = sync(2);
+        let mut sets = Vec::new();
+        for (k, seq) in [(0u64, 7u64), (1, 8), (2, 0), (3, 1), (4, 2)] {
+            let t = 100 * MS * (k + 1);
+            if k != 1 {
+                s.push(0, t, seq, t, "a").unwrap();
+            }
+            s.push(1, t, k, t, "b").unwrap();
+            while let Some(set) = s.poll(t) {
+                sets.push(set);
+            }
+        }
+        let present: Vec<Vec<bool>> = sets.iter().map(SyncSet::present).collect();
+        assert_eq!(
+            present,
+            [
+                [true, true],
+                [false, true],
+                [true, true],
+                [true, true],
+                [true, true]
+            ]
+        );
+        assert_eq!(s.counters().seq_gaps, 0);
+    }
+
+    #[test]
     fn a_silent_camera_is_waited_for_only_max_wait() {
         let mut s = sync(2);
-        s.push(0, 100 * MS, 100 * MS, "a").unwrap();
+        s.push_next(0, 100 * MS, 100 * MS, "a").unwrap();
         assert!(s.poll(150 * MS).is_none(), "still within the wait");
         let set = s.poll(300 * MS).expect("wait ran out");
         assert!(set.partial);
@@ -410,14 +514,14 @@ mod tests {
     fn a_dead_camera_is_not_waited_for_and_rejoins() {
         let mut s = sync(2);
         s.set_alive(1, false);
-        s.push(0, 100 * MS, 100 * MS, "a").unwrap();
+        s.push_next(0, 100 * MS, 100 * MS, "a").unwrap();
         let set = s.poll(100 * MS).expect("nobody to wait for");
         assert_eq!(set.present(), vec![true, false]);
         // It is back: sets are complete again.
-        s.push(1, 200 * MS, 200 * MS, "b").unwrap();
-        s.push(0, 201 * MS, 201 * MS, "a").unwrap();
-        s.push(0, 301 * MS, 301 * MS, "a").unwrap();
-        s.push(1, 300 * MS, 300 * MS, "b").unwrap();
+        s.push_next(1, 200 * MS, 200 * MS, "b").unwrap();
+        s.push_next(0, 201 * MS, 201 * MS, "a").unwrap();
+        s.push_next(0, 301 * MS, 301 * MS, "a").unwrap();
+        s.push_next(1, 300 * MS, 300 * MS, "b").unwrap();
         let set = s.poll(301 * MS).unwrap();
         assert_eq!(times(&set), vec![Some(201), Some(200)]);
     }
@@ -425,9 +529,9 @@ mod tests {
     #[test]
     fn a_frame_far_from_the_pivot_is_absent_not_forced_in() {
         let mut s = sync(2);
-        s.push(0, 100 * MS, 100 * MS, "a").unwrap();
-        s.push(1, 160 * MS, 160 * MS, "b").unwrap();
-        s.push(0, 200 * MS, 200 * MS, "a").unwrap();
+        s.push_next(0, 100 * MS, 100 * MS, "a").unwrap();
+        s.push_next(1, 160 * MS, 160 * MS, "b").unwrap();
+        s.push_next(0, 200 * MS, 200 * MS, "a").unwrap();
         let first = s.poll(200 * MS).unwrap();
         // Pivot 160: camera 0's nearest (200, 40 ms away) is beyond tolerance.
         assert_eq!(times(&first), vec![None, Some(160)]);
@@ -439,26 +543,26 @@ mod tests {
     #[test]
     fn late_and_out_of_order_frames_are_refused_and_counted() {
         let mut s = sync(2);
-        s.push(0, 500 * MS, 500 * MS, "a").unwrap();
-        s.push(1, 500 * MS, 500 * MS, "b").unwrap();
-        s.push(0, 600 * MS, 600 * MS, "a").unwrap();
-        s.push(1, 600 * MS, 600 * MS, "b").unwrap();
+        s.push_next(0, 500 * MS, 500 * MS, "a").unwrap();
+        s.push_next(1, 500 * MS, 500 * MS, "b").unwrap();
+        s.push_next(0, 600 * MS, 600 * MS, "a").unwrap();
+        s.push_next(1, 600 * MS, 600 * MS, "b").unwrap();
         assert!(s.poll(600 * MS).is_some());
         assert!(matches!(
-            s.push(1, 590 * MS, 610 * MS, "b"),
+            s.push_next(1, 590 * MS, 610 * MS, "b"),
             Err(PushError::OutOfOrder { .. })
         ));
         let mut t = sync(2);
-        t.push(0, 500 * MS, 500 * MS, "a").unwrap();
+        t.push_next(0, 500 * MS, 500 * MS, "a").unwrap();
         t.set_alive(1, false);
         assert!(t.poll(500 * MS).is_some());
         assert!(matches!(
-            t.push(1, 100 * MS, 600 * MS, "b"),
+            t.push_next(1, 100 * MS, 600 * MS, "b"),
             Err(PushError::Late { .. })
         ));
         assert_eq!((t.counters().late, s.counters().out_of_order), (1, 1));
         assert!(matches!(
-            t.push(7, 1, 1, "x"),
+            t.push_next(7, 1, 1, "x"),
             Err(PushError::UnknownCamera(7))
         ));
     }
@@ -467,7 +571,7 @@ mod tests {
     fn queues_are_bounded() {
         let mut s = sync(2);
         for k in 1..=20u64 {
-            s.push(0, k * MS, k * MS, "a").unwrap();
+            s.push_next(0, k * MS, k * MS, "a").unwrap();
         }
         assert_eq!(s.pending()[0], 8);
         assert_eq!(s.counters().overflow, 12);

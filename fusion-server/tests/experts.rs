@@ -128,7 +128,14 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
             .count();
         let tally = score_at(&world, &steps, k, epoch);
         // Per robot for the record; the check is on both together, below.
-        let (rows, _) = compare_with_held_out(&format!("{expert} "), &held, &tally, 0.0, true, "");
+        let (rows, _) = compare_with_held_out(
+            &format!("{expert} "),
+            &held,
+            &tally,
+            &vec![0.0; held.len()],
+            true,
+            "",
+        );
         report.extend(rows);
         report.push(format!(
             "{expert}: {} steps, {unknown} with the robot found by no view",
@@ -170,7 +177,7 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
         "both robots ",
         &held,
         &both,
-        points,
+        &vec![points; held.len()],
         false,
         " (detector masks)",
     );

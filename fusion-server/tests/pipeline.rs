@@ -267,27 +267,53 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
         .cloned()
         .collect();
     let expected = ((end - start) / period - (window - 1)) as usize;
-    assert!(
-        scored.len() + 2 >= expected,
-        "{} of the episode's {expected} windows became steps",
-        scored.len()
-    );
-    let partial = scored
+    // A frame one camera lost costs its view, not the step; only an instant every camera lost
+    // (or the episode's edges, by capture phase) can be missing.
+    if scored.len() + 2 < expected {
+        let status = get_json(&client, "mvsa/status").await?;
+        panic!(
+            "{} of the episode's {expected} windows became steps; sync {}, cameras {}",
+            scored.len(),
+            status["sync"],
+            status["cameras"]
+        );
+    }
+    // A loaded machine can make the server miss a frame: that step then has a view absent, and
+    // so have the action windows holding it. Each such step or window may go either way, so it
+    // widens the 2-point bound by its share (on an idle machine there are none).
+    let is_partial = |s: &Step| s.views.iter().any(|v| !v.present);
+    let partial = scored.iter().filter(|s| is_partial(s)).count();
+    let span = (window - 1) * period + period / 2;
+    let windows_partial = scored
         .iter()
-        .filter(|s| s.views.iter().any(|v| !v.present))
+        .filter(|s| {
+            steps
+                .iter()
+                .any(|o| is_partial(o) && o.time_ns <= s.time_ns && o.time_ns + span >= s.time_ns)
+        })
         .count();
     println!(
-        "{} steps scored, {partial} with a view absent",
+        "{} steps scored, {partial} with a view absent, {windows_partial} action windows holding one",
         scored.len()
     );
     let tally = score_at(&world, &scored, 0, epoch);
     let held = held_out()?;
-    let points = 2.0;
-    let (report, failed) = compare_with_held_out("", &held, &tally, points, false, "");
+    let n = scored.len().max(1) as f64;
+    let points: Vec<f64> = (0..held.len())
+        .map(|h| {
+            let affected = if h + 1 == held.len() {
+                windows_partial
+            } else {
+                partial
+            };
+            2.0 + 100.0 * affected as f64 / n
+        })
+        .collect();
+    let (report, failed) = compare_with_held_out("", &held, &tally, &points, false, "");
     println!("{}", report.join("\n"));
     assert!(
         failed.is_empty(),
-        "more than {points} points from held-out: {failed:?}\n{}",
+        "more than {points:?} points from held-out: {failed:?}\n{}",
         report.join("\n")
     );
     server.stop().await?;

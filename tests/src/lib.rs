@@ -70,11 +70,16 @@ where
     .await
 }
 
-/// Sets up `tracing` once for a test binary, honouring `RUST_LOG` (default: warnings).
+/// The default filter: warnings, except zenoh 1.10's for every client session on a unix socket
+/// (its link code warns that a client socket has no path name, which none has, then connects
+/// normally).
+const QUIET: &str = "warn,zenoh_link_unixsock_stream::unicast=error";
+
+/// Sets up `tracing` once for a test binary, honouring `RUST_LOG` (default: [`QUIET`]).
 pub fn init_tracing() {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| QUIET.into()),
         )
         .with_test_writer()
         .try_init();

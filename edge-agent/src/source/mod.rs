@@ -23,6 +23,9 @@ pub struct SourceInfo {
     pub intrinsics: Option<Intrinsics>,
     /// The rate the source was recorded at, where it knows one (replays).
     pub recorded_fps: Option<f64>,
+    /// A recording (replays): every frame is data and none goes stale, so the agent's
+    /// publisher blocks under congestion instead of dropping, as it does for a live camera.
+    pub recording: bool,
 }
 
 /// The outcome of one capture.

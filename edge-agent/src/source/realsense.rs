@@ -106,6 +106,7 @@ impl RealsenseSource {
                     cy: i.ppy,
                 }),
                 recorded_fps: None,
+                recording: false,
             },
             pipeline,
             _context: context,

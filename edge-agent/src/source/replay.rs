@@ -82,6 +82,7 @@ impl ReplaySource {
                 cy: k.cy as f32,
             }),
             recorded_fps: recorded_fps(&stamps),
+            recording: true,
         };
         let mut source = Self {
             info,

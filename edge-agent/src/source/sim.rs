@@ -97,6 +97,7 @@ impl SimSource {
                 cy: rig.camera.cy,
             }),
             recorded_fps: None,
+            recording: false,
         };
         Ok(Self {
             info,

@@ -121,6 +121,7 @@ impl TumSource {
             depth_units_per_m: TUM_DEPTH_UNITS_PER_M,
             intrinsics: None,
             recorded_fps: super::replay::recorded_fps(&stamps),
+            recording: true,
         };
         Ok(Self {
             info,

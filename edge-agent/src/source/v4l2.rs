@@ -77,6 +77,7 @@ impl V4l2Source {
                 depth_units_per_m: 1000.0,
                 intrinsics: None,
                 recorded_fps: None,
+                recording: false,
             },
             stream,
             fourcc: fmt.fourcc,

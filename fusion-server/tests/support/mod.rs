@@ -195,13 +195,13 @@ pub fn compare_with_held_out(
     label: &str,
     held: &[(String, f64)],
     tally: &[(u64, u64)],
-    points: f64,
+    points: &[f64],
     below_only: bool,
     note: &str,
 ) -> (Vec<String>, Vec<String>) {
     let mut rows = Vec::new();
     let mut failed = Vec::new();
-    for ((name, held), (correct, n)) in held.iter().zip(tally) {
+    for (((name, held), (correct, n)), &points) in held.iter().zip(tally).zip(points) {
         let live = *correct as f64 / (*n).max(1) as f64;
         let row = format!(
             "{label}{name}: live {:.1} % of {n}, held-out {:.1} %{note}",
