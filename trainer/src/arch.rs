@@ -85,6 +85,11 @@ pub struct Arch {
     pub leaky_slope: f64,
     /// Frames per action window.
     pub window: usize,
+    /// Experimental (`--quality-features`): `f_n` also holds three statistics of each input
+    /// channel of the view's frame (mean, mean absolute deviation, mean absolute difference of
+    /// horizontal neighbours), so the classifiers and the gating see exposure and noise.
+    #[serde(default)]
+    pub quality_features: bool,
 }
 
 /// Tensor shapes (per sample, channels first) that an [`Arch`] produces.
@@ -105,6 +110,9 @@ pub struct Shapes {
 const KERNEL_3X9: [usize; 2] = [3, 9];
 /// Padding that keeps a 3x9 convolution's output at `ceil(size / stride)`.
 const PAD_3X9: [usize; 2] = [1, 4];
+
+/// Frame statistics per input channel with [`Arch::quality_features`].
+pub const QUALITY_STATS: usize = 3;
 
 impl Arch {
     /// The architecture for an input resolution.
@@ -163,6 +171,7 @@ impl Arch {
             gru_convs: [td, td],
             leaky_slope: 0.01,
             window: 5,
+            quality_features: false,
         };
         // Decide the strides that depend on the map reaching them, then check the whole thing.
         let before_pool2 = arch.state_map_before_pool2()?;
@@ -262,7 +271,12 @@ impl Arch {
             }
             push(name, map, &mut state_layers);
         }
-        let state_features = c * map[0] * map[1];
+        let state_features = c * map[0] * map[1]
+            + if self.quality_features {
+                QUALITY_STATS * self.in_channels
+            } else {
+                0
+            };
         let mut action_layers = Vec::new();
         let mut map = self.input;
         map = self.conv(&self.action_convs[0], map, "action branch")?;

@@ -230,6 +230,14 @@ pub struct TrainingFlags {
     /// Probability that a training run has one view degraded (noise or exposure).
     #[arg(long, default_value_t = train::DEFAULT_DEGRADE_PROB)]
     pub degrade_prob: f64,
+    /// Experimental, not exportable: one state gating head per state variable (gated
+    /// variants) instead of one shared by every variable.
+    #[arg(long)]
+    pub per_variable_gating: bool,
+    /// Experimental: the state features also hold per-channel statistics of the frame (mean,
+    /// deviation, neighbour difference), so classifiers and gating see exposure and noise.
+    #[arg(long)]
+    pub quality_features: bool,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -257,6 +265,8 @@ impl TrainingFlags {
             view_dropout: self.view_dropout,
             aux_weight: self.aux_weight,
             degrade_prob: self.degrade_prob,
+            per_variable_gating: self.per_variable_gating,
+            quality_features: self.quality_features,
             seed: self.seed,
         }
     }
@@ -484,7 +494,9 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
 fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let variant = parse_variant(&args.variant).context("--variant")?;
-    let setup = setup(&spec, &variant, args.training.depth_clip_m)?;
+    let mut setup = setup(&spec, &variant, args.training.depth_clip_m)?;
+    setup.net.gate_per_variable = args.training.per_variable_gating;
+    setup.net.arch.quality_features = args.training.quality_features;
     let dataset = Dataset::open(&args.data)
         .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
     let masking = args.training.masking();

@@ -323,7 +323,9 @@ pub fn run(
     let mut setups = Vec::with_capacity(cfg.variants.len());
     let mut tasks: Vec<(usize, usize)> = Vec::new();
     for (i, variant) in cfg.variants.iter().enumerate() {
-        let s = setup(spec, variant, cfg.depth_clip_m)?;
+        let mut s = setup(spec, variant, cfg.depth_clip_m)?;
+        s.net.gate_per_variable = cfg.train.per_variable_gating;
+        s.net.arch.quality_features = cfg.train.quality_features;
         let dir = result_dir(out, variant);
         for fold in 0..splits.len() {
             let path = dir.join(format!("fold{fold}.json"));

@@ -55,6 +55,11 @@ pub enum ExportError {
     Manifest(#[from] ManifestError),
     #[error("model views {views:?} are not views of domain {domain:?}")]
     Views { views: Vec<String>, domain: String },
+    #[error(
+        "per-variable gating is an evaluation experiment: the exported graphs and the fusion \
+         server have one state gate; train without --per-variable-gating to export"
+    )]
+    PerVariableGating,
 }
 
 /// File names of the graphs.
@@ -218,6 +223,9 @@ pub fn export_graphs(
     vars: &[String],
     batch: usize,
 ) -> Result<[Vec<u8>; 3], ExportError> {
+    if cfg.gate_per_variable {
+        return Err(ExportError::PerVariableGating);
+    }
     let device = Device::default();
     let net = net.valid();
     let io = graph_io(cfg, views, vars, batch);

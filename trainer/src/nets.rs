@@ -36,6 +36,11 @@ pub struct NetConfig {
     pub fusion: Fusion,
     /// Whether the action branch sees the state features of frame t.
     pub state_to_action: bool,
+    /// Experimental (`--per-variable-gating`): the state gating network has one softmax head
+    /// per state variable instead of one shared by all. Not exportable yet: the exported
+    /// graphs and the fusion server have one state gate.
+    #[serde(default)]
+    pub gate_per_variable: bool,
 }
 
 impl NetConfig {
@@ -128,6 +133,7 @@ pub struct StateBranch {
     pools: Vec<MaxPool2d>,
     bn: BatchNorm,
     slope: f64,
+    quality: bool,
 }
 
 impl StateBranch {
@@ -151,19 +157,39 @@ impl StateBranch {
             pools: arch.state_pools.iter().map(pool).collect(),
             bn: BatchNormConfig::new(f).init(device),
             slope: arch.leaky_slope,
+            quality: arch.quality_features,
         }
     }
 
     /// `[b, in_channels, H, W]` -> flattened features `f_n`, `[b, state_features]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         let s = self.slope;
+        let input = x.clone();
         let x = self.pools[0].forward(leaky(self.convs[0].forward(x), s));
         let x = leaky(self.convs[1].forward(x), s);
         let x = self.pools[1].forward(leaky(self.convs[2].forward(x), s));
         let x = leaky(self.convs[3].forward(x), s);
         let x = self.bn.forward(self.convs[4].forward(x));
-        flatten(self.pools[2].forward(leaky(x, s)))
+        let f = flatten(self.pools[2].forward(leaky(x, s)));
+        if self.quality {
+            Tensor::cat(vec![f, frame_quality(input)], 1)
+        } else {
+            f
+        }
     }
+}
+
+/// Per channel of `[b, c, h, w]`: mean, mean absolute deviation and mean absolute difference of
+/// horizontal neighbours, `[b, 3c]` (sums, not means, because `mean_dim` does not export).
+fn frame_quality(x: Tensor<4>) -> Tensor<2> {
+    let [b, c, h, w] = x.dims();
+    let mean_hw = |t: Tensor<4>, n: usize| t.sum_dim(3).sum_dim(2).mul_scalar(1.0 / n as f64);
+    let mean = mean_hw(x.clone(), h * w);
+    let mad = mean_hw((x.clone() - mean.clone()).abs(), h * w);
+    let w1 = w.saturating_sub(1).max(1);
+    let diff = x.clone().narrow(3, 1, w1) - x.narrow(3, 0, w1);
+    let hf = mean_hw(diff.abs(), h * w1);
+    Tensor::cat(vec![mean, mad, hf], 1).reshape([b, crate::arch::QUALITY_STATS * c])
 }
 
 /// `mask[:, n]` as `[b, 1]`, to zero an absent view's features.
@@ -190,8 +216,20 @@ pub struct StateOut {
     pub features: Vec<Tensor<2>>,
     /// Per state variable, `[b, logit_views, classes]`.
     pub logits: Vec<Tensor<3>>,
-    /// `[b, views]` with gating.
+    /// `[b, views]` with gating (the head shared by every state variable).
     pub gating: Option<Tensor<2>>,
+    /// With per-variable gating: one `[b, views]` per state variable (and `gating` is the first).
+    pub gating_per_variable: Vec<Tensor<2>>,
+}
+
+impl StateOut {
+    /// The gating logits that weight state variable `k`'s views.
+    pub fn gate(&self, k: usize) -> Option<Tensor<2>> {
+        self.gating_per_variable
+            .get(k)
+            .cloned()
+            .or_else(|| self.gating.clone())
+    }
 }
 
 /// The state side: one branch per view, classifiers, gating.
@@ -225,7 +263,14 @@ impl StateNet {
                 Some(Mlp::new(
                     features * cfg.views,
                     arch.hidden,
-                    &[cfg.views],
+                    &vec![
+                        cfg.views;
+                        if cfg.gate_per_variable {
+                            cfg.state_classes.len()
+                        } else {
+                            1
+                        }
+                    ],
                     arch.leaky_slope,
                     device,
                 )),
@@ -264,7 +309,7 @@ impl StateNet {
                 .collect();
             Tensor::cat(cols, 1)
         };
-        let (logits, gating) = match &self.gating {
+        let (logits, gates) = match &self.gating {
             Some(gating) => {
                 let per_view: Vec<Vec<Tensor<2>>> = self
                     .classifiers
@@ -276,21 +321,21 @@ impl StateNet {
                 let logits = (0..vars)
                     .map(|v| stack_views(per_view.iter().map(|heads| heads[v].clone()).collect()))
                     .collect();
-                let g = gating.forward(masked()).into_iter().next();
-                (logits, g)
+                (logits, gating.forward(masked()))
             }
             None => {
                 let heads = self.classifiers[0].forward(masked());
                 (
                     heads.into_iter().map(|h| stack_views(vec![h])).collect(),
-                    None,
+                    Vec::new(),
                 )
             }
         };
         StateOut {
             features,
+            gating: gates.first().cloned(),
+            gating_per_variable: if gates.len() > 1 { gates } else { Vec::new() },
             logits,
-            gating,
         }
     }
 }
@@ -568,5 +613,80 @@ impl MvsaNet {
             state: StateNet::new(cfg, device),
             action: ActionNet::new(cfg, device),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arch::QUALITY_STATS;
+    use burn::tensor::TensorData;
+
+    fn small(gate_per_variable: bool, quality_features: bool) -> NetConfig {
+        let mut arch = Arch::for_input(36, 60, 4).unwrap();
+        arch.quality_features = quality_features;
+        NetConfig {
+            arch,
+            views: 2,
+            state_classes: vec![3, 4, 2],
+            action_classes: 4,
+            fusion: Fusion::Gated,
+            state_to_action: true,
+            gate_per_variable,
+        }
+    }
+
+    fn frames(b: usize, value: impl Fn(usize) -> f32) -> Vec<Tensor<4>> {
+        let n = b * 4 * 36 * 60;
+        (0..2)
+            .map(|_| {
+                let data: Vec<f32> = (0..n).map(&value).collect();
+                Tensor::from_data(TensorData::new(data, [b, 4, 36, 60]), &Device::default())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn per_variable_gating_gives_each_state_variable_its_gate() {
+        let device = Device::default();
+        let mask = Tensor::<2>::ones([2, 2], &device);
+        let x = frames(2, |i| (i % 7) as f32 / 7.0);
+        let shared = StateNet::new(&small(false, false), &device).forward(x.clone(), mask.clone());
+        assert!(shared.gating_per_variable.is_empty());
+        assert!(shared.gate(2).is_some());
+        let per = StateNet::new(&small(true, false), &device).forward(x, mask);
+        assert_eq!(per.gating_per_variable.len(), 3);
+        let gates: Vec<Vec<f32>> = (0..3)
+            .map(|k| {
+                per.gate(k)
+                    .unwrap()
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .unwrap()
+            })
+            .collect();
+        assert!(gates.iter().all(|g| g.len() == 4));
+        assert_ne!(gates[0], gates[1], "separate heads, separate weights");
+    }
+
+    #[test]
+    fn quality_features_measure_exposure_and_noise() {
+        let arch = small(false, true).arch;
+        let features = arch.shapes().unwrap().state_features;
+        let plain = small(false, false).arch.shapes().unwrap().state_features;
+        assert_eq!(features, plain + QUALITY_STATS * 4);
+        // A flat frame at 0.9: mean 0.9, no deviation, no neighbour difference.
+        let q = frame_quality(frames(1, |_| 0.9).remove(0));
+        let q: Vec<f32> = q.into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(q.len(), QUALITY_STATS * 4);
+        assert!(q[..4].iter().all(|m| (m - 0.9).abs() < 1e-5), "{q:?}");
+        assert!(q[4..].iter().all(|v| v.abs() < 1e-5), "{q:?}");
+        // Alternating columns 0 / 1: mean 0.5, deviation 0.5, neighbour difference 1.
+        let q = frame_quality(frames(1, |i| (i % 2) as f32).remove(0));
+        let q: Vec<f32> = q.into_data().try_to_vec::<f32>().unwrap();
+        let near = |a: f32, b: f32| (a - b).abs() < 1e-5;
+        assert!(q[..4].iter().all(|&m| near(m, 0.5)), "{q:?}");
+        assert!(q[4..8].iter().all(|&v| near(v, 0.5)), "{q:?}");
+        assert!(q[8..].iter().all(|&v| near(v, 1.0)), "{q:?}");
     }
 }

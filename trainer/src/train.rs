@@ -49,6 +49,12 @@ pub struct TrainConfig {
     /// weight a corrupted view down as view dropout teaches it to do without an absent one.
     #[serde(default)]
     pub degrade_prob: f64,
+    /// Experimental: one state gating head per state variable ([`NetConfig::gate_per_variable`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub per_variable_gating: bool,
+    /// Experimental: frame statistics in `f_n` ([`crate::arch::Arch::quality_features`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub quality_features: bool,
     pub seed: u64,
 }
 
@@ -78,6 +84,8 @@ impl Default for TrainConfig {
             view_dropout: 0.25,
             aux_weight: 0.3,
             degrade_prob: DEFAULT_DEGRADE_PROB,
+            per_variable_gating: false,
+            quality_features: false,
             seed: 0,
         }
     }
@@ -407,7 +415,10 @@ fn run_loss(
     if cfg.has_gating() && aux_weight > 0.0 {
         loss = loss + per_view_nll(out.action.logits, mask.clone(), action).mul_scalar(aux_weight);
     }
-    for (k, logits) in out.state.logits.into_iter().enumerate() {
+    let gates: Vec<Option<Tensor<2>>> = (0..out.state.logits.len())
+        .map(|k| out.state.gate(k))
+        .collect();
+    for ((k, logits), gate) in out.state.logits.into_iter().enumerate().zip(gates) {
         let y = targets(
             labels
                 .iter()
@@ -421,13 +432,7 @@ fn run_loss(
                 .collect(),
             device,
         );
-        loss = loss
-            + fused_nll(
-                logits.clone(),
-                out.state.gating.clone(),
-                mask.clone(),
-                y.clone(),
-            );
+        loss = loss + fused_nll(logits.clone(), gate, mask.clone(), y.clone());
         if cfg.has_gating() && aux_weight > 0.0 {
             loss = loss + per_view_nll(logits, mask.clone(), y).mul_scalar(aux_weight);
         }
@@ -535,12 +540,16 @@ pub fn evaluate(
                     .collect()
             };
             let action = decide(out.action.logits, &out.action.gating, cfg.action_classes)?;
+            let gates: Vec<Option<Tensor<2>>> = (0..out.state.logits.len())
+                .map(|k| out.state.gate(k))
+                .collect();
             let state: Vec<Vec<Option<usize>>> = out
                 .state
                 .logits
                 .into_iter()
                 .zip(&cfg.state_classes)
-                .map(|(l, &c)| decide(l, &out.state.gating, c))
+                .zip(&gates)
+                .map(|((l, &c), g)| decide(l, g, c))
                 .collect::<Result<_, _>>()?;
             for s in 0..samples {
                 let t = first + s;

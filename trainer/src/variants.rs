@@ -89,6 +89,7 @@ pub fn setup(
             Fusion::Concat
         },
         state_to_action: !matches!(variant, Variant::NoStateAction),
+        gate_per_variable: false,
     };
     Ok(Setup {
         net,

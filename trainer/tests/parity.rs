@@ -65,6 +65,7 @@ fn config(spec: &DomainSpec, fusion: Fusion, state_to_action: bool, views: usize
         action_classes: spec.action.classes.len(),
         fusion,
         state_to_action,
+        gate_per_variable: false,
     }
 }
 
@@ -188,10 +189,16 @@ fn run_session(
         .collect()
 }
 
-fn check_variant(fusion: Fusion, state_to_action: bool, variant: Variant) -> Vec<Compared> {
+fn check_variant(
+    fusion: Fusion,
+    state_to_action: bool,
+    variant: Variant,
+    quality_features: bool,
+) -> Vec<Compared> {
     let spec = small_spec();
     let views: Vec<String> = spec.views.iter().map(|v| v.name.clone()).collect();
-    let cfg = config(&spec, fusion, state_to_action, views.len());
+    let mut cfg = config(&spec, fusion, state_to_action, views.len());
+    cfg.arch.quality_features = quality_features;
     let mut rng = Lcg(42);
     let trained = train_a_little(&cfg, &mut rng);
     let net = trained.valid();
@@ -383,15 +390,23 @@ fn report(compared: &[Compared]) {
 
 #[test]
 fn mvsa_graphs_match_onnx_runtime() {
-    let compared = check_variant(Fusion::Gated, true, Variant::Mvsa);
+    let compared = check_variant(Fusion::Gated, true, Variant::Mvsa, false);
     // state: 3 features + 3 logits + gating; encoder: 3; head: logits + gating; twice.
+    assert_eq!(compared.len(), 2 * (7 + 3 + 2));
+    report(&compared);
+}
+
+/// The experimental frame statistics (`--quality-features`) export too.
+#[test]
+fn quality_feature_graphs_match_onnx_runtime() {
+    let compared = check_variant(Fusion::Gated, true, Variant::Mvsa, true);
     assert_eq!(compared.len(), 2 * (7 + 3 + 2));
     report(&compared);
 }
 
 #[test]
 fn ablation_graphs_match_onnx_runtime() {
-    let compared = check_variant(Fusion::Concat, false, Variant::NoGating);
+    let compared = check_variant(Fusion::Concat, false, Variant::NoGating, false);
     assert_eq!(compared.len(), 2 * (6 + 3 + 1));
     report(&compared);
 }
