@@ -90,11 +90,43 @@ pub struct FoldSetup {
     pub depth_clip_m: f32,
     /// [`data::Masking::describe`]; empty for single-expert domains.
     pub masking: String,
+    /// [`dataset_identity`]: a regenerated dataset keeps its episode names, so without it a
+    /// resumed run would mix results of two datasets. Empty in results written before it was
+    /// recorded (those are reused with a warning).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub dataset: String,
+}
+
+/// What a dataset is, independent of where it lies: its generator and its size.
+pub fn dataset_identity(dataset: &Dataset) -> String {
+    let meta = dataset.meta();
+    let generator: Vec<String> = meta
+        .generator
+        .iter()
+        .map(|(k, v)| format!("{k}={v}"))
+        .collect();
+    format!(
+        "{} {}; {} episodes, {} steps",
+        meta.created_by,
+        generator.join(" "),
+        dataset.episodes().len(),
+        dataset.n_steps()
+    )
 }
 
 impl FoldSetup {
-    fn of(spec: &DomainSpec, cfg: &CvConfig) -> Self {
+    /// Equal, except that a stored setup without a dataset matches any (results from before
+    /// it was recorded).
+    fn matches(&self, current: &FoldSetup) -> bool {
+        self.train == current.train
+            && self.depth_clip_m == current.depth_clip_m
+            && self.masking == current.masking
+            && (self.dataset.is_empty() || self.dataset == current.dataset)
+    }
+
+    fn of(spec: &DomainSpec, cfg: &CvConfig, dataset: &Dataset) -> Self {
         Self {
+            dataset: dataset_identity(dataset),
             train: cfg.train.clone(),
             depth_clip_m: cfg.depth_clip_m,
             masking: if spec.n_experts() > 1 {
@@ -233,13 +265,13 @@ fn masking_stats(
 /// Trains and scores one fold of one variant.
 #[allow(clippy::too_many_arguments)] // Private; `run`'s workers are its only caller.
 fn run_fold(
-    spec: &DomainSpec,
     variant: &Variant,
     s: &crate::variants::Setup,
     data: &crate::data::Loaded,
     fold: usize,
     test: &[usize],
     cfg: &CvConfig,
+    current: &FoldSetup,
     progress: bool,
 ) -> Result<FoldResult, CvError> {
     let test_eps = data.select(|source| test.contains(&source));
@@ -273,7 +305,7 @@ fn run_fold(
         clean,
         robustness,
         seconds: fold_started.elapsed().as_secs_f64(),
-        setup: Some(FoldSetup::of(spec, cfg)),
+        setup: Some(current.clone()),
     })
 }
 
@@ -318,7 +350,7 @@ pub fn run(
         });
     }
     let splits = folds(n, cfg.folds);
-    let current = FoldSetup::of(spec, cfg);
+    let current = FoldSetup::of(spec, cfg, dataset);
     let mut results: BTreeMap<String, Vec<FoldResult>> = BTreeMap::new();
     let mut setups = Vec::with_capacity(cfg.variants.len());
     let mut tasks: Vec<(usize, usize)> = Vec::new();
@@ -334,13 +366,17 @@ pub fn run(
                     let r: FoldResult =
                         serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
                     match &r.setup {
-                        Some(stored) if *stored != current => {
+                        Some(stored) if !stored.matches(&current) => {
                             return Err(CvError::Stale {
                                 path,
                                 stored: serde_json::to_string(stored).unwrap_or_default(),
                                 current: serde_json::to_string(&current).unwrap_or_default(),
                             });
                         }
+                        Some(stored) if stored.dataset.is_empty() => tracing::warn!(
+                            path = %path.display(),
+                            "reusing a fold result that does not record its dataset"
+                        ),
                         Some(_) => {}
                         None => tracing::warn!(
                             path = %path.display(),
@@ -398,13 +434,13 @@ pub fn run(
                     let variant = &cfg.variants[i];
                     let progress = cfg.progress && workers == 1;
                     let r = run_fold(
-                        spec,
                         variant,
                         &setups[i],
                         &loaded[data_of[i]],
                         fold,
                         &splits[fold],
                         cfg,
+                        &current,
                         progress,
                     )
                     .and_then(|r| {

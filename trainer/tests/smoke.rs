@@ -276,6 +276,40 @@ fn cross_validation_writes_a_resumable_report() {
         "{err}"
     );
     assert!(err.contains("fold0.json"), "{err}");
+
+    // So does a regenerated dataset, whose episodes keep their names (here one episode more).
+    let data3 = tmp.path().join("data3");
+    tiny_dataset(&data3, 3);
+    let mut regenerated = args.to_vec();
+    let data = regenerated.iter().position(|a| *a == "--data").unwrap();
+    regenerated[data + 1] = data3.to_str().unwrap();
+    let err = run(Cli::parse_from(regenerated.clone()))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("was computed with another configuration") && err.contains("3 episodes"),
+        "{err}"
+    );
+    // Results written before the dataset was recorded are still reused (with a warning).
+    for path in [&kept, &out.join("results/no_gating/fold0.json")] {
+        let mut r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        assert!(
+            r["setup"]["dataset"]
+                .as_str()
+                .unwrap()
+                .contains("2 episodes")
+        );
+        r["setup"].as_object_mut().unwrap().remove("dataset");
+        std::fs::write(path, r.to_string()).unwrap();
+    }
+    for path in ["results/mvsa/fold1.json", "results/no_gating/fold1.json"] {
+        std::fs::remove_file(out.join(path)).unwrap();
+    }
+    run(Cli::parse_from(regenerated)).unwrap();
+    let stored: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&kept).unwrap()).unwrap();
+    assert_eq!(stored["clean"]["action"], 0.5);
 }
 
 #[test]
