@@ -33,9 +33,10 @@ pub struct DemoArgs {
     /// seen.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Episode length: 20 s, as in the shipped models' training episodes.
-    #[arg(long, default_value_t = 20.0)]
-    pub episode_s: f64,
+    /// Episode length in seconds [default: that of the shipped model's training episodes,
+    /// onion_sorting 20, patrol 60].
+    #[arg(long)]
+    pub episode_s: Option<f64>,
     /// Where the in-process router listens [default: an ephemeral port on 127.0.0.1].
     #[arg(long)]
     pub listen: Option<String>,
@@ -143,8 +144,11 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     .map_err(|e| anyhow!("router on {endpoint}: {e}"))?;
     println!("zenoh router: {endpoint}");
 
+    let episode_s = args
+        .episode_s
+        .unwrap_or_else(|| mvsa_sim::shipped_episode_s(&args.domain));
     let params = WorldParams {
-        episode_s: Some(args.episode_s),
+        episode_s: Some(episode_s),
         ..WorldParams::default()
     };
     let world = Arc::new(World::from_name(&args.domain, args.seed, params.clone())?);
@@ -260,7 +264,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         let mut flags = mvsa_edge_agent::Args::sim_client(camera, &endpoint)?;
         flags.domain.clone_from(&args.domain);
         flags.seed = args.seed;
-        flags.episode_s = Some(args.episode_s);
+        flags.episode_s = Some(episode_s);
         flags.fps = Some(args.fps);
         flags.max_frames = Some(max_frames);
         flags.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;

@@ -14,7 +14,7 @@ use mvsa_fusion_server::experts::ExpertsConfig;
 use mvsa_fusion_server::{Config, Server};
 use mvsa_sim::{World, WorldParams};
 use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing};
-use support::{Agent, EPISODE_S, compare_with_held_out, get, get_json, held_out_in, score_at};
+use support::{Agent, compare_with_held_out, episode_s, get, get_json, held_out_in, score_at};
 
 fn repo(path: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -48,7 +48,7 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
         "patrol",
         0,
         WorldParams {
-            episode_s: Some(EPISODE_S),
+            episode_s: Some(episode_s("patrol")),
             ..WorldParams::default()
         },
     )?;
@@ -110,10 +110,12 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
             })
             .cloned()
             .collect();
-        // The episode's 196 scored windows, less a couple the capture phase may cost.
+        // The episode's scored windows (all but the first 4 steps), less a couple the capture
+        // phase may cost.
+        let windows = ((end - start) / period - 4) as usize;
         assert!(
-            steps.len() >= 194,
-            "{key}: {} steps in the episode",
+            steps.len() + 2 >= windows,
+            "{key}: {} steps of the episode's {windows} windows",
             steps.len()
         );
         assert!(steps.iter().all(|s| s.expert.as_str() == expert), "{key}");

@@ -204,7 +204,7 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
         "onion_sorting",
         TRAINING_SEED,
         mvsa_sim::WorldParams {
-            episode_s: Some(EPISODE_S),
+            episode_s: Some(episode_s("onion_sorting")),
             ..mvsa_sim::WorldParams::default()
         },
     )?;

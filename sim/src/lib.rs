@@ -16,3 +16,14 @@ pub use world::{
     BoxClass, CameraLabels, CameraRig, Capture, Degradation, DegradationKind, DegradeFrom,
     ExpertTruth, Labels, ObjectBox, OnionTruth, SimError, World, WorldParams,
 };
+
+/// The episode length in seconds of the datasets the shipped models were trained on
+/// (`scripts/reproduce-models.sh`, which must agree): the demo and the end-to-end tests play
+/// episodes of the same kind. Patrol episodes are longer so that each sees every heading (at
+/// 20 s the held-out one had no east at all). Domains without shipped models get 20 s.
+pub fn shipped_episode_s(domain: &str) -> f64 {
+    match domain {
+        "patrol" => 60.0,
+        _ => 20.0,
+    }
+}

@@ -39,11 +39,13 @@ pub fn spec() -> DomainSpec {
 
 /// The episode length of the shipped model's training data (`scripts/reproduce-models.sh`):
 /// live accuracy is compared with the held-out figure on episodes of the same kind.
-pub const EPISODE_S: f64 = 20.0;
+pub fn episode_s(domain: &str) -> f64 {
+    mvsa_sim::shipped_episode_s(domain)
+}
 
 pub fn world() -> World {
     let params = WorldParams {
-        episode_s: Some(EPISODE_S),
+        episode_s: Some(episode_s("onion_sorting")),
         ..WorldParams::default()
     };
     World::from_name("onion_sorting", SEED, params).unwrap()
@@ -79,7 +81,7 @@ impl Agent {
         args.zenoh = router.client_args();
         args.seed = seed;
         args.epoch_ns = epoch_ns;
-        args.episode_s = Some(EPISODE_S);
+        args.episode_s = Some(episode_s(domain));
         args.fps = Some(10.0);
         args.stats_interval_s = 0.0;
         // Lossless, as the training datasets are stored (the demo does the same).
