@@ -742,13 +742,25 @@ pub fn aggregate(
             spec.experts.names.join(", "),
             cfg.masking.describe()
         ));
-        if let data::Masking::Detector(_) = &cfg.masking {
-            notes.push(
-                "The detector is trained once, not per fold: apart from the episodes its card \
-                 holds out, each fold's test episode was among its training images (boxes only; it \
-                 never sees a state or action label). The trackers start afresh at every episode."
-                    .to_owned(),
+        if let data::Masking::Detector(experts) = &cfg.masking {
+            // What it was trained on, from its card (a card this trainer did not write may
+            // lack it: then the note says so).
+            let trained_on = crate::detector::DetectorCard::read(&experts.detector).map_or_else(
+                |e| format!("(its card does not say: {e})"),
+                |card| {
+                    format!(
+                        "on the episodes {} of {}",
+                        card.training.episodes.join(", "),
+                        card.training.dataset
+                    )
+                },
             );
+            notes.push(format!(
+                "The detector is trained once, not per fold, {trained_on}: a fold's test episode \
+                 may be among its training images where those episodes overlap this dataset's \
+                 (boxes only; it never sees a state or action label). The trackers start afresh \
+                 at every episode."
+            ));
         }
     }
     // Stored folds are reused as they are: say so if any was trained with another step count.
