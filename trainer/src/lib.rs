@@ -10,5 +10,6 @@ pub mod detector;
 pub mod export;
 pub mod nets;
 pub mod run;
+pub mod seeding;
 pub mod train;
 pub mod variants;

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::Loaded;
 use crate::nets::{MvsaNet, NetConfig};
 use crate::run::{RunOut, forward_run, forward_runs, fused_nll, per_view_nll};
+use crate::seeding::SeededInit;
 
 /// Why training or evaluation failed.
 #[derive(Debug, thiserror::Error)]
@@ -295,7 +296,8 @@ pub fn train(
         return Err(TrainError::NoRuns { len });
     }
     let device = Device::default().autodiff();
-    device.seed(tc.seed);
+    // Held until the first forward pass has drawn the initial weights (`seeding`).
+    let mut init = Some(SeededInit::new(&device, tc.seed));
     let mut rng = Rng::new(tc.seed);
     let mut net = MvsaNet::new(cfg, &device);
     let mut optim = AdamConfig::new()
@@ -355,6 +357,9 @@ pub fn train(
         let frames: Vec<Tensor<4>> = frames.into_iter().map(|f| Tensor::cat(f, 0)).collect();
         let mask = Tensor::from_data(TensorData::new(mask_all, [labels.len(), views]), &device);
         let out = forward_runs(&net, frames, len, mask.clone(), window);
+        if let Some(init) = init.take() {
+            init.finish(&net);
+        }
         let loss = run_loss(cfg, data, &labels, out, mask, tc.aux_weight, &device);
         let value = scalar(&loss)?;
         if !value.is_finite() {

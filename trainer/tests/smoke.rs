@@ -510,3 +510,56 @@ fn training_learns_beyond_the_majority_class() {
         "mean margin over the majority class {mean_margin:.3} ({report:?})"
     );
 }
+
+/// Trainings on threads of one process (`evaluate --jobs 2`, this test harness) draw their
+/// initial weights from burn's one per-process generator: each must still get its own seed's
+/// weights, whatever the other does meanwhile (`mvsa_trainer::seeding`). Measured without the
+/// lock: the concurrent seed-3 runs started from other weights than the one alone.
+#[test]
+fn concurrent_trainings_draw_the_weights_of_their_own_seed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_dataset(tmp.path(), 2);
+    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
+    let ds = Dataset::open(tmp.path()).unwrap();
+    let loaded = data::load(
+        &ds,
+        &spec,
+        &s.views,
+        &s.preprocessing,
+        &data::Masking::GroundTruth,
+    )
+    .unwrap();
+    let run = |seed: u64| {
+        let tc = TrainConfig {
+            steps: 2,
+            runs_per_step: 1,
+            samples_per_run: 2,
+            seed,
+            ..TrainConfig::default()
+        };
+        let (_, stats) = train::train(&s.net, &loaded, &[0], &tc, false).unwrap();
+        // The first step's loss is computed on the initial weights, the second's on the
+        // weights one Adam step later: both are exact functions of the seed on one machine.
+        (stats.first_loss.to_bits(), stats.last_loss.to_bits())
+    };
+    let alone = run(3);
+    for round in 0..3 {
+        let start = std::sync::Barrier::new(2);
+        let (mine, other) = std::thread::scope(|scope| {
+            let mine = scope.spawn(|| {
+                start.wait();
+                run(3)
+            });
+            let other = scope.spawn(|| {
+                start.wait();
+                run(4)
+            });
+            (mine.join().unwrap(), other.join().unwrap())
+        });
+        assert_eq!(mine, alone, "round {round}: seed 3 beside seed 4");
+        assert_ne!(
+            other, alone,
+            "round {round}: seeds 3 and 4 gave the same weights"
+        );
+    }
+}

@@ -126,7 +126,8 @@ pub fn train(
         });
     }
     let device = Device::default().autodiff();
-    device.seed(tc.seed);
+    // Held until the first forward pass has drawn the initial weights (`crate::seeding`).
+    let mut init = Some(crate::seeding::SeededInit::new(&device, tc.seed));
     let mut rng = Rng::new(tc.seed);
     let mut net = DetectorNet::new(arch, &device);
     let mut optim = AdamConfig::new()
@@ -147,7 +148,11 @@ pub fn train(
         let x =
             Tensor::<4>::from_data(TensorData::new(input.clone(), [tc.batch, 3, h, w]), &device);
         let t = targets(arch, &truth);
-        let parts = loss(net.forward(x), &t, &device);
+        let prediction = net.forward(x);
+        if let Some(init) = init.take() {
+            init.finish(&net);
+        }
+        let parts = loss(prediction, &t, &device);
         let total = parts.total();
         let (c, b) = (scalar(parts.class)?, scalar(parts.boxes)?);
         if !(c + b).is_finite() {
