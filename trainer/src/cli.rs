@@ -451,20 +451,7 @@ fn export_command(args: &ExportArgs) -> anyhow::Result<()> {
 fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let variants = if args.variants == "all" {
-        let mut v = vec![mvsa_model::manifest::Variant::Mvsa];
-        v.extend(
-            spec.views
-                .iter()
-                .map(|view| mvsa_model::manifest::Variant::SingleView {
-                    view: view.name.clone(),
-                }),
-        );
-        v.extend([
-            mvsa_model::manifest::Variant::NoGating,
-            mvsa_model::manifest::Variant::NoDepth,
-            mvsa_model::manifest::Variant::NoStateAction,
-        ]);
-        v
+        crate::variants::all_variants(&spec)
     } else {
         args.variants
             .split(',')

@@ -734,6 +734,19 @@ pub fn aggregate(
          only."
             .to_owned(),
     ];
+    let missing: Vec<String> = crate::variants::all_variants(spec)
+        .iter()
+        .filter(|v| !results.contains_key(&v.to_string()))
+        .map(|v| display_name(&v.to_string()))
+        .collect();
+    if !missing.is_empty() {
+        notes.push(format!(
+            "Partial report: it has no rows for {} (not requested with `--variants`, or no fold \
+             result stored yet); their margins are not checked. The full report is the one \
+             `scripts/reproduce-models.sh` writes.",
+            missing.join(", ")
+        ));
+    }
     if spec.n_experts() > 1 {
         notes.push(format!(
             "Masking paradigm: one masked frame per expert ({}), masked with {} in training \
@@ -1154,8 +1167,9 @@ pub fn markdown(report: &Report) -> String {
     ));
     if !report.command.is_empty() {
         s.push_str(&format!(
-            "Regenerate with `scripts/reproduce-models.sh` (datasets, shipped models and both \
-             reports), which runs:\n\n```sh\n{}\n```\n\n",
+            "Written by:\n\n```sh\n{}\n```\n\nRegenerate the full reports with \
+             `scripts/reproduce-models.sh` (datasets, shipped models and both reports); it runs \
+             `evaluate` with every variant.\n\n",
             report.command
         ));
     }

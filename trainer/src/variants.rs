@@ -40,6 +40,17 @@ pub fn parse_variant(text: &str) -> Result<Variant, VariantError> {
     })
 }
 
+/// Every variant the paper's evaluation has for `spec` (`evaluate --variants all`): MVSA-Net,
+/// each single view, then the ablations.
+pub fn all_variants(spec: &DomainSpec) -> Vec<Variant> {
+    let mut v = vec![Variant::Mvsa];
+    v.extend(spec.views.iter().map(|view| Variant::SingleView {
+        view: view.name.clone(),
+    }));
+    v.extend([Variant::NoGating, Variant::NoDepth, Variant::NoStateAction]);
+    v
+}
+
 /// Everything needed to build, train and export one variant for one domain.
 #[derive(Debug, Clone)]
 pub struct Setup {

@@ -224,7 +224,17 @@ fn cross_validation_writes_a_resumable_report() {
     assert!(md.contains("| MVSA-Net | 89.84 ± 0.10 |"), "{md}");
     assert!(md.contains(" / 89.84 |"), "{md}");
     assert!(md.contains("two-stream VGG-Net action baseline"), "{md}");
-    assert!(md.contains("Regenerate with"), "{md}");
+    assert!(md.contains("Written by:"), "{md}");
+    assert!(md.contains("`scripts/reproduce-models.sh`"), "{md}");
+    // Only two of the domain's seven variants were asked for: the report says it is partial.
+    assert!(
+        md.contains(
+            "Partial report: it has no rows for single-view SA-Net (front), single-view SA-Net \
+             (side), single-view SA-Net (top), MVSA-Net without depth, MVSA-Net without state -> \
+             action"
+        ),
+        "{md}"
+    );
     // Margins over no_gating (4 heads), drops under 9 conditions (4 heads each).
     assert_eq!(report["acceptance"].as_array().unwrap().len(), 4 + 9 * 4);
 
