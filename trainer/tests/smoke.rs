@@ -36,6 +36,25 @@ fn tiny_domain_dataset(domain: &str, dir: &std::path::Path, episodes: u64) -> Do
     spec
 }
 
+/// A tiny onion dataset of `episodes` in `dir`, loaded for MVSA-Net with ground-truth masks.
+fn tiny_mvsa_loaded(
+    dir: &std::path::Path,
+    episodes: u64,
+) -> (DomainSpec, mvsa_trainer::variants::Setup, data::Loaded) {
+    let spec = tiny_dataset(dir, episodes);
+    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
+    let ds = Dataset::open(dir).unwrap();
+    let loaded = data::load(
+        &ds,
+        &spec,
+        &s.views,
+        &s.preprocessing,
+        &data::Masking::GroundTruth,
+    )
+    .unwrap();
+    (spec, s, loaded)
+}
+
 #[test]
 fn train_evaluate_export_and_load() {
     let tmp = tempfile::tempdir().unwrap();
@@ -149,17 +168,7 @@ fn train_evaluate_export_and_load() {
 #[test]
 fn evaluation_scores_degraded_streams() {
     let tmp = tempfile::tempdir().unwrap();
-    let spec = tiny_dataset(tmp.path(), 2);
-    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
-    let ds = Dataset::open(tmp.path()).unwrap();
-    let loaded = data::load(
-        &ds,
-        &spec,
-        &s.views,
-        &s.preprocessing,
-        &data::Masking::GroundTruth,
-    )
-    .unwrap();
+    let (spec, s, loaded) = tiny_mvsa_loaded(tmp.path(), 2);
     assert_eq!(loaded.episodes.len(), 2);
     assert!(loaded.episodes.iter().all(|e| e.len() >= spec.window));
     let tc = TrainConfig {
@@ -449,17 +458,7 @@ fn patrol_masks_with_the_shipped_detector_like_the_ground_truth() {
 #[test]
 fn training_learns_beyond_the_majority_class() {
     let tmp = tempfile::tempdir().unwrap();
-    let spec = tiny_dataset(tmp.path(), 2);
-    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
-    let ds = Dataset::open(tmp.path()).unwrap();
-    let loaded = data::load(
-        &ds,
-        &spec,
-        &s.views,
-        &s.preprocessing,
-        &data::Masking::GroundTruth,
-    )
-    .unwrap();
+    let (spec, s, loaded) = tiny_mvsa_loaded(tmp.path(), 2);
     let tc = TrainConfig {
         steps: 60,
         view_dropout: 0.0,
@@ -528,17 +527,7 @@ fn training_learns_beyond_the_majority_class() {
 #[test]
 fn concurrent_trainings_draw_the_weights_of_their_own_seed() {
     let tmp = tempfile::tempdir().unwrap();
-    let spec = tiny_dataset(tmp.path(), 2);
-    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
-    let ds = Dataset::open(tmp.path()).unwrap();
-    let loaded = data::load(
-        &ds,
-        &spec,
-        &s.views,
-        &s.preprocessing,
-        &data::Masking::GroundTruth,
-    )
-    .unwrap();
+    let (_, s, loaded) = tiny_mvsa_loaded(tmp.path(), 2);
     let run = |seed: u64| {
         let tc = TrainConfig {
             steps: 2,
