@@ -256,8 +256,8 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
         assert_eq!(live, stored, "live step {} is the stored one", live.seq);
     }
 
-    // The trainer scores the windows t = 4..200 of the episode: steps whose set time is in the
-    // episode, at least a window's length from its start.
+    // The trainer scores the windows t = 4.. of the episode (to its last step): steps whose set
+    // time is in the episode, at least a window's length from its start.
     let scored: Vec<Step> = steps
         .iter()
         .filter(|s| {

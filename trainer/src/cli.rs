@@ -34,6 +34,10 @@ pub enum Command {
     Evaluate(EvaluateArgs),
     /// Export a checkpoint written by `train --checkpoint` to a model directory.
     Export(ExportArgs),
+    /// Score a checkpoint written by `train --checkpoint` on a dataset's held-out episodes:
+    /// clean, then with one view degraded at a time (the report's robustness conditions), with
+    /// the gated experts' own accuracies and gating weights. Prints JSON.
+    Score(ScoreArgs),
     /// Train the object detector on the dataset's ground-truth boxes, export <out>/detector.onnx
     /// (YOLOv8 layout), score mAP@0.5 per class on held-out episodes, write <out>/detector.json.
     Detector(DetectorArgs),
@@ -181,6 +185,31 @@ pub struct EvaluateArgs {
 }
 
 #[derive(Debug, clap::Args)]
+pub struct ScoreArgs {
+    /// Built-in domain (onion_sorting, patrol) or a domain spec file.
+    #[arg(long)]
+    pub domain: String,
+    /// Checkpoint path as given to `train --checkpoint` (without .bpk/.json).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Dataset directory (as written by `mvsa-sim generate`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Score every K-th episode (1-based), the ones `train --holdout-every K` held out; 1
+    /// scores every episode.
+    #[arg(long, default_value_t = 5)]
+    pub holdout_every: usize,
+    /// Clean only, no degraded view.
+    #[arg(long)]
+    pub no_robustness: bool,
+    /// Multi-expert domains: mask with this detector, as in training (see `train --detector`).
+    #[arg(long)]
+    pub detector: Option<PathBuf>,
+    #[arg(long, default_value = mvsa_model::experts::DEFAULT_EXPERT_CLASS, requires = "detector")]
+    pub expert_class: String,
+}
+
+#[derive(Debug, clap::Args)]
 pub struct TrainArgs {
     /// Built-in domain (onion_sorting, patrol) or a domain spec file.
     #[arg(long)]
@@ -238,6 +267,10 @@ pub struct TrainingFlags {
     /// deviation, neighbour difference), so classifiers and gating see exposure and noise.
     #[arg(long)]
     pub quality_features: bool,
+    /// Experimental (gated variants): the fused loss trains only the gates; each view's
+    /// classifier learns from its own loss at full weight (replaces --aux-weight).
+    #[arg(long)]
+    pub independent_experts: bool,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -267,6 +300,7 @@ impl TrainingFlags {
             degrade_prob: self.degrade_prob,
             per_variable_gating: self.per_variable_gating,
             quality_features: self.quality_features,
+            independent_experts: self.independent_experts,
             seed: self.seed,
         }
     }
@@ -325,6 +359,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train_command(&args),
         Command::Evaluate(args) => evaluate_command(&args),
         Command::Export(args) => export_command(&args),
+        Command::Score(args) => score_command(&args),
         Command::Detector(args) => detector_command(&args),
         Command::OnionStatus(args) => onion_status_command(&args),
         Command::ExpertColours(args) => expert_colours_command(&args),
@@ -448,6 +483,83 @@ fn export_command(args: &ExportArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.holdout_every > 0, "--holdout-every must be at least 1");
+    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
+    let (net, meta) = crate::checkpoint::load(&args.checkpoint)?;
+    anyhow::ensure!(
+        meta.spec_digest == spec.digest(),
+        "the checkpoint was trained for another domain spec (digest {}, --domain has {})",
+        meta.spec_digest,
+        spec.digest()
+    );
+    let setup = setup(&spec, &meta.variant, meta.depth_clip_m)?;
+    let dataset = Dataset::open(&args.data)
+        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let masking = match &args.detector {
+        Some(dir) => {
+            let mut c = mvsa_model::experts::ExpertsConfig::new(dir.clone());
+            c.class = args.expert_class.clone();
+            data::Masking::Detector(c)
+        }
+        None => data::Masking::GroundTruth,
+    };
+    let loaded = data::load(
+        &dataset,
+        &spec,
+        &setup.views,
+        &setup.preprocessing,
+        &masking,
+    )?;
+    let episodes = loaded.select(|e| (e + 1).is_multiple_of(args.holdout_every));
+    anyhow::ensure!(
+        !episodes.is_empty(),
+        "no episode to score: the dataset has {} episodes and --holdout-every is {}",
+        dataset.episodes().len(),
+        args.holdout_every
+    );
+    let clean = train::evaluate(&net, &meta.config, &loaded, &episodes, None, meta.seed)?;
+    let mut robustness = BTreeMap::new();
+    if !args.no_robustness {
+        for (v, view) in meta.views.iter().enumerate() {
+            for (name, kind) in crate::cv::DEGRADATIONS {
+                let scores = train::evaluate(
+                    &net,
+                    &meta.config,
+                    &loaded,
+                    &episodes,
+                    Some((v, kind)),
+                    meta.seed,
+                )?;
+                robustness.insert(format!("{view}:{name}"), scores);
+            }
+        }
+    }
+    let heads: Vec<&str> = spec
+        .state
+        .iter()
+        .map(|v| v.name.as_str())
+        .chain(std::iter::once("action"))
+        .collect();
+    let ids: Vec<&str> = episodes
+        .iter()
+        .map(|&e| loaded.episodes[e].id.as_str())
+        .collect();
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "checkpoint": args.checkpoint.display().to_string(),
+            "variant": meta.variant.to_string(),
+            "views": meta.views,
+            "heads": heads,
+            "episodes": ids,
+            "clean": clean,
+            "robustness": robustness,
+        }))?
+    );
+    Ok(())
+}
+
 fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let variants = if args.variants == "all" {
@@ -531,6 +643,22 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
         }
         metrics.insert("test/action".into(), scores.action);
         metrics.insert("test/samples".into(), scores.samples as f64);
+        // The gated mixture's experts: each view's own classifier and its mean gating weight.
+        let heads: Vec<&str> = spec
+            .state
+            .iter()
+            .map(|v| v.name.as_str())
+            .chain(std::iter::once("action"))
+            .collect();
+        for (view, vs) in setup.view_names.iter().zip(&scores.views) {
+            for (h, head) in heads.iter().enumerate() {
+                let (acc, gate) = (vs.accuracy.get(h), vs.gate.get(h));
+                if let (Some(acc), Some(gate)) = (acc, gate) {
+                    metrics.insert(format!("test/view/{view}/{head}"), *acc);
+                    metrics.insert(format!("test/gate/{view}/{head}"), *gate);
+                }
+            }
+        }
     }
     let info = ExportInfo {
         variant,

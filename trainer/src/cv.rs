@@ -180,6 +180,10 @@ pub struct Report {
     pub heads: Vec<String>,
     pub rows: Vec<Row>,
     pub robustness: Vec<Row>,
+    /// Gated variants, clean: each view's own classifier (accuracy %) and its mean gating
+    /// weight (%), from the fold results that record them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub experts: Vec<Row>,
     /// The paper's Tables I-IV for this domain (percent).
     pub paper: Vec<PaperRow>,
     /// The issue's acceptance margins, computed from `rows` and `robustness`.
@@ -316,7 +320,7 @@ pub fn folds(episodes: usize, folds: usize) -> Vec<Vec<usize>> {
         .collect()
 }
 
-const DEGRADATIONS: [(&str, Degrade); 3] = [
+pub(crate) const DEGRADATIONS: [(&str, Degrade); 3] = [
     ("noise", Degrade::Noise { sigma: 0.1 }),
     ("overexpose", Degrade::Overexpose),
     ("dead", Degrade::Dead),
@@ -700,6 +704,7 @@ pub fn aggregate(
 ) -> Report {
     let mut rows = Vec::new();
     let mut robustness = Vec::new();
+    let mut experts = Vec::new();
     let mut fold_seconds = 0.0;
     for variant in &cfg.variants {
         let key = variant.to_string();
@@ -720,6 +725,7 @@ pub fn aggregate(
                 .collect();
             robustness.push(row(format!("{}, {cond}", display_name(&key)), &per));
         }
+        experts.extend(expert_rows(spec, variant, folds));
     }
     let mut heads: Vec<String> = spec.state.iter().map(|s| s.name.clone()).collect();
     heads.push("action".into());
@@ -799,6 +805,7 @@ pub fn aggregate(
         heads,
         rows,
         robustness,
+        experts,
         paper: paper_rows(&spec.name),
         acceptance,
         seconds,
@@ -815,6 +822,39 @@ pub fn aggregate(
         command: String::new(),
         notes,
     }
+}
+
+/// A gated variant's experts over the folds that record them: per view, its own classifier's
+/// accuracy and its mean gating weight (both %).
+fn expert_rows(spec: &DomainSpec, variant: &Variant, folds: &[FoldResult]) -> Vec<Row> {
+    let recorded: Vec<&FoldResult> = folds.iter().filter(|f| !f.clean.views.is_empty()).collect();
+    let Some(first) = recorded.first() else {
+        return Vec::new();
+    };
+    // Only gated variants record experts, and those have every view of the spec.
+    let name = display_name(&variant.to_string());
+    let mut out = Vec::new();
+    for (n, view) in spec
+        .views
+        .iter()
+        .map(|v| &v.name)
+        .enumerate()
+        .take(first.clean.views.len())
+    {
+        let of = |pick: fn(&train::ViewScores) -> &Vec<f64>| -> Vec<Vec<f64>> {
+            recorded
+                .iter()
+                .filter_map(|f| f.clean.views.get(n))
+                .map(|v| pick(v).iter().map(|x| 100.0 * x).collect())
+                .collect()
+        };
+        out.push(row(format!("{name}: {view} alone"), &of(|v| &v.accuracy)));
+        out.push(row(
+            format!("{name}: {view} gating weight"),
+            &of(|v| &v.gate),
+        ));
+    }
+    out
 }
 
 /// The issue's acceptance margins: MVSA-Net above every single view and the no-gating ablation
@@ -1220,6 +1260,14 @@ pub fn markdown(report: &Report) -> String {
         s.push_str(&table(&report.heads, &report.robustness));
         s.push_str("\nChange against clean MVSA-Net (percentage points):\n\n");
         s.push_str(&deltas(&report.heads, &report.rows, &report.robustness));
+    }
+    if !report.experts.is_empty() {
+        s.push_str(
+            "\n## The gated mixture's experts (clean)\n\nEach view's own classifier scored alone \
+             (accuracy %) and the mean weight the gating network gives it (%): a fused head \
+             below its best expert means the gate weights the wrong view.\n\n",
+        );
+        s.push_str(&table(&report.heads, &report.experts));
     }
     if !report.acceptance.is_empty() {
         let failed: Vec<&Check> = report.acceptance.iter().filter(|c| !c.pass).collect();

@@ -6,7 +6,7 @@ use std::io::IsTerminal as _;
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use mvsa_model::decision::{DecisionError, HeadShape, Presence, fuse_batch};
+use mvsa_model::decision::{DecisionError, HeadShape, Presence, argmax, fuse_batch};
 use serde::{Deserialize, Serialize};
 
 use crate::data::Loaded;
@@ -56,6 +56,12 @@ pub struct TrainConfig {
     /// Experimental: frame statistics in `f_n` ([`crate::arch::Arch::quality_features`]).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub quality_features: bool,
+    /// Experimental (gated variants): the fused loss trains only the gating networks (the
+    /// experts' logits enter it detached) and each view's classifier learns from its own NLL at
+    /// full weight, as a single-view SA-Net would, instead of `aux_weight`. Against the
+    /// mixture's collapse onto one expert, whose rivals then get no gradient.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub independent_experts: bool,
     pub seed: u64,
 }
 
@@ -87,6 +93,7 @@ impl Default for TrainConfig {
             degrade_prob: DEFAULT_DEGRADE_PROB,
             per_variable_gating: false,
             quality_features: false,
+            independent_experts: false,
             seed: 0,
         }
     }
@@ -360,7 +367,7 @@ pub fn train(
         if let Some(init) = init.take() {
             init.finish(&net);
         }
-        let loss = run_loss(cfg, data, &labels, out, mask, tc.aux_weight, &device);
+        let loss = run_loss(cfg, data, &labels, out, mask, tc, &device);
         let value = scalar(&loss)?;
         if !value.is_finite() {
             return Err(TrainError::Diverged { step, value });
@@ -401,9 +408,10 @@ fn run_loss(
     labels: &[(usize, usize)],
     out: RunOut,
     mask: Tensor<2>,
-    aux_weight: f32,
+    tc: &TrainConfig,
     device: &Device,
 ) -> Tensor<1> {
+    let terms = LossTerms::of(cfg, tc);
     let action = targets(
         labels
             .iter()
@@ -411,14 +419,10 @@ fn run_loss(
             .collect(),
         device,
     );
-    let mut loss = fused_nll(
-        out.action.logits.clone(),
-        out.action.gating,
-        mask.clone(),
-        action.clone(),
-    );
-    if cfg.has_gating() && aux_weight > 0.0 {
-        loss = loss + per_view_nll(out.action.logits, mask.clone(), action).mul_scalar(aux_weight);
+    let (fused, expert) = terms.head(out.action.logits, out.action.gating, &mask, action);
+    let mut loss = fused;
+    if let Some(expert) = expert {
+        loss = loss + expert;
     }
     let gates: Vec<Option<Tensor<2>>> = (0..out.state.logits.len())
         .map(|k| out.state.gate(k))
@@ -437,12 +441,58 @@ fn run_loss(
                 .collect(),
             device,
         );
-        loss = loss + fused_nll(logits.clone(), gate, mask.clone(), y.clone());
-        if cfg.has_gating() && aux_weight > 0.0 {
-            loss = loss + per_view_nll(logits, mask.clone(), y).mul_scalar(aux_weight);
+        let (fused, expert) = terms.head(logits, gate, &mask, y);
+        loss = loss + fused;
+        if let Some(expert) = expert {
+            loss = loss + expert;
         }
     }
     loss
+}
+
+/// How one head's loss is made of the fused NLL and the per-view (expert) NLL.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossTerms {
+    /// Weight of the per-view NLL; 0 without gating.
+    pub expert_weight: f32,
+    /// The experts' logits enter the fused NLL detached, so it trains only the gate
+    /// ([`TrainConfig::independent_experts`]).
+    pub detach_experts: bool,
+}
+
+impl LossTerms {
+    pub fn of(cfg: &NetConfig, tc: &TrainConfig) -> Self {
+        let independent = tc.independent_experts && cfg.has_gating();
+        Self {
+            expert_weight: match (cfg.has_gating(), independent) {
+                (false, _) => 0.0,
+                (true, true) => 1.0,
+                (true, false) => tc.aux_weight,
+            },
+            detach_experts: independent,
+        }
+    }
+
+    /// The fused NLL and, with gating, the weighted per-view NLL of one head (summed by the
+    /// caller in this order). `logits`: `[b, v, classes]`; `gating`: `[b, v]` (None with one
+    /// logit view).
+    pub fn head(
+        &self,
+        logits: Tensor<3>,
+        gating: Option<Tensor<2>>,
+        mask: &Tensor<2>,
+        y: Tensor<1, Int>,
+    ) -> (Tensor<1>, Option<Tensor<1>>) {
+        let fused_input = if self.detach_experts {
+            logits.clone().detach()
+        } else {
+            logits.clone()
+        };
+        let fused = fused_nll(fused_input, gating, mask.clone(), y.clone());
+        let expert = (self.expert_weight > 0.0)
+            .then(|| per_view_nll(logits, mask.clone(), y).mul_scalar(self.expert_weight));
+        (fused, expert)
+    }
 }
 
 /// A progress bar on stderr when it is a terminal and `enabled`; hidden otherwise.
@@ -466,6 +516,31 @@ pub struct Scores {
     pub state: Vec<f64>,
     pub action: f64,
     pub samples: usize,
+    /// Gated variants only (empty otherwise), per view in spec order: how its own classifier
+    /// scores alone and what weight the gating gives it. A diagnosis of the mixture: a fused
+    /// head below its best view's classifier means the gate picks the wrong expert.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub views: Vec<ViewScores>,
+}
+
+/// One view's expert in a gated evaluation. Heads are the state variables in spec order, then
+/// the action.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ViewScores {
+    /// Accuracy of the view's own classifier (its argmax) over the samples it is present in.
+    pub accuracy: Vec<f64>,
+    /// Mean gating weight of the view over the same samples.
+    pub gate: Vec<f64>,
+    /// Samples in which the view is present.
+    pub present: usize,
+}
+
+/// Running sums for [`ViewScores`].
+#[derive(Debug, Clone, Default)]
+struct ViewTally {
+    correct: Vec<usize>,
+    gate: Vec<f64>,
+    present: usize,
 }
 
 /// Scores `net` (a validation module) on every labelled sample with a full window of `episodes`.
@@ -485,6 +560,15 @@ pub fn evaluate(
     let mut correct_state = vec![0usize; vars];
     let mut correct_action = 0usize;
     let mut counted = 0usize;
+    let gated = cfg.logit_views() == cfg.views && cfg.has_gating();
+    let mut tallies = vec![
+        ViewTally {
+            correct: vec![0; vars + 1],
+            gate: vec![0.0; vars + 1],
+            present: 0,
+        };
+        if gated { cfg.views } else { 0 }
+    ];
     for &e in episodes {
         let ep = &data.episodes[e];
         let mut first = window - 1;
@@ -508,10 +592,11 @@ pub fn evaluate(
             );
             let out = forward_run(net, inputs.frames, mask_t, window);
             let present: Vec<bool> = inputs.mask.iter().map(|m| *m > 0.5).collect();
+            // Per sample: the fused label, and with gating each view's own label and weight.
             let decide = |logits: Tensor<3>,
                           gating: &Option<Tensor<2>>,
                           classes: usize|
-             -> Result<Vec<Option<usize>>, TrainError> {
+             -> Result<Vec<Option<Decided>>, TrainError> {
                 let lv = logits.dims()[1];
                 let l = to_vec(logits)?;
                 let g = match gating {
@@ -536,7 +621,19 @@ pub fn evaluate(
                         };
                         let logits = &l[s * lv * classes..(s + 1) * lv * classes];
                         match fuse_batch(logits, &g[s * lv..(s + 1) * lv], presence, shape) {
-                            Ok(f) => Ok(f.first().map(|f| f.label)),
+                            Ok(f) => Ok(f.first().map(|f| Decided {
+                                label: f.label,
+                                views: if lv == views {
+                                    (0..lv)
+                                        .map(|n| {
+                                            let own = &logits[n * classes..(n + 1) * classes];
+                                            (argmax(own), f.weights.get(n).copied().unwrap_or(0.0))
+                                        })
+                                        .collect()
+                                } else {
+                                    Vec::new()
+                                },
+                            })),
                             // A sample with no view at all has no decision; it counts as wrong.
                             Err(DecisionError::NoViewPresent) => Ok(None),
                             Err(other) => Err(other.into()),
@@ -548,7 +645,7 @@ pub fn evaluate(
             let gates: Vec<Option<Tensor<2>>> = (0..out.state.logits.len())
                 .map(|k| out.state.gate(k))
                 .collect();
-            let state: Vec<Vec<Option<usize>>> = out
+            let state: Vec<Vec<Option<Decided>>> = out
                 .state
                 .logits
                 .into_iter()
@@ -562,12 +659,31 @@ pub fn evaluate(
                     continue;
                 };
                 counted += 1;
-                if action[s] == Some(truth_action) {
+                if action[s].as_ref().map(|d| d.label) == Some(truth_action) {
                     correct_action += 1;
                 }
                 for k in 0..vars {
-                    if state[k][s] == truth_state.get(k).copied() {
+                    if state[k][s].as_ref().map(|d| d.label) == truth_state.get(k).copied() {
                         correct_state[k] += 1;
+                    }
+                }
+                let row = &present[s * views..(s + 1) * views];
+                for (n, tally) in tallies.iter_mut().enumerate() {
+                    if !row[n] {
+                        continue;
+                    }
+                    tally.present += 1;
+                    let heads = state
+                        .iter()
+                        .map(|h| &h[s])
+                        .zip(truth_state.iter().copied())
+                        .chain(std::iter::once((&action[s], truth_action)));
+                    for (h, (decided, truth)) in heads.enumerate() {
+                        if let Some((label, weight)) = decided.as_ref().and_then(|d| d.views.get(n))
+                        {
+                            tally.correct[h] += usize::from(*label == Some(truth));
+                            tally.gate[h] += f64::from(*weight);
+                        }
                     }
                 }
             }
@@ -581,15 +697,158 @@ pub fn evaluate(
             c as f64 / counted as f64
         }
     };
+    let views = tallies
+        .into_iter()
+        .map(|t| {
+            let over = |x: f64| {
+                if t.present == 0 {
+                    0.0
+                } else {
+                    x / t.present as f64
+                }
+            };
+            ViewScores {
+                accuracy: t.correct.iter().map(|&c| over(c as f64)).collect(),
+                gate: t.gate.iter().map(|&g| over(g)).collect(),
+                present: t.present,
+            }
+        })
+        .collect();
     Ok(Scores {
         state: correct_state.into_iter().map(acc).collect(),
         action: acc(correct_action),
         samples: counted,
+        views,
     })
+}
+
+/// One head's decision on one sample.
+struct Decided {
+    label: usize,
+    /// Gated heads: each view's own argmax and its gating weight (absent views weigh 0).
+    views: Vec<(Option<usize>, f32)>,
 }
 
 fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, TrainError> {
     t.into_data()
         .try_to_vec::<f32>()
         .map_err(|e| TrainError::Tensor(format!("{e:?}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arch::Arch;
+    use crate::nets::Fusion;
+
+    const B: usize = 2;
+    const VIEWS: usize = 3;
+    const CLASSES: usize = 4;
+
+    fn logits(device: &Device) -> Tensor<3> {
+        let values: Vec<f32> = (0..B * VIEWS * CLASSES)
+            .map(|i| ((i * 29) % 13) as f32 * 0.4 - 2.0)
+            .collect();
+        Tensor::from_data(TensorData::new(values, [B, VIEWS, CLASSES]), device).require_grad()
+    }
+
+    fn grad<const D: usize>(t: &Tensor<D>, grads: &burn::tensor::Gradients) -> Vec<f32> {
+        t.grad(grads)
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    }
+
+    /// Gradients of one head's loss (fused + expert terms) with respect to the experts' logits
+    /// and the gating logits.
+    fn head_grads(terms: LossTerms) -> (Vec<f32>, Vec<f32>) {
+        let device = Device::default().autodiff();
+        let logits = logits(&device);
+        let gating = Tensor::<2>::from_data(
+            TensorData::new(vec![0.5f32, -0.3, 1.1, -0.7, 0.2, 0.9], [B, VIEWS]),
+            &device,
+        )
+        .require_grad();
+        let mask = Tensor::<2>::ones([B, VIEWS], &device);
+        let y = targets(vec![1, 3], &device);
+        let (fused, expert) = terms.head(logits.clone(), Some(gating.clone()), &mask, y);
+        let grads = match expert {
+            Some(e) => (fused + e).backward(),
+            None => fused.backward(),
+        };
+        (grad(&logits, &grads), grad(&gating, &grads))
+    }
+
+    fn net_config(fusion: Fusion) -> NetConfig {
+        NetConfig {
+            arch: Arch::for_input(36, 60, 4).unwrap(),
+            views: VIEWS,
+            state_classes: vec![CLASSES],
+            action_classes: CLASSES,
+            fusion,
+            state_to_action: true,
+            gate_per_variable: false,
+        }
+    }
+
+    /// With independent experts the experts learn from their own loss alone (their gradient
+    /// is the per-view NLL's) while the gate still learns from the fused loss; by default the
+    /// fused loss reaches the experts too.
+    #[test]
+    fn independent_experts_take_no_gradient_from_the_fused_loss() {
+        let tc = |independent_experts: bool| TrainConfig {
+            independent_experts,
+            ..TrainConfig::default()
+        };
+        let gated = net_config(Fusion::Gated);
+        let independent = LossTerms::of(&gated, &tc(true));
+        assert_eq!(
+            independent,
+            LossTerms {
+                expert_weight: 1.0,
+                detach_experts: true
+            }
+        );
+        let per_view_alone = {
+            let device = Device::default().autodiff();
+            let logits = logits(&device);
+            let mask = Tensor::<2>::ones([B, VIEWS], &device);
+            let loss = per_view_nll(logits.clone(), mask, targets(vec![1, 3], &device));
+            grad(&logits, &loss.backward())
+        };
+        let (experts, gate) = head_grads(independent);
+        for (a, b) in experts.iter().zip(&per_view_alone) {
+            assert!(
+                (a - b).abs() < 1e-6,
+                "expert gradient {a} vs the per-view NLL's {b}"
+            );
+        }
+        assert!(
+            gate.iter().any(|g| g.abs() > 1e-4),
+            "the gate learns: {gate:?}"
+        );
+
+        let (mixed, _) = head_grads(LossTerms {
+            detach_experts: false,
+            ..independent
+        });
+        let differs = mixed
+            .iter()
+            .zip(&per_view_alone)
+            .any(|(a, b)| (a - b).abs() > 1e-4);
+        assert!(
+            differs,
+            "without detaching, the fused loss reaches the experts"
+        );
+
+        // The default keeps the auxiliary weight; without gating there is no expert term.
+        let default = LossTerms::of(&gated, &tc(false));
+        assert_eq!(default.expert_weight, TrainConfig::default().aux_weight);
+        assert!(!default.detach_experts);
+        assert_eq!(
+            LossTerms::of(&net_config(Fusion::Concat), &tc(true)).expert_weight,
+            0.0
+        );
+    }
 }

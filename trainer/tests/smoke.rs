@@ -189,6 +189,27 @@ fn evaluation_scores_degraded_streams() {
         let scores = train::evaluate(&valid, &s.net, &loaded, &[1], degrade, 0).unwrap();
         assert_eq!(scores.state.len(), 3);
         assert_eq!(scores.samples, loaded.episodes[1].len() + 1 - spec.window);
+        // Every view's expert is scored; the gating weights of the present views sum to one
+        // per head, and a dead view is present in no sample.
+        assert_eq!(scores.views.len(), 3, "{name}");
+        let dead = matches!(degrade, Some((_, Degrade::Dead)));
+        for (n, v) in scores.views.iter().enumerate() {
+            let absent = dead && n == 2;
+            let expected = if absent { 0 } else { scores.samples };
+            assert_eq!(v.present, expected, "{name}: view {n}");
+            assert_eq!((v.accuracy.len(), v.gate.len()), (4, 4), "{name}: view {n}");
+            assert!(
+                v.accuracy.iter().all(|a| (0.0..=1.0).contains(a)),
+                "{name}: {v:?}"
+            );
+        }
+        for h in 0..4 {
+            let sum: f64 = scores.views.iter().map(|v| v.gate[h]).sum();
+            assert!(
+                (sum - 1.0).abs() < 1e-4,
+                "{name}: head {h} gate weights sum to {sum}"
+            );
+        }
         seen.insert(name, scores);
     }
     assert_eq!(seen.len(), 4);
@@ -242,6 +263,28 @@ fn cross_validation_writes_a_resumable_report() {
              (side), single-view SA-Net (top), MVSA-Net without depth, MVSA-Net without state -> \
              action"
         ),
+        "{md}"
+    );
+    // MVSA-Net's three experts, each alone and its gating weight; no-gating has none.
+    let experts: Vec<&str> = report["experts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        experts,
+        [
+            "MVSA-Net: front alone",
+            "MVSA-Net: front gating weight",
+            "MVSA-Net: side alone",
+            "MVSA-Net: side gating weight",
+            "MVSA-Net: top alone",
+            "MVSA-Net: top gating weight"
+        ]
+    );
+    assert!(
+        md.contains("## The gated mixture's experts (clean)"),
         "{md}"
     );
     // Margins over no_gating (4 heads), drops under 9 conditions (4 heads each).
