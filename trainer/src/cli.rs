@@ -484,6 +484,13 @@ fn export_command(args: &ExportArgs) -> anyhow::Result<()> {
 }
 
 fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string_pretty(&score(args)?)?);
+    Ok(())
+}
+
+/// What `score` prints: the checkpoint's scores on the held-out episodes, clean and under
+/// each one-view degradation (`robustness`, keyed `view:kind`), as [`train::Scores`].
+pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
     anyhow::ensure!(args.holdout_every > 0, "--holdout-every must be at least 1");
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let (net, meta) = crate::checkpoint::load(&args.checkpoint)?;
@@ -545,19 +552,15 @@ fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
         .iter()
         .map(|&e| loaded.episodes[e].id.as_str())
         .collect();
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&serde_json::json!({
-            "checkpoint": args.checkpoint.display().to_string(),
-            "variant": meta.variant.to_string(),
-            "views": meta.views,
-            "heads": heads,
-            "episodes": ids,
-            "clean": clean,
-            "robustness": robustness,
-        }))?
-    );
-    Ok(())
+    Ok(serde_json::json!({
+        "checkpoint": args.checkpoint.display().to_string(),
+        "variant": meta.variant.to_string(),
+        "views": meta.views,
+        "heads": heads,
+        "episodes": ids,
+        "clean": clean,
+        "robustness": robustness,
+    }))
 }
 
 fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {

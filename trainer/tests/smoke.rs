@@ -117,6 +117,45 @@ fn train_evaluate_export_and_load() {
     let err = ModelDir::open_for(&out, &patrol).unwrap_err().to_string();
     assert!(err.contains("views: model has [front, side, top]"), "{err}");
 
+    // `score` on the checkpoint reproduces the held-out figures train wrote, and scores each
+    // view degraded; a dead view is present in no sample.
+    let score_args = |domain: &str| mvsa_trainer::cli::ScoreArgs {
+        domain: domain.into(),
+        checkpoint: ckpt.clone(),
+        data: data_dir.clone(),
+        holdout_every: 3,
+        no_robustness: false,
+        detector: None,
+        expert_class: mvsa_model::experts::DEFAULT_EXPERT_CLASS.into(),
+    };
+    let scored = mvsa_trainer::cli::score(&score_args("onion_sorting")).unwrap();
+    assert_eq!(scored["episodes"], serde_json::json!(["ep000002"]));
+    for (k, key) in ["test/onion_loc", "test/eef_loc", "test/status"]
+        .iter()
+        .enumerate()
+    {
+        assert_eq!(
+            scored["clean"]["state"][k].as_f64(),
+            Some(m.metrics[*key]),
+            "{key}"
+        );
+    }
+    assert_eq!(
+        scored["clean"]["action"].as_f64(),
+        Some(m.metrics["test/action"])
+    );
+    assert_eq!(
+        scored["clean"]["views"][1]["accuracy"][3].as_f64(),
+        Some(m.metrics["test/view/side/action"])
+    );
+    let conditions = scored["robustness"].as_object().unwrap();
+    assert_eq!(conditions.len(), 9, "{conditions:?}");
+    assert_eq!(conditions["top:dead"]["views"][2]["present"], 0);
+    let err = mvsa_trainer::cli::score(&score_args("patrol"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("trained for another domain spec"), "{err}");
+
     // `export` from the checkpoint reproduces the very same graphs.
     let again = tmp.path().join("model2");
     run(Cli::parse_from([
