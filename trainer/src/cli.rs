@@ -306,14 +306,19 @@ impl TrainingFlags {
     }
 
     pub fn masking(&self) -> data::Masking {
-        match &self.detector {
-            Some(dir) => {
-                let mut c = mvsa_model::experts::ExpertsConfig::new(dir.clone());
-                c.class = self.expert_class.clone();
-                data::Masking::Detector(c)
-            }
-            None => data::Masking::GroundTruth,
+        masking_with(self.detector.as_ref(), &self.expert_class)
+    }
+}
+
+/// `--detector DIR` (with its `--expert-class`) or, without it, the ground-truth boxes.
+fn masking_with(detector: Option<&PathBuf>, expert_class: &str) -> data::Masking {
+    match detector {
+        Some(dir) => {
+            let mut c = mvsa_model::experts::ExpertsConfig::new(dir.clone());
+            c.class = expert_class.to_owned();
+            data::Masking::Detector(c)
         }
+        None => data::Masking::GroundTruth,
     }
 }
 
@@ -460,15 +465,24 @@ fn detector_command(args: &DetectorArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn export_command(args: &ExportArgs) -> anyhow::Result<()> {
-    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
-    let (net, meta) = crate::checkpoint::load(&args.checkpoint)?;
+/// A checkpoint of `spec`'s domain, refused if it was trained for another spec.
+fn load_checkpoint_for(
+    spec: &DomainSpec,
+    path: &std::path::Path,
+) -> anyhow::Result<(crate::nets::MvsaNet, crate::checkpoint::CheckpointMeta)> {
+    let (net, meta) = crate::checkpoint::load(path)?;
     anyhow::ensure!(
         meta.spec_digest == spec.digest(),
         "the checkpoint was trained for another domain spec (digest {}, --domain has {})",
         meta.spec_digest,
         spec.digest()
     );
+    Ok((net, meta))
+}
+
+fn export_command(args: &ExportArgs) -> anyhow::Result<()> {
+    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
+    let (net, meta) = load_checkpoint_for(&spec, &args.checkpoint)?;
     let info = ExportInfo {
         variant: meta.variant.clone(),
         views: meta.views.clone(),
@@ -493,24 +507,11 @@ fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
 pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
     anyhow::ensure!(args.holdout_every > 0, "--holdout-every must be at least 1");
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
-    let (net, meta) = crate::checkpoint::load(&args.checkpoint)?;
-    anyhow::ensure!(
-        meta.spec_digest == spec.digest(),
-        "the checkpoint was trained for another domain spec (digest {}, --domain has {})",
-        meta.spec_digest,
-        spec.digest()
-    );
+    let (net, meta) = load_checkpoint_for(&spec, &args.checkpoint)?;
     let setup = setup(&spec, &meta.variant, meta.depth_clip_m)?;
     let dataset = Dataset::open(&args.data)
         .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
-    let masking = match &args.detector {
-        Some(dir) => {
-            let mut c = mvsa_model::experts::ExpertsConfig::new(dir.clone());
-            c.class = args.expert_class.clone();
-            data::Masking::Detector(c)
-        }
-        None => data::Masking::GroundTruth,
-    };
+    let masking = masking_with(args.detector.as_ref(), &args.expert_class);
     let loaded = data::load(
         &dataset,
         &spec,

@@ -560,7 +560,7 @@ pub fn evaluate(
     let mut correct_state = vec![0usize; vars];
     let mut correct_action = 0usize;
     let mut counted = 0usize;
-    let gated = cfg.logit_views() == cfg.views && cfg.has_gating();
+    let gated = cfg.has_gating();
     let mut tallies = vec![
         ViewTally {
             correct: vec![0; vars + 1],

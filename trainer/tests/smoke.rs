@@ -41,7 +41,16 @@ fn tiny_mvsa_loaded(
     dir: &std::path::Path,
     episodes: u64,
 ) -> (DomainSpec, mvsa_trainer::variants::Setup, data::Loaded) {
-    let spec = tiny_dataset(dir, episodes);
+    tiny_domain_loaded("onion_sorting", dir, episodes)
+}
+
+/// A tiny dataset of `domain` loaded for MVSA-Net with ground-truth masks.
+fn tiny_domain_loaded(
+    domain: &str,
+    dir: &std::path::Path,
+    episodes: u64,
+) -> (DomainSpec, mvsa_trainer::variants::Setup, data::Loaded) {
+    let spec = tiny_domain_dataset(domain, dir, episodes);
     let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
     let ds = Dataset::open(dir).unwrap();
     let loaded = data::load(
@@ -416,18 +425,8 @@ fn cross_validation_writes_a_resumable_report() {
 #[test]
 fn patrol_masks_one_frame_per_robot() {
     let tmp = tempfile::tempdir().unwrap();
-    let spec = tiny_domain_dataset("patrol", tmp.path(), 2);
-    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
+    let (_, s, loaded) = tiny_domain_loaded("patrol", tmp.path(), 2);
     assert!(s.preprocessing.expert_mask_margin_px.is_some());
-    let ds = Dataset::open(tmp.path()).unwrap();
-    let loaded = data::load(
-        &ds,
-        &spec,
-        &s.views,
-        &s.preprocessing,
-        &data::Masking::GroundTruth,
-    )
-    .unwrap();
     // One episode per robot per recording, kept together for cross-validation.
     let ids: Vec<&str> = loaded.episodes.iter().map(|e| e.id.as_str()).collect();
     assert_eq!(ids.len(), 4);
