@@ -271,6 +271,11 @@ pub struct TrainingFlags {
     /// classifier learns from its own loss at full weight (replaces --aux-weight).
     #[arg(long)]
     pub independent_experts: bool,
+    /// Experimental (gated variants): train each gating output as the probability that its
+    /// view's expert is right (binary cross-entropy), not through the fused loss; the experts
+    /// learn from their own loss alone, as with --independent-experts.
+    #[arg(long)]
+    pub correctness_gate: bool,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -301,6 +306,7 @@ impl TrainingFlags {
             per_variable_gating: self.per_variable_gating,
             quality_features: self.quality_features,
             independent_experts: self.independent_experts,
+            correctness_gate: self.correctness_gate,
             seed: self.seed,
         }
     }

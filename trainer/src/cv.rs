@@ -1167,6 +1167,27 @@ pub fn markdown(report: &Report) -> String {
         t.degrade_prob,
         t.seed,
     ));
+    let experimental: Vec<&str> = [
+        (
+            t.independent_experts,
+            "independent experts (the fused loss trains only the gates)",
+        ),
+        (
+            t.correctness_gate,
+            "gates trained on each expert's correctness (binary cross-entropy)",
+        ),
+        (t.per_variable_gating, "one state gate per variable"),
+        (t.quality_features, "frame statistics in the features"),
+    ]
+    .into_iter()
+    .filter_map(|(on, what)| on.then_some(what))
+    .collect();
+    if !experimental.is_empty() {
+        s.push_str(&format!(
+            "Experimental training options: {}.\n\n",
+            experimental.join("; ")
+        ));
+    }
     let jobs: Vec<String> = report.runs.iter().map(|r| r.jobs.to_string()).collect();
     let logged: usize = report.runs.iter().map(|r| r.folds_computed).sum();
     // A run stopped before its end stores the folds it finished but not its wall time.

@@ -4,7 +4,7 @@
 //! window). Each frame is encoded once by the action encoder and the windows slide over the
 //! encodings, so the encoder costs one pass per frame instead of `window` passes per sample.
 
-use burn::tensor::activation::log_softmax;
+use burn::tensor::activation::{log_sigmoid, log_softmax};
 use burn::tensor::{Int, Tensor};
 
 use crate::nets::{ActionOut, MvsaNet, StateOut};
@@ -106,6 +106,31 @@ pub fn per_view_nll(logits: Tensor<3>, mask: Tensor<2>, targets: Tensor<1, Int>)
     (picked * mask).sum().neg() / present
 }
 
+/// The gate trained as the paper describes it, "the probability of each view making a correct
+/// prediction": per present view, the binary cross-entropy of `sigmoid(g_n)` against
+/// `argmax l_n == y`, mean over present views. Serving turns the logits into weights by the
+/// softmax over present views (`mvsa_model::decision`), which makes each weight proportional
+/// to the view's odds of being right, whatever the other views are.
+///
+/// `logits`: `[b, v, classes]` (pass them detached: the target is a label, not a path for
+/// gradients); `gating`: `[b, v]`; `mask`: `[b, v]`; `targets`: `[b]`.
+pub fn gate_correctness_bce(
+    logits: Tensor<3>,
+    gating: Tensor<2>,
+    mask: Tensor<2>,
+    targets: Tensor<1, Int>,
+) -> Tensor<1> {
+    let [b, v, _] = logits.dims();
+    let predicted = logits.argmax(2).reshape([b, v]);
+    let correct = predicted
+        .equal(targets.reshape([b, 1]).repeat_dim(1, v))
+        .float();
+    let wrong = correct.clone().neg().add_scalar(1.0);
+    let log_likelihood = correct * log_sigmoid(gating.clone()) + wrong * log_sigmoid(gating.neg());
+    let present = mask.clone().sum().add_scalar(1e-6);
+    (log_likelihood * mask).sum().neg() / present
+}
+
 #[cfg(test)]
 mod tests {
     use burn::tensor::{Device, TensorData};
@@ -149,6 +174,42 @@ mod tests {
                 "{mask:?}: exp(-nll) {} vs {p}",
                 (-nll).exp()
             );
+        }
+    }
+
+    /// The gating logits' gradient is `(sigmoid(g) - correct) / present` on present views and
+    /// zero on absent ones, where `correct` says whether the view's argmax is the target.
+    #[test]
+    fn correctness_gate_is_binary_cross_entropy_on_each_present_view() {
+        let device = Device::default().autodiff();
+        // View 0 predicts class 2, view 1 class 0, view 2 class 1; the target is class 2.
+        let logits = Tensor::<3>::from_data(
+            TensorData::new(
+                vec![0.0f32, 0.5, 3.0, 2.0, 1.0, 0.0, 0.1, 1.5, 0.2],
+                [1, 3, 3],
+            ),
+            &device,
+        );
+        let g = [0.4f32, -0.8, 1.3];
+        let gating =
+            Tensor::<2>::from_data(TensorData::new(g.to_vec(), [1, 3]), &device).require_grad();
+        let mask = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 1.0, 0.0], [1, 3]), &device);
+        let y = Tensor::<1, Int>::from_data(TensorData::new(vec![2i64], [1]), &device);
+        let loss = gate_correctness_bce(logits, gating.clone(), mask, y);
+        let value = loss.clone().into_data().try_to_vec::<f32>().unwrap()[0];
+        let sigmoid = |x: f32| 1.0 / (1.0 + (-x).exp());
+        let expected = -(sigmoid(g[0]).ln() + (1.0 - sigmoid(g[1])).ln()) / 2.0;
+        assert!((value - expected).abs() < 1e-5, "{value} vs {expected}");
+        let grads = loss.backward();
+        let grad = gating
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let want = [(sigmoid(g[0]) - 1.0) / 2.0, sigmoid(g[1]) / 2.0, 0.0];
+        for (a, b) in grad.iter().zip(want) {
+            assert!((a - b).abs() < 1e-5, "gradient {grad:?} vs {want:?}");
         }
     }
 

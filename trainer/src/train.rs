@@ -11,7 +11,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::Loaded;
 use crate::nets::{MvsaNet, NetConfig};
-use crate::run::{RunOut, forward_run, forward_runs, fused_nll, per_view_nll};
+use crate::run::{
+    RunOut, forward_run, forward_runs, fused_nll, gate_correctness_bce, per_view_nll,
+};
 use crate::seeding::SeededInit;
 
 /// Why training or evaluation failed.
@@ -62,6 +64,13 @@ pub struct TrainConfig {
     /// mixture's collapse onto one expert, whose rivals then get no gradient.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub independent_experts: bool,
+    /// Experimental (gated variants): each gating logit is trained as the log-odds that its
+    /// view's expert predicts the target (binary cross-entropy against `argmax == target`, the
+    /// paper's "probability of each view making a correct prediction") instead of through the
+    /// fused NLL. Implies [`Self::independent_experts`]' expert terms: the experts learn from
+    /// their own NLL alone.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub correctness_gate: bool,
     pub seed: u64,
 }
 
@@ -94,6 +103,7 @@ impl Default for TrainConfig {
             per_variable_gating: false,
             quality_features: false,
             independent_experts: false,
+            correctness_gate: false,
             seed: 0,
         }
     }
@@ -450,32 +460,51 @@ fn run_loss(
     loss
 }
 
-/// How one head's loss is made of the fused NLL and the per-view (expert) NLL.
+/// How one head's loss is made of the gate's term and the per-view (expert) NLL.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LossTerms {
     /// Weight of the per-view NLL; 0 without gating.
     pub expert_weight: f32,
-    /// The experts' logits enter the fused NLL detached, so it trains only the gate
+    /// The experts' logits enter the gate's term detached, so it trains only the gate
     /// ([`TrainConfig::independent_experts`]).
     pub detach_experts: bool,
+    /// What trains the gate (with gating).
+    pub gate: GateLoss,
+}
+
+/// The gate's loss term of one head.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GateLoss {
+    /// The fused NLL ([`fused_nll`]); without gating, the plain NLL of the one classifier.
+    FusedNll,
+    /// Per view, binary cross-entropy of the gating logit against whether the view's expert
+    /// predicts the target ([`gate_correctness_bce`]; [`TrainConfig::correctness_gate`]).
+    Correctness,
 }
 
 impl LossTerms {
     pub fn of(cfg: &NetConfig, tc: &TrainConfig) -> Self {
-        let independent = tc.independent_experts && cfg.has_gating();
+        let gated = cfg.has_gating();
+        let correctness = tc.correctness_gate && gated;
+        let independent = (tc.independent_experts || tc.correctness_gate) && gated;
         Self {
-            expert_weight: match (cfg.has_gating(), independent) {
+            expert_weight: match (gated, independent) {
                 (false, _) => 0.0,
                 (true, true) => 1.0,
                 (true, false) => tc.aux_weight,
             },
             detach_experts: independent,
+            gate: if correctness {
+                GateLoss::Correctness
+            } else {
+                GateLoss::FusedNll
+            },
         }
     }
 
-    /// The fused NLL and, with gating, the weighted per-view NLL of one head (summed by the
-    /// caller in this order). `logits`: `[b, v, classes]`; `gating`: `[b, v]` (None with one
-    /// logit view).
+    /// The gate's term (the fused NLL by default) and, with gating, the weighted per-view NLL
+    /// of one head (summed by the caller in this order). `logits`: `[b, v, classes]`;
+    /// `gating`: `[b, v]` (None with one logit view).
     pub fn head(
         &self,
         logits: Tensor<3>,
@@ -483,15 +512,20 @@ impl LossTerms {
         mask: &Tensor<2>,
         y: Tensor<1, Int>,
     ) -> (Tensor<1>, Option<Tensor<1>>) {
-        let fused_input = if self.detach_experts {
+        let gate_input = if self.detach_experts {
             logits.clone().detach()
         } else {
             logits.clone()
         };
-        let fused = fused_nll(fused_input, gating, mask.clone(), y.clone());
+        let first = match (self.gate, gating) {
+            (GateLoss::Correctness, Some(g)) => {
+                gate_correctness_bce(gate_input, g, mask.clone(), y.clone())
+            }
+            (_, gating) => fused_nll(gate_input, gating, mask.clone(), y.clone()),
+        };
         let expert = (self.expert_weight > 0.0)
             .then(|| per_view_nll(logits, mask.clone(), y).mul_scalar(self.expert_weight));
-        (fused, expert)
+        (first, expert)
     }
 }
 
@@ -807,7 +841,8 @@ mod tests {
             independent,
             LossTerms {
                 expert_weight: 1.0,
-                detach_experts: true
+                detach_experts: true,
+                gate: GateLoss::FusedNll,
             }
         );
         let per_view_alone = {
@@ -849,6 +884,35 @@ mod tests {
         assert_eq!(
             LossTerms::of(&net_config(Fusion::Concat), &tc(true)).expert_weight,
             0.0
+        );
+
+        // The correctness gate trains its experts the same independent way: their gradient is
+        // the per-view NLL's alone, and the gate still learns.
+        let correctness_tc = TrainConfig {
+            correctness_gate: true,
+            ..TrainConfig::default()
+        };
+        let correctness = LossTerms::of(&gated, &correctness_tc);
+        assert_eq!(
+            correctness,
+            LossTerms {
+                gate: GateLoss::Correctness,
+                ..independent
+            }
+        );
+        let (experts, gate) = head_grads(correctness);
+        for (a, b) in experts.iter().zip(&per_view_alone) {
+            assert!((a - b).abs() < 1e-6, "expert gradient {a} vs {b}");
+        }
+        assert!(gate.iter().any(|g| g.abs() > 1e-4), "{gate:?}");
+        // Without gating the flag changes nothing: one classifier, its plain NLL.
+        assert_eq!(
+            LossTerms::of(&net_config(Fusion::Concat), &correctness_tc),
+            LossTerms {
+                expert_weight: 0.0,
+                detach_experts: false,
+                gate: GateLoss::FusedNll,
+            }
         );
     }
 }
