@@ -276,6 +276,10 @@ pub struct TrainingFlags {
     /// learn from their own loss alone, as with --independent-experts.
     #[arg(long)]
     pub correctness_gate: bool,
+    /// Experimental (with --degrade-prob): a view degraded in a training run trains only the
+    /// gate there, not its expert.
+    #[arg(long)]
+    pub clean_experts: bool,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -307,6 +311,7 @@ impl TrainingFlags {
             quality_features: self.quality_features,
             independent_experts: self.independent_experts,
             correctness_gate: self.correctness_gate,
+            clean_experts: self.clean_experts,
             seed: self.seed,
         }
     }

@@ -1176,6 +1176,10 @@ pub fn markdown(report: &Report) -> String {
             t.correctness_gate,
             "gates trained on each expert's correctness (binary cross-entropy)",
         ),
+        (
+            t.clean_experts,
+            "views degraded in training train only the gate, not their experts",
+        ),
         (t.per_variable_gating, "one state gate per variable"),
         (t.quality_features, "frame statistics in the features"),
     ]

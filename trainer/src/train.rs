@@ -71,6 +71,12 @@ pub struct TrainConfig {
     /// their own NLL alone.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub correctness_gate: bool,
+    /// Experimental (with [`Self::degrade_prob`]): a view degraded in a training run gives its
+    /// expert no loss there, only the gate learns from it: the experts learn clean views, and
+    /// the gate learns how they fail on degraded ones (instead of from experts that have fitted
+    /// the training set's degraded frames too).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub clean_experts: bool,
     pub seed: u64,
 }
 
@@ -104,6 +110,7 @@ impl Default for TrainConfig {
             quality_features: false,
             independent_experts: false,
             correctness_gate: false,
+            clean_experts: false,
             seed: 0,
         }
     }
@@ -328,6 +335,7 @@ pub fn train(
         let views = cfg.views;
         let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); views];
         let mut mask_all = Vec::with_capacity(tc.runs_per_step * tc.samples_per_run * views);
+        let mut expert_mask_all = Vec::with_capacity(mask_all.capacity());
         let mut labels = Vec::with_capacity(tc.runs_per_step * tc.samples_per_run);
         for _ in 0..tc.runs_per_step {
             let (e, start) = runs[rng.below(runs.len())];
@@ -362,6 +370,8 @@ pub fn train(
                 }
             }
             samples += inputs.samples;
+            let degraded = degrade.filter(|_| tc.clean_experts).map(|(v, _)| v);
+            expert_mask_all.extend(expert_mask(&mask, views, degraded));
             mask_all.extend(mask);
             labels.extend((0..inputs.samples).map(|s| (e, start + window - 1 + s)));
             for (v, f) in inputs.frames.into_iter().enumerate() {
@@ -373,11 +383,19 @@ pub fn train(
         }
         let frames: Vec<Tensor<4>> = frames.into_iter().map(|f| Tensor::cat(f, 0)).collect();
         let mask = Tensor::from_data(TensorData::new(mask_all, [labels.len(), views]), &device);
+        let expert_mask = Tensor::from_data(
+            TensorData::new(expert_mask_all, [labels.len(), views]),
+            &device,
+        );
         let out = forward_runs(&net, frames, len, mask.clone(), window);
         if let Some(init) = init.take() {
             init.finish(&net);
         }
-        let loss = run_loss(cfg, data, &labels, out, mask, tc, &device);
+        let masks = LossMasks {
+            gate: mask,
+            experts: expert_mask,
+        };
+        let loss = run_loss(cfg, data, &labels, out, &masks, tc, &device);
         let value = scalar(&loss)?;
         if !value.is_finite() {
             return Err(TrainError::Diverged { step, value });
@@ -411,13 +429,32 @@ fn scalar(t: &Tensor<1>) -> Result<f32, TrainError> {
         .ok_or_else(|| TrainError::Tensor("empty loss".into()))
 }
 
+/// The experts' rows of one run's `mask` (`[samples * views]`, row-major): `degraded`'s
+/// column zeroed ([`TrainConfig::clean_experts`]), the rest as they are.
+fn expert_mask(mask: &[f32], views: usize, degraded: Option<usize>) -> Vec<f32> {
+    mask.iter()
+        .enumerate()
+        .map(|(i, &m)| if Some(i % views) == degraded { 0.0 } else { m })
+        .collect()
+}
+
+/// Which views of each sample count in the loss: `[b, views]`, 1 counted.
+#[derive(Debug, Clone)]
+pub struct LossMasks {
+    /// The views present in the sample: the gate's term (and the fused output).
+    pub gate: Tensor<2>,
+    /// The views whose experts learn from the sample: `gate` without the views degraded in
+    /// training with [`TrainConfig::clean_experts`], else equal to it.
+    pub experts: Tensor<2>,
+}
+
 /// The training loss of one step: `labels[i]` = (episode, frame) of sample `i` of `out`.
 fn run_loss(
     cfg: &NetConfig,
     data: &Loaded,
     labels: &[(usize, usize)],
     out: RunOut,
-    mask: Tensor<2>,
+    masks: &LossMasks,
     tc: &TrainConfig,
     device: &Device,
 ) -> Tensor<1> {
@@ -429,7 +466,7 @@ fn run_loss(
             .collect(),
         device,
     );
-    let (fused, expert) = terms.head(out.action.logits, out.action.gating, &mask, action);
+    let (fused, expert) = terms.head(out.action.logits, out.action.gating, masks, action);
     let mut loss = fused;
     if let Some(expert) = expert {
         loss = loss + expert;
@@ -451,7 +488,7 @@ fn run_loss(
                 .collect(),
             device,
         );
-        let (fused, expert) = terms.head(logits, gate, &mask, y);
+        let (fused, expert) = terms.head(logits, gate, masks, y);
         loss = loss + fused;
         if let Some(expert) = expert {
             loss = loss + expert;
@@ -509,9 +546,10 @@ impl LossTerms {
         &self,
         logits: Tensor<3>,
         gating: Option<Tensor<2>>,
-        mask: &Tensor<2>,
+        masks: &LossMasks,
         y: Tensor<1, Int>,
     ) -> (Tensor<1>, Option<Tensor<1>>) {
+        let mask = &masks.gate;
         let gate_input = if self.detach_experts {
             logits.clone().detach()
         } else {
@@ -524,7 +562,7 @@ impl LossTerms {
             (_, gating) => fused_nll(gate_input, gating, mask.clone(), y.clone()),
         };
         let expert = (self.expert_weight > 0.0)
-            .then(|| per_view_nll(logits, mask.clone(), y).mul_scalar(self.expert_weight));
+            .then(|| per_view_nll(logits, masks.experts.clone(), y).mul_scalar(self.expert_weight));
         (first, expert)
     }
 }
@@ -806,7 +844,11 @@ mod tests {
         .require_grad();
         let mask = Tensor::<2>::ones([B, VIEWS], &device);
         let y = targets(vec![1, 3], &device);
-        let (fused, expert) = terms.head(logits.clone(), Some(gating.clone()), &mask, y);
+        let masks = LossMasks {
+            gate: mask.clone(),
+            experts: mask,
+        };
+        let (fused, expert) = terms.head(logits.clone(), Some(gating.clone()), &masks, y);
         let grads = match expert {
             Some(e) => (fused + e).backward(),
             None => fused.backward(),
@@ -824,6 +866,20 @@ mod tests {
             state_to_action: true,
             gate_per_variable: false,
         }
+    }
+
+    #[test]
+    fn a_degraded_view_is_left_out_of_its_experts_loss_only() {
+        let mask = [1.0, 1.0, 0.0, 1.0, 0.0, 1.0];
+        assert_eq!(expert_mask(&mask, 3, None), mask);
+        assert_eq!(
+            expert_mask(&mask, 3, Some(1)),
+            [1.0, 0.0, 0.0, 1.0, 0.0, 1.0]
+        );
+        assert_eq!(
+            expert_mask(&mask, 3, Some(2)),
+            [1.0, 1.0, 0.0, 1.0, 0.0, 0.0]
+        );
     }
 
     /// With independent experts the experts learn from their own loss alone (their gradient
