@@ -1,7 +1,7 @@
 //! The `mvsa-trainer` command line: arguments and what each subcommand does.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use burn::module::Module;
@@ -12,7 +12,7 @@ use mvsa_model::manifest::TrainingInfo;
 use crate::data;
 use crate::export::{ExportInfo, export_model_dir};
 use crate::train::{self, TrainConfig};
-use crate::variants::{parse_variant, setup};
+use crate::variants::{Setup, parse_variant, setup};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -383,8 +383,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn onion_status_command(args: &OnionStatusArgs) -> anyhow::Result<()> {
-    let dataset = Dataset::open(&args.data)
-        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let dataset = open_dataset(&args.data)?;
     let (rules, rules_source) = match &args.config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -427,8 +426,7 @@ fn onion_status_command(args: &OnionStatusArgs) -> anyhow::Result<()> {
 
 fn expert_colours_command(args: &ExpertColoursArgs) -> anyhow::Result<()> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
-    let dataset = Dataset::open(&args.data)
-        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let dataset = open_dataset(&args.data)?;
     anyhow::ensure!(
         dataset.spec().digest() == spec.digest(),
         "the dataset is for domain {:?}, --domain is {:?}",
@@ -446,8 +444,7 @@ fn expert_colours_command(args: &ExpertColoursArgs) -> anyhow::Result<()> {
 
 fn detector_command(args: &DetectorArgs) -> anyhow::Result<()> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
-    let dataset = Dataset::open(&args.data)
-        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let dataset = open_dataset(&args.data)?;
     let cfg = crate::detector::DetectorRunConfig {
         classes: args.classes.clone(),
         input: args.input,
@@ -508,6 +505,27 @@ fn export_command(args: &ExportArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The dataset directory a command was given, or an error naming it.
+fn open_dataset(path: &Path) -> anyhow::Result<Dataset> {
+    Dataset::open(path).with_context(|| format!("cannot open the dataset: {}", path.display()))
+}
+
+/// Every episode of `dataset`, preprocessed for a variant's `setup` and masked by `masking`.
+fn load_for(
+    dataset: &Dataset,
+    spec: &DomainSpec,
+    setup: &Setup,
+    masking: &data::Masking,
+) -> anyhow::Result<data::Loaded> {
+    Ok(data::load(
+        dataset,
+        spec,
+        &setup.views,
+        &setup.preprocessing,
+        masking,
+    )?)
+}
+
 fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string_pretty(&score(args)?)?);
     Ok(())
@@ -520,16 +538,9 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let (net, meta) = load_checkpoint_for(&spec, &args.checkpoint)?;
     let setup = setup(&spec, &meta.variant, meta.depth_clip_m)?;
-    let dataset = Dataset::open(&args.data)
-        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let dataset = open_dataset(&args.data)?;
     let masking = masking_with(args.detector.as_ref(), &args.expert_class);
-    let loaded = data::load(
-        &dataset,
-        &spec,
-        &setup.views,
-        &setup.preprocessing,
-        &masking,
-    )?;
+    let loaded = load_for(&dataset, &spec, &setup, &masking)?;
     let episodes = loaded.select(|e| (e + 1).is_multiple_of(args.holdout_every));
     anyhow::ensure!(
         !episodes.is_empty(),
@@ -586,8 +597,7 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
             .collect::<Result<_, _>>()
             .context("--variants")?
     };
-    let dataset = Dataset::open(&args.data)
-        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let dataset = open_dataset(&args.data)?;
     let cfg = crate::cv::CvConfig {
         folds: args.folds,
         variants,
@@ -611,16 +621,9 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
     let mut setup = setup(&spec, &variant, args.training.depth_clip_m)?;
     setup.net.gate_per_variable = args.training.per_variable_gating;
     setup.net.arch.quality_features = args.training.quality_features;
-    let dataset = Dataset::open(&args.data)
-        .with_context(|| format!("cannot open the dataset: {}", args.data.display()))?;
+    let dataset = open_dataset(&args.data)?;
     let masking = args.training.masking();
-    let loaded = data::load(
-        &dataset,
-        &spec,
-        &setup.views,
-        &setup.preprocessing,
-        &masking,
-    )?;
+    let loaded = load_for(&dataset, &spec, &setup, &masking)?;
     let n = dataset.episodes().len();
     let held_out = |e: usize| args.holdout_every > 0 && (e + 1).is_multiple_of(args.holdout_every);
     let train_eps = loaded.select(|e| !held_out(e));

@@ -466,11 +466,7 @@ fn run_loss(
             .collect(),
         device,
     );
-    let (fused, expert) = terms.head(out.action.logits, out.action.gating, masks, action);
-    let mut loss = fused;
-    if let Some(expert) = expert {
-        loss = loss + expert;
-    }
+    let mut loss = terms.head(out.action.logits, out.action.gating, masks, action);
     let gates: Vec<Option<Tensor<2>>> = (0..out.state.logits.len())
         .map(|k| out.state.gate(k))
         .collect();
@@ -488,11 +484,7 @@ fn run_loss(
                 .collect(),
             device,
         );
-        let (fused, expert) = terms.head(logits, gate, masks, y);
-        loss = loss + fused;
-        if let Some(expert) = expert {
-            loss = loss + expert;
-        }
+        loss = loss + terms.head(logits, gate, masks, y);
     }
     loss
 }
@@ -539,31 +531,34 @@ impl LossTerms {
         }
     }
 
-    /// The gate's term (the fused NLL by default) and, with gating, the weighted per-view NLL
-    /// of one head (summed by the caller in this order). `logits`: `[b, v, classes]`;
-    /// `gating`: `[b, v]` (None with one logit view).
+    /// One head's loss: the gate's term (the fused NLL by default) plus, with gating, the
+    /// weighted per-view NLL. `logits`: `[b, v, classes]`; `gating`: `[b, v]` (None with one
+    /// logit view).
     pub fn head(
         &self,
         logits: Tensor<3>,
         gating: Option<Tensor<2>>,
         masks: &LossMasks,
         y: Tensor<1, Int>,
-    ) -> (Tensor<1>, Option<Tensor<1>>) {
+    ) -> Tensor<1> {
         let mask = &masks.gate;
         let gate_input = if self.detach_experts {
             logits.clone().detach()
         } else {
             logits.clone()
         };
-        let first = match (self.gate, gating) {
+        let gate_term = match (self.gate, gating) {
             (GateLoss::Correctness, Some(g)) => {
                 gate_correctness_bce(gate_input, g, mask.clone(), y.clone())
             }
             (_, gating) => fused_nll(gate_input, gating, mask.clone(), y.clone()),
         };
-        let expert = (self.expert_weight > 0.0)
-            .then(|| per_view_nll(logits, masks.experts.clone(), y).mul_scalar(self.expert_weight));
-        (first, expert)
+        if self.expert_weight > 0.0 {
+            gate_term
+                + per_view_nll(logits, masks.experts.clone(), y).mul_scalar(self.expert_weight)
+        } else {
+            gate_term
+        }
     }
 }
 
@@ -848,11 +843,9 @@ mod tests {
             gate: mask.clone(),
             experts: mask,
         };
-        let (fused, expert) = terms.head(logits.clone(), Some(gating.clone()), &masks, y);
-        let grads = match expert {
-            Some(e) => (fused + e).backward(),
-            None => fused.backward(),
-        };
+        let grads = terms
+            .head(logits.clone(), Some(gating.clone()), &masks, y)
+            .backward();
         (grad(&logits, &grads), grad(&gating, &grads))
     }
 
