@@ -280,6 +280,11 @@ pub struct TrainingFlags {
     /// gate there, not its expert.
     #[arg(long)]
     pub clean_experts: bool,
+    /// Experimental (with --correctness-gate): this fraction of the training episodes' 6 s
+    /// blocks trains only the gates and the rest only the experts, so the gates learn how often
+    /// each expert is right on frames it has not fitted.
+    #[arg(long, default_value_t = 0.0, requires = "correctness_gate")]
+    pub gate_holdout: f64,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -312,6 +317,7 @@ impl TrainingFlags {
             independent_experts: self.independent_experts,
             correctness_gate: self.correctness_gate,
             clean_experts: self.clean_experts,
+            gate_holdout: self.gate_holdout,
             seed: self.seed,
         }
     }

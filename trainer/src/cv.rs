@@ -1167,7 +1167,7 @@ pub fn markdown(report: &Report) -> String {
         t.degrade_prob,
         t.seed,
     ));
-    let experimental: Vec<&str> = [
+    let mut experimental: Vec<String> = [
         (
             t.independent_experts,
             "independent experts (the fused loss trains only the gates)",
@@ -1184,8 +1184,15 @@ pub fn markdown(report: &Report) -> String {
         (t.quality_features, "frame statistics in the features"),
     ]
     .into_iter()
-    .filter_map(|(on, what)| on.then_some(what))
+    .filter_map(|(on, what)| on.then(|| what.to_owned()))
     .collect();
+    if t.gate_holdout > 0.0 {
+        experimental.push(format!(
+            "gates trained on {:.0} % of the time blocks of {} steps, experts on the rest",
+            100.0 * t.gate_holdout,
+            train::GATE_BLOCK_STEPS
+        ));
+    }
     if !experimental.is_empty() {
         s.push_str(&format!(
             "Experimental training options: {}.\n\n",

@@ -29,6 +29,8 @@ pub enum TrainError {
     Tensor(String),
     #[error(transparent)]
     Decision(#[from] DecisionError),
+    #[error("the gate's held-out fraction (--gate-holdout) must be in [0, 1), got {0}")]
+    GateHoldout(f64),
 }
 
 /// Hyper-parameters of one training run.
@@ -77,7 +79,69 @@ pub struct TrainConfig {
     /// the training set's degraded frames too).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub clean_experts: bool,
+    /// Experimental (gated variants with [`Self::correctness_gate`]): this fraction of the
+    /// training episodes' time blocks ([`GATE_BLOCK_STEPS`] steps each, spread evenly) trains
+    /// only the gates, the rest only the experts (stacking). On the frames an expert has fitted
+    /// it is nearly always right, so a gate trained there learns that every view is reliable,
+    /// degraded or not; on held-out blocks it learns how often each expert is right on frames it
+    /// has not seen. Variants without gating train on every block. 0 (the default) trains the
+    /// gates and the experts on every sample.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub gate_holdout: f64,
     pub seed: u64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+/// Steps per time block of [`TrainConfig::gate_holdout`]'s split (6 s at the simulated 10 Hz).
+pub const GATE_BLOCK_STEPS: usize = 60;
+
+/// What one training sample trains under [`TrainConfig::gate_holdout`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SampleRole {
+    /// No held-out split: experts and gates.
+    Both,
+    Experts,
+    Gate,
+    /// Near the edge of a gate block: nothing, so that no gate sample's frames are within
+    /// `window` frames of an expert sample's (consecutive frames are near duplicates).
+    Neither,
+}
+
+impl SampleRole {
+    /// The role of the sample whose window ends at frame `t` of an episode. Block
+    /// `b = t / GATE_BLOCK_STEPS` is a gate block when `floor((b + 1) f) > floor(b f)`, which
+    /// spreads a fraction `f` of the blocks evenly over every episode.
+    pub fn of(t: usize, window: usize, fraction: f64) -> Self {
+        if fraction <= 0.0 {
+            return Self::Both;
+        }
+        let b = t / GATE_BLOCK_STEPS;
+        let gate_block = ((b + 1) as f64 * fraction).floor() > (b as f64 * fraction).floor();
+        if !gate_block {
+            return Self::Experts;
+        }
+        // The window is frames t+1-window..=t, and an expert sample's window may reach
+        // `window - 1` frames into the block from either side: keep `window` frames clear of
+        // that.
+        let into = t % GATE_BLOCK_STEPS;
+        let gap = 2 * window;
+        if into + 1 >= gap && into + gap <= GATE_BLOCK_STEPS {
+            Self::Gate
+        } else {
+            Self::Neither
+        }
+    }
+
+    fn trains_gate(self) -> bool {
+        matches!(self, Self::Both | Self::Gate)
+    }
+
+    fn trains_experts(self) -> bool {
+        matches!(self, Self::Both | Self::Experts)
+    }
 }
 
 /// The default training configuration of the simulated domains: 400 Adam steps, sized so that
@@ -111,6 +175,7 @@ impl Default for TrainConfig {
             independent_experts: false,
             correctness_gate: false,
             clean_experts: false,
+            gate_holdout: 0.0,
             seed: 0,
         }
     }
@@ -319,6 +384,16 @@ pub fn train(
     if runs.is_empty() {
         return Err(TrainError::NoRuns { len });
     }
+    if !(0.0..1.0).contains(&tc.gate_holdout) {
+        return Err(TrainError::GateHoldout(tc.gate_holdout));
+    }
+    // Only a correctness-trained gate can leave samples out (the fused NLL has no per-sample
+    // mask), and only a gated variant has a gate: the others train on every sample.
+    let holdout = if tc.correctness_gate && cfg.has_gating() {
+        tc.gate_holdout
+    } else {
+        0.0
+    };
     let device = Device::default().autodiff();
     // Held until the first forward pass has drawn the initial weights (`seeding`).
     let mut init = Some(SeededInit::new(&device, tc.seed));
@@ -336,6 +411,7 @@ pub fn train(
         let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); views];
         let mut mask_all = Vec::with_capacity(tc.runs_per_step * tc.samples_per_run * views);
         let mut expert_mask_all = Vec::with_capacity(mask_all.capacity());
+        let mut gate_mask_all = Vec::with_capacity(mask_all.capacity());
         let mut labels = Vec::with_capacity(tc.runs_per_step * tc.samples_per_run);
         for _ in 0..tc.runs_per_step {
             let (e, start) = runs[rng.below(runs.len())];
@@ -371,7 +447,9 @@ pub fn train(
             }
             samples += inputs.samples;
             let degraded = degrade.filter(|_| tc.clean_experts).map(|(v, _)| v);
-            expert_mask_all.extend(expert_mask(&mask, views, degraded));
+            let (experts, gate) = run_loss_masks(&mask, views, degraded, start, window, holdout);
+            expert_mask_all.extend(experts);
+            gate_mask_all.extend(gate);
             mask_all.extend(mask);
             labels.extend((0..inputs.samples).map(|s| (e, start + window - 1 + s)));
             for (v, f) in inputs.frames.into_iter().enumerate() {
@@ -387,12 +465,15 @@ pub fn train(
             TensorData::new(expert_mask_all, [labels.len(), views]),
             &device,
         );
-        let out = forward_runs(&net, frames, len, mask.clone(), window);
+        let out = forward_runs(&net, frames, len, mask, window);
         if let Some(init) = init.take() {
             init.finish(&net);
         }
         let masks = LossMasks {
-            gate: mask,
+            gate: Tensor::from_data(
+                TensorData::new(gate_mask_all, [labels.len(), views]),
+                &device,
+            ),
             experts: expert_mask,
         };
         let loss = run_loss(cfg, data, &labels, out, &masks, tc, &device);
@@ -438,10 +519,37 @@ fn expert_mask(mask: &[f32], views: usize, degraded: Option<usize>) -> Vec<f32> 
         .collect()
 }
 
+/// The experts' and the gate's loss rows of one run starting at frame `start` whose present
+/// views are `mask` (`[samples * views]`): [`expert_mask`], then the samples
+/// [`TrainConfig::gate_holdout`] gives to the other side zeroed.
+fn run_loss_masks(
+    mask: &[f32],
+    views: usize,
+    degraded: Option<usize>,
+    start: usize,
+    window: usize,
+    holdout: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    let mut experts = expert_mask(mask, views, degraded);
+    let mut gate = mask.to_vec();
+    for s in 0..mask.len() / views.max(1) {
+        let role = SampleRole::of(start + window - 1 + s, window, holdout);
+        let rows = s * views..(s + 1) * views;
+        if !role.trains_gate() {
+            gate[rows.clone()].fill(0.0);
+        }
+        if !role.trains_experts() {
+            experts[rows].fill(0.0);
+        }
+    }
+    (experts, gate)
+}
+
 /// Which views of each sample count in the loss: `[b, views]`, 1 counted.
 #[derive(Debug, Clone)]
 pub struct LossMasks {
-    /// The views present in the sample: the gate's term (and the fused output).
+    /// The views present in the sample: the gate's term (and the fused output); all zero in a
+    /// sample held out from the gate ([`TrainConfig::gate_holdout`]).
     pub gate: Tensor<2>,
     /// The views whose experts learn from the sample: `gate` without the views degraded in
     /// training with [`TrainConfig::clean_experts`], else equal to it.
@@ -872,6 +980,65 @@ mod tests {
         assert_eq!(
             expert_mask(&mask, 3, Some(2)),
             [1.0, 1.0, 0.0, 1.0, 0.0, 0.0]
+        );
+    }
+
+    /// The held-out split gives every sample to the experts or to the gate, never both, keeps
+    /// the gate's windows `window` frames away from every expert window, and gives the gate
+    /// the asked fraction of the blocks.
+    #[test]
+    fn gate_holdout_splits_the_samples_between_experts_and_gate() {
+        let window = 5;
+        let len = 10 * GATE_BLOCK_STEPS;
+        assert!((0..len).all(|t| SampleRole::of(t, window, 0.0) == SampleRole::Both));
+        let roles: Vec<SampleRole> = (0..len).map(|t| SampleRole::of(t, window, 0.3)).collect();
+        let blocks_with = |role| {
+            (0..10)
+                .filter(|b| roles[b * GATE_BLOCK_STEPS..(b + 1) * GATE_BLOCK_STEPS].contains(&role))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(blocks_with(SampleRole::Gate), [3, 6, 9]);
+        assert_eq!(blocks_with(SampleRole::Experts), [0, 1, 2, 4, 5, 7, 8]);
+        // A sample's window is frames t+1-window..=t.
+        let frames = |t: usize| (t + 1).saturating_sub(window)..t + 1;
+        for (g, _) in roles
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| **r == SampleRole::Gate)
+        {
+            for (e, _) in roles
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| **r == SampleRole::Experts)
+            {
+                let (gf, ef) = (frames(g), frames(e));
+                // Frames strictly between the two windows (negative when they overlap).
+                let apart = gf.start.max(ef.start) as i64 - gf.end.min(ef.end) as i64;
+                assert!(
+                    apart >= window as i64,
+                    "gate sample {g}, expert sample {e}: {apart}"
+                );
+            }
+        }
+        let gate = roles.iter().filter(|r| **r == SampleRole::Gate).count();
+        assert_eq!(gate, 3 * (GATE_BLOCK_STEPS + 2 - 4 * window));
+
+        // One run of 3 samples ending at frames 179..=181 (the edge of gate block 3), 2 views,
+        // view 1 degraded with --clean-experts: the expert sample keeps view 0 only, the gate
+        // gets nothing (the block's edge).
+        let mask = [1.0, 1.0, 1.0, 0.0, 1.0, 1.0];
+        let (experts, gate) = run_loss_masks(&mask, 2, Some(1), 175, window, 0.3);
+        assert_eq!(experts, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(gate, [0.0; 6]);
+        // Well inside the gate block: the gate only, every present view.
+        let (experts, gate) = run_loss_masks(&mask, 2, Some(1), 200, window, 0.3);
+        assert_eq!(experts, [0.0; 6]);
+        assert_eq!(gate, mask);
+        // Without the split, as before.
+        let (experts, gate) = run_loss_masks(&mask, 2, None, 200, window, 0.0);
+        assert_eq!(
+            (experts.as_slice(), gate.as_slice()),
+            (&mask[..], &mask[..])
         );
     }
 
