@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use burn::module::Module;
+use burn::tensor::Device;
 use clap::{Parser, Subcommand};
 use mvsa_domain::{Dataset, DomainSpec};
 use mvsa_model::manifest::TrainingInfo;
@@ -202,6 +203,10 @@ pub struct ScoreArgs {
     /// Clean only, no degraded view.
     #[arg(long)]
     pub no_robustness: bool,
+    /// Diagnosis: before scoring, re-estimate the batch norms' running statistics on the
+    /// episodes not scored (the training episodes), as `train --recalibrate-bn` does.
+    #[arg(long)]
+    pub recalibrate_bn: bool,
     /// Multi-expert domains: mask with this detector, as in training (see `train --detector`).
     #[arg(long)]
     pub detector: Option<PathBuf>,
@@ -285,6 +290,10 @@ pub struct TrainingFlags {
     /// each expert is right on frames it has not fitted.
     #[arg(long, default_value_t = 0.0, requires = "correctness_gate")]
     pub gate_holdout: f64,
+    /// Experimental: after training, re-estimate the batch norms' running statistics on clean
+    /// training windows (the statistics evaluation and serving use).
+    #[arg(long)]
+    pub recalibrate_bn: bool,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -318,6 +327,7 @@ impl TrainingFlags {
             correctness_gate: self.correctness_gate,
             clean_experts: self.clean_experts,
             gate_holdout: self.gate_holdout,
+            recalibrate_bn: self.recalibrate_bn,
             seed: self.seed,
         }
     }
@@ -554,6 +564,22 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         dataset.episodes().len(),
         args.holdout_every
     );
+    let net = if args.recalibrate_bn {
+        let training = loaded.select(|e| !(e + 1).is_multiple_of(args.holdout_every));
+        let net = net.to_device(&Device::default().autodiff()).train();
+        let net = train::recalibrate_batch_norm(
+            net,
+            &meta.config,
+            &loaded,
+            &training,
+            meta.seed,
+            train::BN_RECALIBRATION_BATCH,
+            train::BN_RECALIBRATION_PASSES,
+        )?;
+        net.valid()
+    } else {
+        net
+    };
     let clean = train::evaluate(&net, &meta.config, &loaded, &episodes, None, meta.seed)?;
     let mut robustness = BTreeMap::new();
     if !args.no_robustness {

@@ -1182,6 +1182,10 @@ pub fn markdown(report: &Report) -> String {
         ),
         (t.per_variable_gating, "one state gate per variable"),
         (t.quality_features, "frame statistics in the features"),
+        (
+            t.recalibrate_bn,
+            "batch norm statistics re-estimated on clean training windows after training",
+        ),
     ]
     .into_iter()
     .filter_map(|(on, what)| on.then(|| what.to_owned()))

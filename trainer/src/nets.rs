@@ -118,6 +118,10 @@ impl Mlp {
         }
     }
 
+    fn batch_norms_mut(&mut self) -> [&mut BatchNorm; 2] {
+        [&mut self.bn1, &mut self.bn2]
+    }
+
     /// Logits of every head, `[b, classes]` each.
     pub fn forward(&self, x: Tensor<2>) -> Vec<Tensor<2>> {
         let x = leaky2(self.bn1.forward(self.fc1.forward(x)), self.slope);
@@ -613,6 +617,21 @@ impl MvsaNet {
             state: StateNet::new(cfg, device),
             action: ActionNet::new(cfg, device),
         }
+    }
+
+    /// Every batch norm of the network: the state branches', the temporal heads' and the
+    /// classifiers' and gates' hidden layers.
+    pub fn batch_norms_mut(&mut self) -> Vec<&mut BatchNorm> {
+        let mlps = Mlp::batch_norms_mut;
+        let state = &mut self.state;
+        let head = &mut self.action.head;
+        let mut all: Vec<&mut BatchNorm> = state.branches.iter_mut().map(|b| &mut b.bn).collect();
+        all.extend(state.classifiers.iter_mut().flat_map(mlps));
+        all.extend(state.gating.iter_mut().flat_map(mlps));
+        all.extend(head.temporal.iter_mut().map(|t| &mut t.bn));
+        all.extend(head.classifiers.iter_mut().flat_map(mlps));
+        all.extend(head.gating.iter_mut().flat_map(mlps));
+        all
     }
 }
 

@@ -88,6 +88,10 @@ pub struct TrainConfig {
     /// gates and the experts on every sample.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub gate_holdout: f64,
+    /// Experimental: after training, re-estimate every batch norm's running statistics on
+    /// clean training windows ([`recalibrate_batch_norm`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub recalibrate_bn: bool,
     pub seed: u64,
 }
 
@@ -176,6 +180,7 @@ impl Default for TrainConfig {
             correctness_gate: false,
             clean_experts: false,
             gate_holdout: 0.0,
+            recalibrate_bn: false,
             seed: 0,
         }
     }
@@ -372,15 +377,7 @@ pub fn train(
 ) -> Result<(MvsaNet, TrainStats), TrainError> {
     let window = cfg.arch.window;
     let len = tc.samples_per_run + window - 1;
-    let runs: Vec<(usize, usize)> = episodes
-        .iter()
-        .flat_map(|&e| {
-            let ep = &data.episodes[e];
-            (0..(ep.len() + 1).saturating_sub(len))
-                .filter(move |&s| ep.labelled(s + window - 1, tc.samples_per_run))
-                .map(move |s| (e, s))
-        })
-        .collect();
+    let runs = training_runs(data, episodes, window, tc.samples_per_run);
     if runs.is_empty() {
         return Err(TrainError::NoRuns { len });
     }
@@ -488,6 +485,17 @@ pub fn train(
         bar.inc(1);
     }
     bar.finish_and_clear();
+    if tc.recalibrate_bn {
+        net = recalibrate_batch_norm(
+            net,
+            cfg,
+            data,
+            episodes,
+            tc.seed,
+            BN_RECALIBRATION_BATCH,
+            BN_RECALIBRATION_PASSES,
+        )?;
+    }
     let tenth = (losses.len() / 10).max(1);
     let mean = |xs: &[f32]| xs.iter().sum::<f32>() / xs.len().max(1) as f32;
     let stats = TrainStats {
@@ -508,6 +516,90 @@ fn scalar(t: &Tensor<1>) -> Result<f32, TrainError> {
         .first()
         .copied()
         .ok_or_else(|| TrainError::Tensor("empty loss".into()))
+}
+
+/// Windows per pass of [`recalibrate_batch_norm`] in training and `score`, and its passes: the
+/// running statistics become the average over 40 batches of 32 windows, 1,280 windows from as
+/// many places of the training set.
+pub const BN_RECALIBRATION_BATCH: usize = 32;
+pub const BN_RECALIBRATION_PASSES: usize = 40;
+
+/// Re-estimates every batch norm's running statistics ("precise batch norm"): `passes` forward
+/// passes in training mode, without a backward pass, over `batch` windows each drawn from
+/// distinct places of `episodes`, clean and with every view present, at momentum `1 / k` on
+/// pass `k` so that the running statistics end up the plain average of the passes' batch
+/// statistics, whatever they were before ([`BN_RECALIBRATION_BATCH`] and
+/// [`BN_RECALIBRATION_PASSES`] in training and `score`).
+///
+/// Training batches hold a few runs of near-identical consecutive frames, some with a degraded
+/// view, so their batch statistics are noisy and the running averages (momentum 0.1) that
+/// evaluation and serving use follow the last few of them; an expert can then score far below
+/// its training-mode self. `net` must be on an autodiff device (as [`train`] returns it); the
+/// weights are unchanged and the momentum is restored.
+pub fn recalibrate_batch_norm(
+    mut net: MvsaNet,
+    cfg: &NetConfig,
+    data: &Loaded,
+    episodes: &[usize],
+    seed: u64,
+    batch: usize,
+    passes: usize,
+) -> Result<MvsaNet, TrainError> {
+    let window = cfg.arch.window;
+    let runs = training_runs(data, episodes, window, 1);
+    if runs.is_empty() {
+        return Err(TrainError::NoRuns { len: window });
+    }
+    let device = Device::default().autodiff();
+    let mut rng = Rng::new(seed ^ 0x6261_7463_686e_6f72);
+    let momentum: Vec<f64> = net.batch_norms_mut().iter().map(|b| b.momentum).collect();
+    // Pass k (1-based) at momentum 1/k; a last pass at momentum 0 moves the last update into
+    // the value evaluation reads (burn's running state lags one update behind).
+    for k in 1..=passes + 1 {
+        let m = if k > passes { 0.0 } else { 1.0 / k as f64 };
+        for b in net.batch_norms_mut() {
+            b.momentum = m;
+        }
+        let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); cfg.views];
+        let mut mask = Vec::with_capacity(batch * cfg.views);
+        for _ in 0..batch {
+            let (e, start) = runs[rng.below(runs.len())];
+            let inputs = run_inputs(data, e, start, window, window, &device, |_, _, p| p, None);
+            mask.extend(inputs.mask);
+            for (v, f) in inputs.frames.into_iter().enumerate() {
+                frames[v].push(f);
+            }
+        }
+        let frames: Vec<Tensor<4>> = frames.into_iter().map(|f| Tensor::cat(f, 0)).collect();
+        let b = mask.len() / cfg.views.max(1);
+        let mask = Tensor::from_data(TensorData::new(mask, [b, cfg.views]), &device);
+        // The outputs are dropped; the forward pass has updated the running statistics.
+        let _ = forward_runs(&net, frames, window, mask, window);
+    }
+    for (b, m) in net.batch_norms_mut().into_iter().zip(momentum) {
+        b.momentum = m;
+    }
+    Ok(net)
+}
+
+/// Every run of `samples + window - 1` frames of `episodes` whose samples are all labelled,
+/// as (episode, first frame).
+fn training_runs(
+    data: &Loaded,
+    episodes: &[usize],
+    window: usize,
+    samples: usize,
+) -> Vec<(usize, usize)> {
+    let len = samples + window - 1;
+    episodes
+        .iter()
+        .flat_map(|&e| {
+            let ep = &data.episodes[e];
+            (0..(ep.len() + 1).saturating_sub(len))
+                .filter(move |&s| ep.labelled(s + window - 1, samples))
+                .map(move |s| (e, s))
+        })
+        .collect()
 }
 
 /// The experts' rows of one run's `mask` (`[samples * views]`, row-major): `degraded`'s
@@ -915,6 +1007,8 @@ mod tests {
     use super::*;
     use crate::arch::Arch;
     use crate::nets::Fusion;
+    use burn::module::Module as _;
+    use mvsa_model::manifest::Preprocessing;
 
     const B: usize = 2;
     const VIEWS: usize = 3;
@@ -967,6 +1061,99 @@ mod tests {
             state_to_action: true,
             gate_per_variable: false,
         }
+    }
+
+    /// Three views of random 36x60 frames, every step labelled and every view present.
+    fn random_episode_data(steps: usize) -> Loaded {
+        let spec = mvsa_domain::DomainSpec::builtin("onion_sorting").unwrap();
+        let mut preprocessing = Preprocessing::for_spec(&spec, true, 4.0);
+        (preprocessing.height, preprocessing.width) = (36, 60);
+        let frame_len = preprocessing.frame_len();
+        let mut rng = Rng::new(7);
+        // Each step has its own brightness, so that samples differ by more than noise.
+        let levels: Vec<f32> = (0..steps).map(|_| rng.unit() as f32).collect();
+        let frames = (0..VIEWS)
+            .map(|_| {
+                (0..steps * frame_len)
+                    .map(|i| 0.7 * levels[i / frame_len] + 0.3 * rng.unit() as f32)
+                    .collect()
+            })
+            .collect();
+        Loaded {
+            preprocessing,
+            views: (0..VIEWS).collect(),
+            episodes: vec![crate::data::EpisodeData {
+                id: "ep000000".into(),
+                source: 0,
+                frames,
+                present: vec![vec![true; VIEWS]; steps],
+                state: vec![Some(vec![0]); steps],
+                action: vec![Some(0); steps],
+            }],
+            masking: Default::default(),
+        }
+    }
+
+    /// State logits of windows `starts` (one window each) in the net's own mode: training mode
+    /// (batch statistics) on an autodiff device, evaluation mode (running statistics) otherwise.
+    fn window_logits(net: &MvsaNet, data: &Loaded, starts: &[usize], device: &Device) -> Vec<f32> {
+        let window = net_config(Fusion::Gated).arch.window;
+        let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); VIEWS];
+        let mut mask = Vec::new();
+        for &start in starts {
+            let inputs = run_inputs(data, 0, start, window, window, device, |_, _, p| p, None);
+            mask.extend(inputs.mask);
+            for (v, f) in inputs.frames.into_iter().enumerate() {
+                frames[v].push(f);
+            }
+        }
+        let frames = frames.into_iter().map(|f| Tensor::cat(f, 0)).collect();
+        let mask = Tensor::from_data(TensorData::new(mask, [starts.len(), VIEWS]), device);
+        let out = forward_runs(net, frames, window, mask, window);
+        out.state.logits[0]
+            .clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    }
+
+    /// After recalibration the running statistics are the data's: evaluation mode gives what
+    /// training mode gives on a batch of the same data, which a fresh network's initial
+    /// statistics (mean 0, variance 1) do not. The weights are untouched: training mode, which
+    /// ignores the running statistics, gives the same logits before and after.
+    #[test]
+    fn batch_norm_recalibration_makes_evaluation_mode_match_training_mode() {
+        let cfg = net_config(Fusion::Gated);
+        let data = random_episode_data(80);
+        let autodiff = Device::default().autodiff();
+        let net = MvsaNet::new(&cfg, &autodiff);
+        let starts: Vec<usize> = (0..32).map(|i| i * 2).collect();
+        let distance = |net: &MvsaNet| {
+            let train = window_logits(net, &data, &starts, &autodiff);
+            let eval = window_logits(&net.valid(), &data, &starts, &Device::default());
+            let d: f32 = train.iter().zip(&eval).map(|(a, b)| (a - b).abs()).sum();
+            let mean = d / train.len() as f32;
+            (train, mean)
+        };
+        let (train_before, before) = distance(&net);
+        let mut net = recalibrate_batch_norm(net, &cfg, &data, &[0], 3, 16, 8).unwrap();
+        let (train_after, after) = distance(&net);
+        assert_eq!(train_before, train_after, "the weights changed");
+        assert!(
+            before > 0.05,
+            "a fresh network's modes already agree: {before}"
+        );
+        // What remains is the difference between one batch's statistics and the average's.
+        assert!(
+            after < 0.4 * before,
+            "mean |train - eval| {before} before, {after} after"
+        );
+        let norms = net.batch_norms_mut();
+        assert_eq!(norms.len(), 3 + 2 * 3 + 2 + 3 + 2 * 3 + 2);
+        assert!(
+            norms.iter().all(|b| b.momentum == 0.1),
+            "the momentum was not restored"
+        );
     }
 
     #[test]

@@ -134,6 +134,7 @@ fn train_evaluate_export_and_load() {
         data: data_dir.clone(),
         holdout_every: 3,
         no_robustness: false,
+        recalibrate_bn: false,
         detector: None,
         expert_class: mvsa_model::experts::DEFAULT_EXPERT_CLASS.into(),
     };
