@@ -1188,7 +1188,8 @@ pub fn markdown(report: &Report) -> String {
         ),
     ]
     .into_iter()
-    .filter_map(|(on, what)| on.then(|| what.to_owned()))
+    .filter(|(on, _)| *on)
+    .map(|(_, what)| what.to_owned())
     .collect();
     if t.gate_holdout > 0.0 {
         experimental.push(format!(
