@@ -557,7 +557,8 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
     let dataset = open_dataset(&args.data)?;
     let masking = masking_with(args.detector.as_ref(), &args.expert_class);
     let loaded = load_for(&dataset, &spec, &setup, &masking)?;
-    let episodes = loaded.select(|e| (e + 1).is_multiple_of(args.holdout_every));
+    let scored = |e: usize| (e + 1).is_multiple_of(args.holdout_every);
+    let episodes = loaded.select(scored);
     anyhow::ensure!(
         !episodes.is_empty(),
         "no episode to score: the dataset has {} episodes and --holdout-every is {}",
@@ -565,7 +566,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         args.holdout_every
     );
     let net = if args.recalibrate_bn {
-        let training = loaded.select(|e| !(e + 1).is_multiple_of(args.holdout_every));
+        let training = loaded.select(|e| !scored(e));
         let net = net.to_device(&Device::default().autodiff()).train();
         let net = train::recalibrate_batch_norm(
             net,

@@ -560,19 +560,8 @@ pub fn recalibrate_batch_norm(
         for b in net.batch_norms_mut() {
             b.momentum = m;
         }
-        let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); cfg.views];
-        let mut mask = Vec::with_capacity(batch * cfg.views);
-        for _ in 0..batch {
-            let (e, start) = runs[rng.below(runs.len())];
-            let inputs = run_inputs(data, e, start, window, window, &device, |_, _, p| p, None);
-            mask.extend(inputs.mask);
-            for (v, f) in inputs.frames.into_iter().enumerate() {
-                frames[v].push(f);
-            }
-        }
-        let frames: Vec<Tensor<4>> = frames.into_iter().map(|f| Tensor::cat(f, 0)).collect();
-        let b = mask.len() / cfg.views.max(1);
-        let mask = Tensor::from_data(TensorData::new(mask, [b, cfg.views]), &device);
+        let places: Vec<(usize, usize)> = (0..batch).map(|_| runs[rng.below(runs.len())]).collect();
+        let (frames, mask) = clean_windows(data, &places, window, &device);
         // The outputs are dropped; the forward pass has updated the running statistics.
         let _ = forward_runs(&net, frames, window, mask, window);
     }
@@ -580,6 +569,30 @@ pub fn recalibrate_batch_norm(
         b.momentum = m;
     }
     Ok(net)
+}
+
+/// One batch of single windows, clean and with the views that are there: `places` are
+/// (episode, first frame); returns the frames per view, `[places * window, C, H, W]` in place
+/// order (as [`forward_runs`] takes them), and the `[places, views]` mask.
+fn clean_windows(
+    data: &Loaded,
+    places: &[(usize, usize)],
+    window: usize,
+    device: &Device,
+) -> (Vec<Tensor<4>>, Tensor<2>) {
+    let views = data.views.len();
+    let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); views];
+    let mut mask = Vec::with_capacity(places.len() * views);
+    for &(e, start) in places {
+        let inputs = run_inputs(data, e, start, window, window, device, |_, _, p| p, None);
+        mask.extend(inputs.mask);
+        for (v, f) in inputs.frames.into_iter().enumerate() {
+            frames[v].push(f);
+        }
+    }
+    let frames = frames.into_iter().map(|f| Tensor::cat(f, 0)).collect();
+    let mask = Tensor::from_data(TensorData::new(mask, [places.len(), views]), device);
+    (frames, mask)
 }
 
 /// Every run of `samples + window - 1` frames of `episodes` whose samples are all labelled,
@@ -1098,17 +1111,8 @@ mod tests {
     /// (batch statistics) on an autodiff device, evaluation mode (running statistics) otherwise.
     fn window_logits(net: &MvsaNet, data: &Loaded, starts: &[usize], device: &Device) -> Vec<f32> {
         let window = net_config(Fusion::Gated).arch.window;
-        let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); VIEWS];
-        let mut mask = Vec::new();
-        for &start in starts {
-            let inputs = run_inputs(data, 0, start, window, window, device, |_, _, p| p, None);
-            mask.extend(inputs.mask);
-            for (v, f) in inputs.frames.into_iter().enumerate() {
-                frames[v].push(f);
-            }
-        }
-        let frames = frames.into_iter().map(|f| Tensor::cat(f, 0)).collect();
-        let mask = Tensor::from_data(TensorData::new(mask, [starts.len(), VIEWS]), device);
+        let places: Vec<(usize, usize)> = starts.iter().map(|&s| (0, s)).collect();
+        let (frames, mask) = clean_windows(data, &places, window, device);
         let out = forward_runs(net, frames, window, mask, window);
         out.state.logits[0]
             .clone()
