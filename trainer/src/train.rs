@@ -3,6 +3,7 @@
 
 use std::io::IsTerminal as _;
 
+use burn::module::Module as _;
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -536,8 +537,13 @@ pub const BN_RECALIBRATION_PASSES: usize = 40;
 /// evaluation and serving use follow the last few of them; an expert can then score far below
 /// its training-mode self. `net` must be on an autodiff device (as [`train`] returns it); the
 /// weights are unchanged and the momentum is restored.
+///
+/// The passes run with every parameter's gradient off (burn's `no_grad`, which keeps batch
+/// norm in training mode): a tracked forward pass that is never followed by a backward pass
+/// leaves its autodiff graph behind, and the 41 passes then held 16 GB (measured on the onion
+/// domain; about 1 GB without the graphs). Gradients are on again in the network returned.
 pub fn recalibrate_batch_norm(
-    mut net: MvsaNet,
+    net: MvsaNet,
     cfg: &NetConfig,
     data: &Loaded,
     episodes: &[usize],
@@ -551,6 +557,7 @@ pub fn recalibrate_batch_norm(
         return Err(TrainError::NoRuns { len: window });
     }
     let device = Device::default().autodiff();
+    let mut net = net.no_grad();
     let mut rng = Rng::new(seed ^ 0x6261_7463_686e_6f72);
     let momentum: Vec<f64> = net.batch_norms_mut().iter().map(|b| b.momentum).collect();
     // Pass k (1-based) at momentum 1/k; a last pass at momentum 0 moves the last update into
@@ -568,7 +575,7 @@ pub fn recalibrate_batch_norm(
     for (b, m) in net.batch_norms_mut().into_iter().zip(momentum) {
         b.momentum = m;
     }
-    Ok(net)
+    Ok(net.set_require_grad(true))
 }
 
 /// One batch of single windows, clean and with the views that are there: `places` are
@@ -1020,7 +1027,6 @@ mod tests {
     use super::*;
     use crate::arch::Arch;
     use crate::nets::Fusion;
-    use burn::module::Module as _;
     use mvsa_model::manifest::Preprocessing;
 
     const B: usize = 2;
@@ -1157,6 +1163,10 @@ mod tests {
         assert!(
             norms.iter().all(|b| b.momentum == 0.1),
             "the momentum was not restored"
+        );
+        assert!(
+            norms.iter().all(|b| b.gamma.val().is_require_grad()),
+            "the gradients were left off"
         );
     }
 
