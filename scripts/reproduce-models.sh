@@ -23,12 +23,13 @@ nice_level="${NICE:-15}"
 
 # The datasets: seed 0, the simulator's default cameras (160x96; the trainer resizes to the
 # spec's 60x100 input exactly as the fusion server does) and noise, one episode per fold.
-#   onion_sorting: 5 episodes of 20 s (two onions each) = 1,000 synchronised steps
+#   onion_sorting: 5 episodes of 60 s = 3,000 synchronised steps (the paper's onion set has
+#     2,873; at 20 s an episode saw two onions, and a fold's held-out episode 196 windows)
 #   patrol: 5 episodes of 60 s = 3,000 steps, two robots each = 6,000 masked samples (at 20 s an
 #     episode does not see every heading: the held-out one had no east at all)
 dataset_args() {
   case "$1" in
-    onion_sorting) echo "--episodes 5 --episode-s 20 --seed 0" ;;
+    onion_sorting) echo "--episodes 5 --episode-s 60 --seed 0" ;;
     patrol) echo "--episodes 5 --episode-s 60 --seed 0" ;;
     *) echo "error: no dataset recipe for domain $1" >&2; return 1 ;;
   esac

@@ -170,7 +170,7 @@ async fn steps_flow_survive_a_lost_camera_and_a_server_restart() -> anyhow::Resu
 
 /// The episode `mvsa-trainer train` held out of the shipped model (`--holdout-every 5`: the
 /// fifth, `ep000004`) and the world its dataset was rendered from
-/// (`scripts/reproduce-models.sh`: seed 0, 20 s episodes, the default cameras and noise).
+/// (`scripts/reproduce-models.sh`: seed 0, 60 s episodes, the default cameras and noise).
 const HELD_OUT_EPISODE: u64 = 4;
 const TRAINING_SEED: u64 = 0;
 

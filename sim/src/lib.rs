@@ -19,11 +19,12 @@ pub use world::{
 
 /// The episode length in seconds of the datasets the shipped models were trained on
 /// (`scripts/reproduce-models.sh`, which must agree): the demo and the end-to-end tests play
-/// episodes of the same kind. Patrol episodes are longer so that each sees every heading (at
-/// 20 s the held-out one had no east at all). Domains without shipped models get 20 s.
+/// episodes of the same kind: 60 s, so that a patrol episode sees every heading (at 20 s the
+/// held-out one had no east at all) and an onion episode several onions. Domains without
+/// shipped models get 20 s.
 pub fn shipped_episode_s(domain: &str) -> f64 {
     match domain {
-        "patrol" => 60.0,
+        "patrol" | "onion_sorting" => 60.0,
         _ => 20.0,
     }
 }

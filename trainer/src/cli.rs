@@ -268,31 +268,37 @@ pub struct TrainingFlags {
     /// variants) instead of one shared by every variable.
     #[arg(long)]
     pub per_variable_gating: bool,
-    /// Experimental: the state features also hold per-channel statistics of the frame (mean,
-    /// deviation, neighbour difference), so classifiers and gating see exposure and noise.
-    #[arg(long)]
+    /// The state features also hold per-channel statistics of the frame (mean, deviation,
+    /// neighbour difference), so classifiers and gating see exposure and noise. On by default;
+    /// `--quality-features false` turns it off.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
+          action = clap::ArgAction::Set)]
     pub quality_features: bool,
     /// Experimental (gated variants): the fused loss trains only the gates; each view's
     /// classifier learns from its own loss at full weight (replaces --aux-weight).
     #[arg(long)]
     pub independent_experts: bool,
-    /// Experimental (gated variants): train each gating output as the probability that its
-    /// view's expert is right (binary cross-entropy), not through the fused loss; the experts
-    /// learn from their own loss alone, as with --independent-experts.
-    #[arg(long)]
+    /// Gated variants: train each gating output as the probability that its view's expert is
+    /// right (binary cross-entropy), not through the fused loss; the experts learn from their
+    /// own loss alone, as with --independent-experts. On by default; `--correctness-gate false`
+    /// trains the gates through the fused loss.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
+          action = clap::ArgAction::Set)]
     pub correctness_gate: bool,
     /// Experimental (with --degrade-prob): a view degraded in a training run trains only the
     /// gate there, not its expert.
     #[arg(long)]
     pub clean_experts: bool,
-    /// Experimental (with --correctness-gate): this fraction of the training episodes' 6 s
+    /// Experimental (with the correctness gate): this fraction of the training episodes' 6 s
     /// blocks trains only the gates and the rest only the experts, so the gates learn how often
     /// each expert is right on frames it has not fitted.
-    #[arg(long, default_value_t = 0.0, requires = "correctness_gate")]
+    #[arg(long, default_value_t = 0.0)]
     pub gate_holdout: f64,
-    /// Experimental: after training, re-estimate the batch norms' running statistics on clean
-    /// training windows (the statistics evaluation and serving use).
-    #[arg(long)]
+    /// After training, re-estimate the batch norms' running statistics on clean training
+    /// windows (the statistics evaluation and serving use). On by default;
+    /// `--recalibrate-bn false` keeps the running averages of the training batches.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
+          action = clap::ArgAction::Set)]
     pub recalibrate_bn: bool,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
@@ -764,4 +770,67 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
         }))?
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn training(extra: &[&str]) -> TrainConfig {
+        let mut args = vec![
+            "mvsa-trainer",
+            "train",
+            "--domain",
+            "onion_sorting",
+            "--data",
+            "d",
+            "--out",
+            "o",
+        ];
+        args.extend_from_slice(extra);
+        match Cli::try_parse_from(args).unwrap().command {
+            Command::Train(t) => t.training.config(),
+            other => panic!("parsed as {other:?}"),
+        }
+    }
+
+    /// The command line's defaults are the library's, and the options that are on by default
+    /// can be turned off by value, while the bare flag that older commands (the committed
+    /// experiments' manifests) spell still means on.
+    #[test]
+    fn defaults_match_the_library_and_default_on_flags_take_a_value() {
+        assert_eq!(training(&[]), TrainConfig::default());
+        let d = TrainConfig::default();
+        assert!(d.correctness_gate && d.quality_features && d.recalibrate_bn);
+        let bare = training(&[
+            "--correctness-gate",
+            "--quality-features",
+            "--recalibrate-bn",
+        ]);
+        assert_eq!(bare, d);
+        let off = training(&[
+            "--correctness-gate",
+            "false",
+            "--quality-features",
+            "false",
+            "--recalibrate-bn",
+            "false",
+        ]);
+        assert!(!off.correctness_gate && !off.quality_features && !off.recalibrate_bn);
+        let err = Cli::try_parse_from([
+            "mvsa-trainer",
+            "train",
+            "--domain",
+            "x",
+            "--data",
+            "d",
+            "--out",
+            "o",
+            "--recalibrate-bn",
+            "maybe",
+        ])
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("maybe"), "{err}");
+    }
 }

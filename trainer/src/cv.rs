@@ -1167,7 +1167,7 @@ pub fn markdown(report: &Report) -> String {
         t.degrade_prob,
         t.seed,
     ));
-    let mut experimental: Vec<String> = [
+    let mut options: Vec<String> = [
         (
             t.independent_experts,
             "independent experts (the fused loss trains only the gates)",
@@ -1192,17 +1192,14 @@ pub fn markdown(report: &Report) -> String {
     .map(|(_, what)| what.to_owned())
     .collect();
     if t.gate_holdout > 0.0 {
-        experimental.push(format!(
+        options.push(format!(
             "gates trained on {:.0} % of the time blocks of {} steps, experts on the rest",
             100.0 * t.gate_holdout,
             train::GATE_BLOCK_STEPS
         ));
     }
-    if !experimental.is_empty() {
-        s.push_str(&format!(
-            "Experimental training options: {}.\n\n",
-            experimental.join("; ")
-        ));
+    if !options.is_empty() {
+        s.push_str(&format!("Training options: {}.\n\n", options.join("; ")));
     }
     let jobs: Vec<String> = report.runs.iter().map(|r| r.jobs.to_string()).collect();
     let logged: usize = report.runs.iter().map(|r| r.folds_computed).sum();

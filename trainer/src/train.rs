@@ -32,6 +32,10 @@ pub enum TrainError {
     Decision(#[from] DecisionError),
     #[error("the gate's held-out fraction (--gate-holdout) must be in [0, 1), got {0}")]
     GateHoldout(f64),
+    #[error(
+        "--gate-holdout {0} needs the correctness-trained gate (it was turned off with --correctness-gate false)"
+    )]
+    GateHoldoutWithoutCorrectness(f64),
 }
 
 /// Hyper-parameters of one training run.
@@ -58,7 +62,9 @@ pub struct TrainConfig {
     /// Experimental: one state gating head per state variable ([`NetConfig::gate_per_variable`]).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub per_variable_gating: bool,
-    /// Experimental: frame statistics in `f_n` ([`crate::arch::Arch::quality_features`]).
+    /// Frame statistics in `f_n` ([`crate::arch::Arch::quality_features`]). On by default
+    /// (this and [`Self::correctness_gate`] and [`Self::recalibrate_bn`] since 2026-12-17): a
+    /// stored configuration without the field is one written before, and had it off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub quality_features: bool,
     /// Experimental (gated variants): the fused loss trains only the gating networks (the
@@ -67,7 +73,7 @@ pub struct TrainConfig {
     /// mixture's collapse onto one expert, whose rivals then get no gradient.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub independent_experts: bool,
-    /// Experimental (gated variants): each gating logit is trained as the log-odds that its
+    /// Gated variants, on by default: each gating logit is trained as the log-odds that its
     /// view's expert predicts the target (binary cross-entropy against `argmax == target`, the
     /// paper's "probability of each view making a correct prediction") instead of through the
     /// fused NLL. Implies [`Self::independent_experts`]' expert terms: the experts learn from
@@ -89,8 +95,8 @@ pub struct TrainConfig {
     /// gates and the experts on every sample.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub gate_holdout: f64,
-    /// Experimental: after training, re-estimate every batch norm's running statistics on
-    /// clean training windows ([`recalibrate_batch_norm`]).
+    /// After training, re-estimate every batch norm's running statistics on clean training
+    /// windows ([`recalibrate_batch_norm`]). On by default.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub recalibrate_bn: bool,
     pub seed: u64,
@@ -149,17 +155,24 @@ impl SampleRole {
     }
 }
 
-/// The default training configuration of the simulated domains: 400 Adam steps, sized so that
-/// the full 5-fold evaluation of one domain fits the 2 hours on this 2-core machine (see
-/// the README's "Default configuration").
-pub const DEFAULT_STEPS: usize = 400;
-/// Four runs of three samples: twelve samples from four places of the training set per step
-/// (runs of consecutive frames are near duplicates, so more runs beat longer ones).
-pub const DEFAULT_RUNS_PER_STEP: usize = 4;
-pub const DEFAULT_SAMPLES_PER_RUN: usize = 3;
-/// Off by default: at 400 steps its effect is smaller than the seed's (trainer README,
-/// "Default configuration"); `--degrade-prob 0.3` is what was measured.
-pub const DEFAULT_DEGRADE_PROB: f64 = 0.0;
+/// The default training configuration of the simulated domains: 600 Adam steps. On the onion
+/// fold measured (trainer README, "The default configuration of 2026-12-17"), 400 steps left a
+/// side-view overexposure costing up to 31 points; 600 steps held 35 of the 36 robustness
+/// limits on each of three seeds. The full 5-fold evaluation then takes about 3 hours of wall
+/// time per domain on this 2-core machine, more than the 2 hours (the README says so).
+pub const DEFAULT_STEPS: usize = 600;
+/// Twelve runs of one sample: twelve samples from twelve places of the training set per step.
+/// Consecutive frames are near duplicates, and a batch of a few runs of several samples each
+/// gives every batch norm statistics that jump from step to step; the running averages that
+/// evaluation and serving use then misrepresent the network, and an expert can collapse to one
+/// class in evaluation mode (trainer README, "Batch norm, held-out gates, more degradation").
+/// Twelve distinct places cost 12 x 5 encoded frames per view and step, against 4 x 7 for the
+/// four runs of three samples used before.
+pub const DEFAULT_RUNS_PER_STEP: usize = 12;
+pub const DEFAULT_SAMPLES_PER_RUN: usize = 1;
+/// A third of the training runs have one view degraded (noise or exposure), so the gates learn
+/// how each expert fails on a degraded view.
+pub const DEFAULT_DEGRADE_PROB: f64 = 0.3;
 /// Adam's learning rate; 1e-3 reached a lower training loss than SA-Net's 3e-4 in a 100-step
 /// probe (README), and a budget of a few dozen steps needs the larger steps.
 pub const DEFAULT_LEARNING_RATE: f64 = 1e-3;
@@ -176,12 +189,12 @@ impl Default for TrainConfig {
             aux_weight: 0.3,
             degrade_prob: DEFAULT_DEGRADE_PROB,
             per_variable_gating: false,
-            quality_features: false,
+            quality_features: true,
             independent_experts: false,
-            correctness_gate: false,
+            correctness_gate: true,
             clean_experts: false,
             gate_holdout: 0.0,
-            recalibrate_bn: false,
+            recalibrate_bn: true,
             seed: 0,
         }
     }
@@ -385,6 +398,9 @@ pub fn train(
     if !(0.0..1.0).contains(&tc.gate_holdout) {
         return Err(TrainError::GateHoldout(tc.gate_holdout));
     }
+    if tc.gate_holdout > 0.0 && !tc.correctness_gate {
+        return Err(TrainError::GateHoldoutWithoutCorrectness(tc.gate_holdout));
+    }
     // Only a correctness-trained gate can leave samples out (the fused NLL has no per-sample
     // mask), and only a gated variant has a gate: the others train on every sample.
     let holdout = if tc.correctness_gate && cfg.has_gating() {
@@ -530,7 +546,8 @@ pub const BN_RECALIBRATION_PASSES: usize = 40;
 /// distinct places of `episodes`, clean and with every view present, at momentum `1 / k` on
 /// pass `k` so that the running statistics end up the plain average of the passes' batch
 /// statistics, whatever they were before ([`BN_RECALIBRATION_BATCH`] and
-/// [`BN_RECALIBRATION_PASSES`] in training and `score`).
+/// [`BN_RECALIBRATION_PASSES`] in training and `score`). No more passes than it takes to draw
+/// as many windows as `episodes` hold.
 ///
 /// Training batches hold a few runs of near-identical consecutive frames, some with a degraded
 /// view, so their batch statistics are noisy and the running averages (momentum 0.1) that
@@ -556,6 +573,9 @@ pub fn recalibrate_batch_norm(
     if runs.is_empty() {
         return Err(TrainError::NoRuns { len: window });
     }
+    // Windows drawn beyond the number of distinct ones only repeat them: on a small training
+    // set fewer passes give the same statistics (a tiny test dataset of ~100 windows gets 4).
+    let passes = passes.min(runs.len().div_ceil(batch)).max(1);
     let device = Device::default().autodiff();
     let mut net = net.no_grad();
     let mut rng = Rng::new(seed ^ 0x6261_7463_686e_6f72);
@@ -1244,12 +1264,13 @@ mod tests {
     }
 
     /// With independent experts the experts learn from their own loss alone (their gradient
-    /// is the per-view NLL's) while the gate still learns from the fused loss; by default the
-    /// fused loss reaches the experts too.
+    /// is the per-view NLL's) while the gate still learns from the fused loss; with neither
+    /// them nor the correctness gate the fused loss reaches the experts too.
     #[test]
     fn independent_experts_take_no_gradient_from_the_fused_loss() {
         let tc = |independent_experts: bool| TrainConfig {
             independent_experts,
+            correctness_gate: false,
             ..TrainConfig::default()
         };
         let gated = net_config(Fusion::Gated);
@@ -1294,7 +1315,8 @@ mod tests {
             "without detaching, the fused loss reaches the experts"
         );
 
-        // The default keeps the auxiliary weight; without gating there is no expert term.
+        // The fused gate loss keeps the auxiliary weight; without gating there is no expert
+        // term.
         let default = LossTerms::of(&gated, &tc(false));
         assert_eq!(default.expert_weight, TrainConfig::default().aux_weight);
         assert!(!default.detach_experts);

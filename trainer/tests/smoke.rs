@@ -140,23 +140,24 @@ fn train_evaluate_export_and_load() {
     };
     let scored = mvsa_trainer::cli::score(&score_args("onion_sorting")).unwrap();
     assert_eq!(scored["episodes"], serde_json::json!(["ep000002"]));
+    // The manifest's figures went through JSON text, and serde_json (without its
+    // `float_roundtrip` feature) may parse a number back one ulp off (19/46 came back as
+    // 0.4130434782608696, not 0.41304347826086957). Accuracies on 46 samples differ by
+    // multiples of 1/46, so 1e-12 tells a different count from a rounding.
+    let same = |scored: &serde_json::Value, key: &str| {
+        let (a, b) = (scored.as_f64().unwrap(), m.metrics[key]);
+        assert!((a - b).abs() < 1e-12, "{key}: score {a}, train {b}");
+    };
     for (k, key) in ["test/onion_loc", "test/eef_loc", "test/status"]
         .iter()
         .enumerate()
     {
-        assert_eq!(
-            scored["clean"]["state"][k].as_f64(),
-            Some(m.metrics[*key]),
-            "{key}"
-        );
+        same(&scored["clean"]["state"][k], key);
     }
-    assert_eq!(
-        scored["clean"]["action"].as_f64(),
-        Some(m.metrics["test/action"])
-    );
-    assert_eq!(
-        scored["clean"]["views"][1]["accuracy"][3].as_f64(),
-        Some(m.metrics["test/view/side/action"])
+    same(&scored["clean"]["action"], "test/action");
+    same(
+        &scored["clean"]["views"][1]["accuracy"][3],
+        "test/view/side/action",
     );
     let conditions = scored["robustness"].as_object().unwrap();
     assert_eq!(conditions.len(), 9, "{conditions:?}");
