@@ -1152,10 +1152,16 @@ pub fn markdown(report: &Report) -> String {
         report.rows.first().map(|r| r.folds).unwrap_or(0),
         report.folds,
     );
+    // With the experts on their own loss the auxiliary weight is not used.
+    let expert_loss = if t.correctness_gate || t.independent_experts {
+        "gated experts on their own loss at full weight".to_owned()
+    } else {
+        format!("auxiliary per-view loss weight {}", t.aux_weight)
+    };
     s.push_str(&format!(
         "Dataset: {}. Training per fold: {} Adam steps of {} runs x {} samples, lr {}, \
-         weight decay {}, view dropout {}, auxiliary per-view loss weight {}, one view degraded \
-         (noise or exposure) in a fraction {} of the training runs, seed {} + fold.\n\n",
+         weight decay {}, view dropout {}, {expert_loss}, one view degraded (noise or exposure) \
+         in a fraction {} of the training runs, seed {} + fold.\n\n",
         report.dataset,
         t.steps,
         t.runs_per_step,
@@ -1163,7 +1169,6 @@ pub fn markdown(report: &Report) -> String {
         t.learning_rate,
         t.weight_decay,
         t.view_dropout,
-        t.aux_weight,
         t.degrade_prob,
         t.seed,
     ));

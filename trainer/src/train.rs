@@ -156,10 +156,11 @@ impl SampleRole {
 }
 
 /// The default training configuration of the simulated domains: 600 Adam steps. On the onion
-/// fold measured (trainer README, "The default configuration of 2026-12-17"), 400 steps left a
-/// side-view overexposure costing up to 31 points; 600 steps held 35 of the 36 robustness
-/// limits on each of three seeds. The full 5-fold evaluation then takes about 3 hours of wall
-/// time per domain on this 2-core machine, more than the 2 hours (the README says so).
+/// fold measured (trainer README, "K's configuration at fewer steps, on more seeds"), 400
+/// steps left a side-view overexposure costing up to 31 points; 600 steps held 35 of the 36
+/// robustness limits on each of three seeds. The full 5-fold evaluation then takes an
+/// estimated 3.5 hours of wall time per domain on this 2-core machine, more than the 2
+/// hours (the README says so).
 pub const DEFAULT_STEPS: usize = 600;
 /// Twelve runs of one sample: twelve samples from twelve places of the training set per step.
 /// Consecutive frames are near duplicates, and a batch of a few runs of several samples each

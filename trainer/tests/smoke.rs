@@ -306,6 +306,17 @@ fn cross_validation_writes_a_resumable_report() {
     assert!(md.contains("two-stream VGG-Net action baseline"), "{md}");
     assert!(md.contains("Written by:"), "{md}");
     assert!(md.contains("`scripts/reproduce-models.sh`"), "{md}");
+    // The default configuration, as the report states it: the experts learn from their own
+    // loss (no auxiliary weight), and the default-on options are listed.
+    assert!(
+        md.contains("gated experts on their own loss at full weight"),
+        "{md}"
+    );
+    assert!(!md.contains("auxiliary per-view loss weight"), "{md}");
+    assert!(
+        md.contains("gates trained on each expert's correctness"),
+        "{md}"
+    );
     // Only two of the domain's seven variants were asked for: the report says it is partial.
     assert!(
         md.contains(
