@@ -776,7 +776,7 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
-    fn training(extra: &[&str]) -> TrainConfig {
+    fn parse(extra: &[&str]) -> Result<Cli, clap::Error> {
         let mut args = vec![
             "mvsa-trainer",
             "train",
@@ -788,7 +788,11 @@ mod tests {
             "o",
         ];
         args.extend_from_slice(extra);
-        match Cli::try_parse_from(args).unwrap().command {
+        Cli::try_parse_from(args)
+    }
+
+    fn training(extra: &[&str]) -> TrainConfig {
+        match parse(extra).unwrap().command {
             Command::Train(t) => t.training.config(),
             other => panic!("parsed as {other:?}"),
         }
@@ -817,20 +821,9 @@ mod tests {
             "false",
         ]);
         assert!(!off.correctness_gate && !off.quality_features && !off.recalibrate_bn);
-        let err = Cli::try_parse_from([
-            "mvsa-trainer",
-            "train",
-            "--domain",
-            "x",
-            "--data",
-            "d",
-            "--out",
-            "o",
-            "--recalibrate-bn",
-            "maybe",
-        ])
-        .unwrap_err()
-        .to_string();
+        let err = parse(&["--recalibrate-bn", "maybe"])
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("maybe"), "{err}");
     }
 }

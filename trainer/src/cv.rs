@@ -1152,8 +1152,7 @@ pub fn markdown(report: &Report) -> String {
         report.rows.first().map(|r| r.folds).unwrap_or(0),
         report.folds,
     );
-    // With the experts on their own loss the auxiliary weight is not used.
-    let expert_loss = if t.correctness_gate || t.independent_experts {
+    let expert_loss = if t.experts_on_own_loss() {
         "gated experts on their own loss at full weight".to_owned()
     } else {
         format!("auxiliary per-view loss weight {}", t.aux_weight)

@@ -102,6 +102,15 @@ pub struct TrainConfig {
     pub seed: u64,
 }
 
+impl TrainConfig {
+    /// Whether a gated variant's experts learn from their own NLL at full weight (with
+    /// [`Self::independent_experts`] or [`Self::correctness_gate`]) rather than through the
+    /// fused loss plus `aux_weight`.
+    pub fn experts_on_own_loss(&self) -> bool {
+        self.independent_experts || self.correctness_gate
+    }
+}
+
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
 }
@@ -756,7 +765,7 @@ impl LossTerms {
     pub fn of(cfg: &NetConfig, tc: &TrainConfig) -> Self {
         let gated = cfg.has_gating();
         let correctness = tc.correctness_gate && gated;
-        let independent = (tc.independent_experts || tc.correctness_gate) && gated;
+        let independent = tc.experts_on_own_loss() && gated;
         Self {
             expert_weight: match (gated, independent) {
                 (false, _) => 0.0,
