@@ -300,6 +300,10 @@ pub struct TrainingFlags {
     #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
           action = clap::ArgAction::Set)]
     pub recalibrate_bn: bool,
+    /// Experimental: the learning rate decays along a cosine from --learning-rate to 5 % of it
+    /// by the last step.
+    #[arg(long)]
+    pub cosine_lr: bool,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -334,6 +338,7 @@ impl TrainingFlags {
             clean_experts: self.clean_experts,
             gate_holdout: self.gate_holdout,
             recalibrate_bn: self.recalibrate_bn,
+            cosine_lr: self.cosine_lr,
             seed: self.seed,
         }
     }

@@ -1190,6 +1190,10 @@ pub fn markdown(report: &Report) -> String {
             t.recalibrate_bn,
             "batch norm statistics re-estimated on clean training windows after training",
         ),
+        (
+            t.cosine_lr,
+            "learning rate decayed along a cosine to 5 % of it",
+        ),
     ]
     .into_iter()
     .filter(|(on, _)| *on)

@@ -99,16 +99,37 @@ pub struct TrainConfig {
     /// windows ([`recalibrate_batch_norm`]). On by default.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub recalibrate_bn: bool,
+    /// Experimental: the learning rate decays along a cosine from `learning_rate` at the first
+    /// step to 5 % of it at the last ([`cosine_learning_rate`], as the detector trains) instead
+    /// of staying constant.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub cosine_lr: bool,
     pub seed: u64,
 }
 
 impl TrainConfig {
+    /// The learning rate of step `step` (0-based).
+    pub fn learning_rate_at(&self, step: usize) -> f64 {
+        if self.cosine_lr {
+            cosine_learning_rate(self.learning_rate, step, self.steps)
+        } else {
+            self.learning_rate
+        }
+    }
+
     /// Whether a gated variant's experts learn from their own NLL at full weight (with
     /// [`Self::independent_experts`] or [`Self::correctness_gate`]) rather than through the
     /// fused loss plus `aux_weight`.
     pub fn experts_on_own_loss(&self) -> bool {
         self.independent_experts || self.correctness_gate
     }
+}
+
+/// The learning rate at `step` of `steps`: cosine from `peak` down to 5 % of it.
+pub fn cosine_learning_rate(peak: f64, step: usize, steps: usize) -> f64 {
+    let t = step as f64 / steps.saturating_sub(1).max(1) as f64;
+    let floor = 0.05;
+    peak * (floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -205,6 +226,7 @@ impl Default for TrainConfig {
             clean_experts: false,
             gate_holdout: 0.0,
             recalibrate_bn: true,
+            cosine_lr: false,
             seed: 0,
         }
     }
@@ -507,7 +529,7 @@ pub fn train(
         }
         losses.push(value);
         let grads = GradientsParams::from_grads(loss.backward(), &net);
-        net = optim.step(tc.learning_rate, net, grads);
+        net = optim.step(tc.learning_rate_at(step), net, grads);
         bar.set_message(format!("loss {value:.3}"));
         bar.inc(1);
     }
@@ -1062,6 +1084,25 @@ mod tests {
     const B: usize = 2;
     const VIEWS: usize = 3;
     const CLASSES: usize = 4;
+
+    /// A constant rate by default; with `cosine_lr`, the peak at the first step, 5 % of it at
+    /// the last, half-way between at the middle, and never rising.
+    #[test]
+    fn cosine_learning_rate_decays_from_the_peak_to_five_percent() {
+        let constant = TrainConfig::default();
+        assert!((0..constant.steps).all(|s| constant.learning_rate_at(s) == DEFAULT_LEARNING_RATE));
+        let tc = TrainConfig {
+            steps: 101,
+            learning_rate: 2e-3,
+            cosine_lr: true,
+            ..TrainConfig::default()
+        };
+        let rates: Vec<f64> = (0..tc.steps).map(|s| tc.learning_rate_at(s)).collect();
+        assert!((rates[0] - 2e-3).abs() < 1e-15);
+        assert!((rates[100] - 1e-4).abs() < 1e-15);
+        assert!((rates[50] - 1.05e-3).abs() < 1e-15);
+        assert!(rates.windows(2).all(|w| w[1] <= w[0]));
+    }
 
     fn logits(device: &Device) -> Tensor<3> {
         let values: Vec<f32> = (0..B * VIEWS * CLASSES)

@@ -15,6 +15,7 @@ use super::data::DetImage;
 use super::map::{GroundTruth, ImageResult};
 use super::net::{DetectorArch, DetectorNet, loss, targets};
 use crate::train::Rng;
+use crate::train::cosine_learning_rate;
 
 /// Hyper-parameters of a detector training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,13 +79,6 @@ pub fn network_input(
             ..*g
         })
         .collect())
-}
-
-/// The learning rate at `step` of `steps`: cosine from `peak` down to 5 % of it.
-pub fn learning_rate(peak: f64, step: usize, steps: usize) -> f64 {
-    let t = step as f64 / steps.saturating_sub(1).max(1) as f64;
-    let floor = 0.05;
-    peak * (floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
 }
 
 fn scalar(t: Tensor<1>) -> Result<f32, DetectorError> {
@@ -160,7 +154,11 @@ pub fn train(
         }
         losses.push((c, b));
         let grads = GradientsParams::from_grads(total.backward(), &net);
-        net = optim.step(learning_rate(tc.learning_rate, step, tc.steps), net, grads);
+        net = optim.step(
+            cosine_learning_rate(tc.learning_rate, step, tc.steps),
+            net,
+            grads,
+        );
         bar.set_message(format!("loss {:.3} (class {c:.3}, box {b:.3})", c + b));
         bar.inc(1);
     }
