@@ -265,7 +265,8 @@ pub struct TrainingFlags {
     #[arg(long, default_value_t = train::DEFAULT_DEGRADE_PROB)]
     pub degrade_prob: f64,
     /// Experimental, not exportable: one state gating head per state variable (gated
-    /// variants) instead of one shared by every variable.
+    /// variants) instead of one shared by every variable. `train` then needs `--checkpoint`
+    /// (for `score`) and writes no model directory.
     #[arg(long)]
     pub per_variable_gating: bool,
     /// The state features also hold per-channel statistics of the frame (mean, deviation,
@@ -659,7 +660,30 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// What `train` writes, decided before any training: a model directory, or (with a
+/// configuration the graphs cannot carry) only the checkpoint, which it then needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TrainOutput {
+    ModelDir,
+    CheckpointOnly,
+}
+
+fn train_output(args: &TrainArgs) -> anyhow::Result<TrainOutput> {
+    if !args.training.per_variable_gating {
+        return Ok(TrainOutput::ModelDir);
+    }
+    anyhow::ensure!(
+        args.checkpoint.is_some(),
+        "--per-variable-gating cannot be exported ({}): give --checkpoint PATH to keep the \
+         trained weights for `score`, or train without it",
+        crate::export::ExportError::PerVariableGating
+    );
+    Ok(TrainOutput::CheckpointOnly)
+}
+
 fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
+    // Before the data is loaded, so a run that could not be kept never starts.
+    let output = train_output(args)?;
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let variant = parse_variant(&args.variant).context("--variant")?;
     let mut setup = setup(&spec, &variant, args.training.depth_clip_m)?;
@@ -764,12 +788,29 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
         };
         crate::checkpoint::save(&valid, &meta, path)?;
     }
-    let model = export_model_dir(&net, &setup.net, &spec, &info, &args.out)?;
+    let (model_dir, model_id) = match output {
+        TrainOutput::ModelDir => {
+            let model = export_model_dir(&net, &setup.net, &spec, &info, &args.out)?;
+            (
+                Some(args.out.display().to_string()),
+                Some(model.manifest.model_id),
+            )
+        }
+        TrainOutput::CheckpointOnly => {
+            tracing::warn!(
+                out = %args.out.display(),
+                "per-variable gating: no model directory written (the checkpoint and the \
+                 metrics below are the run's output)"
+            );
+            (None, None)
+        }
+    };
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({
-            "model_dir": args.out.display().to_string(),
-            "model_id": model.manifest.model_id,
+            "model_dir": model_dir,
+            "model_id": model_id,
+            "checkpoint": args.checkpoint.as_ref().map(|p| p.display().to_string()),
             "train": stats,
             "metrics": metrics,
         }))?
@@ -801,6 +842,25 @@ mod tests {
             Command::Train(t) => t.training.config(),
             other => panic!("parsed as {other:?}"),
         }
+    }
+
+    /// A configuration the graphs cannot carry is refused before training unless the weights
+    /// are kept in a checkpoint, and then no model directory is written.
+    #[test]
+    fn per_variable_gating_needs_a_checkpoint_and_writes_no_model_dir() {
+        let args = |extra: &[&str]| match parse(extra).unwrap().command {
+            Command::Train(t) => t,
+            other => panic!("parsed as {other:?}"),
+        };
+        assert_eq!(train_output(&args(&[])).unwrap(), TrainOutput::ModelDir);
+        let err = train_output(&args(&["--per-variable-gating"]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--checkpoint"), "{err}");
+        assert_eq!(
+            train_output(&args(&["--per-variable-gating", "--checkpoint", "ck"])).unwrap(),
+            TrainOutput::CheckpointOnly
+        );
     }
 
     /// The command line's defaults are the library's, and the options that are on by default
