@@ -8,10 +8,11 @@ use burn::module::Module;
 use burn::tensor::Device;
 use clap::{Parser, Subcommand};
 use mvsa_domain::{Dataset, DomainSpec};
-use mvsa_model::manifest::TrainingInfo;
+use mvsa_model::manifest::{TrainingInfo, Variant};
 
 use crate::data;
 use crate::export::{ExportInfo, export_model_dir};
+use crate::nets::NetConfig;
 use crate::train::{self, TrainConfig};
 use crate::variants::{Setup, parse_variant, setup};
 
@@ -668,27 +669,35 @@ enum TrainOutput {
     CheckpointOnly,
 }
 
-fn train_output(args: &TrainArgs) -> anyhow::Result<TrainOutput> {
-    if !args.training.per_variable_gating {
-        return Ok(TrainOutput::ModelDir);
+/// The setup `train` trains: the variant's, with the training flags that shape the network.
+fn train_setup(args: &TrainArgs) -> anyhow::Result<(DomainSpec, Variant, Setup)> {
+    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
+    let variant = parse_variant(&args.variant).context("--variant")?;
+    let setup =
+        setup(&spec, &variant, args.training.depth_clip_m)?.shaped_by(&args.training.config());
+    Ok((spec, variant, setup))
+}
+
+/// A network the graphs cannot carry ([`crate::export::exportable`]) is trained only into a
+/// checkpoint, which `train` then needs.
+fn train_output(net: &NetConfig, checkpoint: Option<&Path>) -> anyhow::Result<TrainOutput> {
+    match crate::export::exportable(net) {
+        Ok(()) => Ok(TrainOutput::ModelDir),
+        Err(e) => {
+            anyhow::ensure!(
+                checkpoint.is_some(),
+                "this network cannot be exported ({e}): give --checkpoint PATH to keep the \
+                 trained weights for `score`"
+            );
+            Ok(TrainOutput::CheckpointOnly)
+        }
     }
-    anyhow::ensure!(
-        args.checkpoint.is_some(),
-        "--per-variable-gating cannot be exported ({}): give --checkpoint PATH to keep the \
-         trained weights for `score`, or train without it",
-        crate::export::ExportError::PerVariableGating
-    );
-    Ok(TrainOutput::CheckpointOnly)
 }
 
 fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
+    let (spec, variant, setup) = train_setup(args)?;
     // Before the data is loaded, so a run that could not be kept never starts.
-    let output = train_output(args)?;
-    let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
-    let variant = parse_variant(&args.variant).context("--variant")?;
-    let mut setup = setup(&spec, &variant, args.training.depth_clip_m)?;
-    setup.net.gate_per_variable = args.training.per_variable_gating;
-    setup.net.arch.quality_features = args.training.quality_features;
+    let output = train_output(&setup.net, args.checkpoint.as_deref())?;
     let dataset = open_dataset(&args.data)?;
     let masking = args.training.masking();
     let loaded = load_for(&dataset, &spec, &setup, &masking)?;
@@ -852,13 +861,17 @@ mod tests {
             Command::Train(t) => t,
             other => panic!("parsed as {other:?}"),
         };
-        assert_eq!(train_output(&args(&[])).unwrap(), TrainOutput::ModelDir);
-        let err = train_output(&args(&["--per-variable-gating"]))
-            .unwrap_err()
-            .to_string();
+        let output = |extra: &[&str]| {
+            let args = args(extra);
+            let (_, _, setup) = train_setup(&args).unwrap();
+            train_output(&setup.net, args.checkpoint.as_deref())
+        };
+        assert_eq!(output(&[]).unwrap(), TrainOutput::ModelDir);
+        let err = output(&["--per-variable-gating"]).unwrap_err().to_string();
         assert!(err.contains("--checkpoint"), "{err}");
+        assert!(err.contains("per-variable gating"), "{err}");
         assert_eq!(
-            train_output(&args(&["--per-variable-gating", "--checkpoint", "ck"])).unwrap(),
+            output(&["--per-variable-gating", "--checkpoint", "ck"]).unwrap(),
             TrainOutput::CheckpointOnly
         );
     }

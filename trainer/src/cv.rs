@@ -359,9 +359,7 @@ pub fn run(
     let mut setups = Vec::with_capacity(cfg.variants.len());
     let mut tasks: Vec<(usize, usize)> = Vec::new();
     for (i, variant) in cfg.variants.iter().enumerate() {
-        let mut s = setup(spec, variant, cfg.depth_clip_m)?;
-        s.net.gate_per_variable = cfg.train.per_variable_gating;
-        s.net.arch.quality_features = cfg.train.quality_features;
+        let s = setup(spec, variant, cfg.depth_clip_m)?.shaped_by(&cfg.train);
         let dir = result_dir(out, variant);
         for fold in 0..splits.len() {
             let path = dir.join(format!("fold{fold}.json"));

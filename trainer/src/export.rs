@@ -215,6 +215,15 @@ fn names(specs: &[TensorSpec]) -> Vec<&str> {
     specs.iter().map(|t| t.name.as_str()).collect()
 }
 
+/// Whether the exported graphs can carry a network of `cfg` (they have one state gate): the
+/// one rule [`export_graphs`] and `train` (before it loads any data) both apply.
+pub fn exportable(cfg: &NetConfig) -> Result<(), ExportError> {
+    if cfg.gate_per_variable {
+        return Err(ExportError::PerVariableGating);
+    }
+    Ok(())
+}
+
 /// The three exported graphs as ONNX bytes, in [`graph_io`] order.
 pub fn export_graphs(
     net: &MvsaNet,
@@ -223,9 +232,7 @@ pub fn export_graphs(
     vars: &[String],
     batch: usize,
 ) -> Result<[Vec<u8>; 3], ExportError> {
-    if cfg.gate_per_variable {
-        return Err(ExportError::PerVariableGating);
-    }
+    exportable(cfg)?;
     let device = Device::default();
     let net = net.valid();
     let io = graph_io(cfg, views, vars, batch);

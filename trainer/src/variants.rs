@@ -61,6 +61,16 @@ pub struct Setup {
     pub preprocessing: Preprocessing,
 }
 
+impl Setup {
+    /// This setup with the training options that change the network's shape (one state gate
+    /// per variable, the quality features) applied: what `train` and `evaluate` train.
+    pub fn shaped_by(mut self, train: &crate::train::TrainConfig) -> Self {
+        self.net.gate_per_variable = train.per_variable_gating;
+        self.net.arch.quality_features = train.quality_features;
+        self
+    }
+}
+
 /// The setup of `variant` for `spec`; depth beyond `depth_clip_m` metres is clipped.
 pub fn setup(
     spec: &DomainSpec,
