@@ -101,7 +101,8 @@ fn generator_table(world: &World, cfg: &GenerateConfig) -> toml::Table {
     t.insert("occlusion_rate".into(), world.occlusion_rate().into());
     t.insert(
         "episode_s".into(),
-        (world.episode_duration_ns() as f64 * 1e-9).into(),
+        // Divided, not multiplied by 1e-9: 60e9 * 1e-9 is 60.00000000000001.
+        (world.episode_duration_ns() as f64 / 1e9).into(),
     );
     t.insert(
         "rgb_noise_sigma".into(),
@@ -490,5 +491,30 @@ impl std::fmt::Display for DatasetStats {
             }
         }
         write!(f, "{s}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::WorldParams;
+
+    /// The recorded episode length is the one asked for, not its float product with 1e-9
+    /// (60e9 * 1e-9 is 60.00000000000001, which reports and fold results then printed).
+    #[test]
+    fn the_generator_table_records_the_episode_length_exactly() {
+        for (domain, seconds) in [
+            ("patrol", 60.0),
+            ("onion_sorting", 20.0),
+            ("onion_sorting", 7.3),
+        ] {
+            let params = WorldParams {
+                episode_s: Some(seconds),
+                ..WorldParams::default()
+            };
+            let world = World::from_name(domain, 0, params).unwrap();
+            let table = generator_table(&world, &GenerateConfig::default());
+            assert_eq!(table["episode_s"].as_float(), Some(seconds), "{domain}");
+        }
     }
 }
