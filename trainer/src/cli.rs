@@ -302,9 +302,10 @@ pub struct TrainingFlags {
     #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
           action = clap::ArgAction::Set)]
     pub recalibrate_bn: bool,
-    /// Experimental: the learning rate decays along a cosine from --learning-rate to 5 % of it
-    /// by the last step.
-    #[arg(long)]
+    /// The learning rate decays along a cosine from --learning-rate to 5 % of it by the last
+    /// step. On by default; `--cosine-lr false` keeps it constant.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
+          action = clap::ArgAction::Set)]
     pub cosine_lr: bool,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
@@ -883,11 +884,12 @@ mod tests {
     fn defaults_match_the_library_and_default_on_flags_take_a_value() {
         assert_eq!(training(&[]), TrainConfig::default());
         let d = TrainConfig::default();
-        assert!(d.correctness_gate && d.quality_features && d.recalibrate_bn);
+        assert!(d.correctness_gate && d.quality_features && d.recalibrate_bn && d.cosine_lr);
         let bare = training(&[
             "--correctness-gate",
             "--quality-features",
             "--recalibrate-bn",
+            "--cosine-lr",
         ]);
         assert_eq!(bare, d);
         let off = training(&[
@@ -897,8 +899,11 @@ mod tests {
             "false",
             "--recalibrate-bn",
             "false",
+            "--cosine-lr",
+            "false",
         ]);
         assert!(!off.correctness_gate && !off.quality_features && !off.recalibrate_bn);
+        assert!(!off.cosine_lr);
         let err = parse(&["--recalibrate-bn", "maybe"])
             .unwrap_err()
             .to_string();

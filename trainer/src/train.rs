@@ -99,9 +99,10 @@ pub struct TrainConfig {
     /// windows ([`recalibrate_batch_norm`]). On by default.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub recalibrate_bn: bool,
-    /// Experimental: the learning rate decays along a cosine from `learning_rate` at the first
-    /// step to 5 % of it at the last ([`cosine_learning_rate`], as the detector trains) instead
-    /// of staying constant.
+    /// The learning rate decays along a cosine from `learning_rate` at the first step to 5 % of
+    /// it at the last ([`cosine_learning_rate`], as the detector trains) instead of staying
+    /// constant. On by default; a stored configuration without the field (every one written
+    /// before it was) trained at a constant rate and reads as off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub cosine_lr: bool,
     pub seed: u64,
@@ -185,13 +186,14 @@ impl SampleRole {
     }
 }
 
-/// The default training configuration of the simulated domains: 600 Adam steps. On the onion
-/// fold measured (trainer README, "K's configuration at fewer steps, on more seeds"), 400
-/// steps left a side-view overexposure costing up to 31 points; 600 steps held 35 of the 36
-/// robustness limits on each of three seeds. The full 5-fold evaluation then takes an
-/// estimated 3.5 hours of wall time per domain on this 2-core machine, more than the 2
-/// hours (the README says so).
-pub const DEFAULT_STEPS: usize = 600;
+/// The default training configuration of the simulated domains: 400 Adam steps with the
+/// learning rate decaying along a cosine. At a constant rate 400 steps left a side-view
+/// overexposure costing up to 31 points and 600 held 35 of the 36 robustness limits, but 600
+/// put the full 5-fold evaluation at an estimated 3.5 hours per domain on this 2-core machine,
+/// over the 2. With the decay, 400 steps keep the robustness (2 or 3 of 36 limits
+/// exceeded, each by at most 2.7 points, on three seeds) at two thirds of the cost (trainer
+/// README, "Cosine learning-rate decay").
+pub const DEFAULT_STEPS: usize = 400;
 /// Twelve runs of one sample: twelve samples from twelve places of the training set per step.
 /// Consecutive frames are near duplicates, and a batch of a few runs of several samples each
 /// gives every batch norm statistics that jump from step to step; the running averages that
@@ -226,7 +228,7 @@ impl Default for TrainConfig {
             clean_experts: false,
             gate_holdout: 0.0,
             recalibrate_bn: true,
-            cosine_lr: false,
+            cosine_lr: true,
             seed: 0,
         }
     }
@@ -1085,11 +1087,15 @@ mod tests {
     const VIEWS: usize = 3;
     const CLASSES: usize = 4;
 
-    /// A constant rate by default; with `cosine_lr`, the peak at the first step, 5 % of it at
-    /// the last, half-way between at the middle, and never rising.
+    /// A constant rate without `cosine_lr`; with it (the default), the peak at the first step,
+    /// 5 % of it at the last, half-way between at the middle, and never rising.
     #[test]
     fn cosine_learning_rate_decays_from_the_peak_to_five_percent() {
-        let constant = TrainConfig::default();
+        assert!(TrainConfig::default().cosine_lr);
+        let constant = TrainConfig {
+            cosine_lr: false,
+            ..TrainConfig::default()
+        };
         assert!((0..constant.steps).all(|s| constant.learning_rate_at(s) == DEFAULT_LEARNING_RATE));
         let tc = TrainConfig {
             steps: 101,
