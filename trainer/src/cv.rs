@@ -420,6 +420,24 @@ pub fn run(
         let dir = result_dir(out, &cfg.variants[i]);
         std::fs::create_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
     }
+    // This run's entry in runs.json is written before the first fold and updated after each,
+    // so a run stopped before its end still states the wall time of the results it stored.
+    let runs_path = out.join("results").join("runs.json");
+    let mut runs: Vec<RunLog> = match std::fs::read_to_string(&runs_path) {
+        Ok(text) => serde_json::from_str(&text).map_err(|e| io_err(&runs_path, e))?,
+        Err(_) => Vec::new(),
+    };
+    if !tasks.is_empty() {
+        runs.push(RunLog {
+            finished_unix_s: unix_now(),
+            seconds: 0.0,
+            folds_computed: 0,
+            jobs: cfg.jobs,
+            in_progress: true,
+        });
+        write_runs(&runs_path, &runs)?;
+    }
+    let log = std::sync::Mutex::new(runs);
     let workers = cfg.jobs.max(1).min(tasks.len());
     let next = std::sync::atomic::AtomicUsize::new(0);
     let failed = std::sync::atomic::AtomicBool::new(false);
@@ -450,6 +468,7 @@ pub fn run(
                         let text =
                             serde_json::to_string_pretty(&r).map_err(|e| io_err(&path, e))?;
                         std::fs::write(&path, text).map_err(|e| io_err(&path, e))?;
+                        log_run(&log, &runs_path, started, 1, true)?;
                         Ok(r)
                     });
                     if r.is_err() {
@@ -468,24 +487,10 @@ pub fn run(
         v.sort_by_key(|r| r.fold);
     }
     let seconds = started.elapsed().as_secs_f64();
-    let runs_path = out.join("results").join("runs.json");
-    let mut runs: Vec<RunLog> = match std::fs::read_to_string(&runs_path) {
-        Ok(text) => serde_json::from_str(&text).map_err(|e| io_err(&runs_path, e))?,
-        Err(_) => Vec::new(),
-    };
     if !tasks.is_empty() {
-        runs.push(RunLog {
-            finished_unix_s: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0),
-            seconds,
-            folds_computed: tasks.len(),
-            jobs: cfg.jobs,
-        });
-        let text = serde_json::to_string_pretty(&runs).map_err(|e| io_err(&runs_path, e))?;
-        std::fs::write(&runs_path, text).map_err(|e| io_err(&runs_path, e))?;
+        log_run(&log, &runs_path, started, 0, false)?;
     }
+    let runs = log.into_inner().unwrap_or_else(|p| p.into_inner());
     let mut report = aggregate(spec, cfg, &results, seconds);
     report.wall_seconds = runs.iter().fold(0.0, |acc, r| acc + r.seconds);
     report.runs = runs;
@@ -526,10 +531,48 @@ fn status_rules_section(out: &Path) -> String {
 /// assembled from several resumed runs still states the wall time they took together.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunLog {
+    /// When the entry was last written (the run's end, or its last finished fold result).
     pub finished_unix_s: u64,
+    /// Wall time from the run's start to its end, or to its last finished fold result.
     pub seconds: f64,
     pub folds_computed: usize,
     pub jobs: usize,
+    /// The run has not reached its end (it is running, or it was stopped or failed): its
+    /// `seconds` run to its last finished fold result, and work in flight after that is not
+    /// counted (a later run redoes it). Entries written before this field read as complete.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub in_progress: bool,
+}
+
+fn unix_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}
+
+fn write_runs(path: &Path, runs: &[RunLog]) -> Result<(), CvError> {
+    let text = serde_json::to_string_pretty(runs).map_err(|e| io_err(path, e))?;
+    std::fs::write(path, text).map_err(|e| io_err(path, e))
+}
+
+/// Brings this run's entry (the last) up to date: `computed` more fold results, the wall time
+/// since `started`, and whether the run is still short of its end.
+fn log_run(
+    runs: &std::sync::Mutex<Vec<RunLog>>,
+    path: &Path,
+    started: std::time::Instant,
+    computed: usize,
+    in_progress: bool,
+) -> Result<(), CvError> {
+    let mut runs = runs.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(run) = runs.last_mut() {
+        run.folds_computed += computed;
+        run.seconds = started.elapsed().as_secs_f64();
+        run.finished_unix_s = unix_now();
+        run.in_progress = in_progress;
+    }
+    write_runs(path, &runs)
 }
 
 /// The reference row "majority class of the training folds": per fold and head, the most
@@ -1211,6 +1254,12 @@ pub fn markdown(report: &Report) -> String {
     let logged: usize = report.runs.iter().map(|r| r.folds_computed).sum();
     // A run stopped before its end stores the folds it finished but not its wall time.
     let stored: usize = report.rows.iter().map(|r| r.folds).sum();
+    let stopped = report.runs.iter().filter(|r| r.in_progress).count();
+    let stopped = match stopped {
+        0 => String::new(),
+        1 => "; 1 run stopped before its end, timed to its last stored result".to_owned(),
+        n => format!("; {n} runs stopped before their end, timed to their last stored results"),
+    };
     let unlogged = if stored > logged {
         format!(
             "; at least {} of the {} stored results were computed by runs stopped before their \
@@ -1224,7 +1273,7 @@ pub fn markdown(report: &Report) -> String {
     s.push_str(&format!(
         "Time on this machine (2 cores, shared with other engineers' builds and jobs, nice 15): \
          {} of wall time ({:.0} s) in {} run{} of `evaluate`, which computed {} fold result{} \
-         ({} fold{} at once){unlogged}; the folds' own wall times (training + scoring) sum to {} \
+         ({} fold{} at once){stopped}{unlogged}; the folds' own wall times (training + scoring) sum to {} \
          ({:.0} s).\n\n",
         hms(report.wall_seconds),
         report.wall_seconds,
@@ -1366,6 +1415,49 @@ pub fn markdown(report: &Report) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A run's entry in runs.json counts each stored result as it is written and stays marked
+    /// in progress until the run's end, so a run stopped midway still records its time.
+    #[test]
+    fn the_run_log_is_kept_up_to_date_fold_by_fold() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("runs.json");
+        let earlier = RunLog {
+            finished_unix_s: 1,
+            seconds: 100.0,
+            folds_computed: 3,
+            jobs: 2,
+            in_progress: false,
+        };
+        let this = RunLog {
+            seconds: 0.0,
+            folds_computed: 0,
+            in_progress: true,
+            ..earlier.clone()
+        };
+        let log = std::sync::Mutex::new(vec![earlier.clone(), this]);
+        let started = std::time::Instant::now();
+        let read = || -> Vec<RunLog> {
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap()
+        };
+        log_run(&log, &path, started, 1, true).unwrap();
+        log_run(&log, &path, started, 1, true).unwrap();
+        let mid = read();
+        assert_eq!(mid[0], earlier);
+        assert_eq!((mid[1].folds_computed, mid[1].in_progress), (2, true));
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(text.matches("in_progress").count(), 1, "{text}");
+        log_run(&log, &path, started, 0, false).unwrap();
+        let end = read();
+        assert_eq!((end[1].folds_computed, end[1].in_progress), (2, false));
+        assert!(end[1].seconds >= mid[1].seconds);
+        // An entry written before the field existed reads as a complete run.
+        let old: RunLog = serde_json::from_str(
+            r#"{"finished_unix_s": 5, "seconds": 9.5, "folds_computed": 4, "jobs": 2}"#,
+        )
+        .unwrap();
+        assert!(!old.in_progress);
+    }
 
     #[test]
     fn folds_split_by_episode_and_cover_everything_once() {

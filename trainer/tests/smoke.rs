@@ -371,7 +371,27 @@ fn cross_validation_writes_a_resumable_report() {
         "{md}"
     );
 
-    // A run stopped before its end leaves its fold results but no entry in runs.json.
+    // A run stopped before its end leaves its entry marked in progress (cv::log_run, unit
+    // test the_run_log_is_kept_up_to_date_fold_by_fold); the report says so.
+    let runs_path = out.join("results/runs.json");
+    let mut runs: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&runs_path).unwrap()).unwrap();
+    assert_eq!(runs.as_array().unwrap().len(), 2);
+    assert!(runs[1].get("in_progress").is_none(), "{runs}");
+    runs[1]["in_progress"] = serde_json::json!(true);
+    std::fs::write(&runs_path, runs.to_string()).unwrap();
+    std::fs::remove_file(&redone).unwrap();
+    run(Cli::parse_from(args)).unwrap();
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains(
+            "in 3 runs of `evaluate`, which computed 6 fold results (2, 2, 2 folds at once); 1 run \
+             stopped before its end, timed to its last stored result;"
+        ),
+        "{md}"
+    );
+
+    // Results from before runs.json was written (or with it deleted) have no entry at all.
     std::fs::remove_file(out.join("results/runs.json")).unwrap();
     std::fs::remove_file(&redone).unwrap();
     run(Cli::parse_from(args)).unwrap();
