@@ -85,6 +85,12 @@ for domain in $domains; do
   fi
 done
 
+# The cross-validation trains 35 (patrol 30) networks: at the trainer's defaults it takes about
+# 2.6 hours of wall time here, over the issue's 2-hour budget, so it trains on 8 runs per step
+# instead of 12 (two thirds of the cost; trainer README, "The defaults of 2026-12-18"). The
+# shipped models keep the defaults.
+eval_args=(--runs-per-step 8)
+
 for domain in $domains; do
   data="$cache/datasets/$domain"
   if has_stage reports; then
@@ -92,7 +98,7 @@ for domain in $domains; do
     SECONDS=0
     # shellcheck disable=SC2046 # the recipe is a list of arguments
     nice -n "$nice_level" "$trainer" evaluate --domain "$domain" --data "$data" \
-      --out "reports/$domain" --jobs "$jobs" $(mask_args "$domain") --quiet >/dev/null
+      --out "reports/$domain" --jobs "$jobs" "${eval_args[@]}" $(mask_args "$domain") --quiet >/dev/null
     echo "report $domain written in ${SECONDS} s: reports/$domain/report.md"
   fi
 done

@@ -31,6 +31,8 @@ pub enum CvError {
     TooFewEpisodes { folds: usize, episodes: usize },
     #[error("a cross-validation worker thread panicked")]
     Thread,
+    #[error("cannot start a cross-validation worker's thread pool: {0}")]
+    ThreadPool(String),
     #[error("cannot read or write a result: {reason}: {}", .path.display())]
     Io { path: PathBuf, reason: String },
     #[error(
@@ -443,9 +445,28 @@ pub fn run(
     let failed = std::sync::atomic::AtomicBool::new(false);
     let done: std::sync::Mutex<Vec<Result<FoldResult, CvError>>> =
         std::sync::Mutex::new(Vec::new());
+    // burn-flex runs its kernels on rayon's global pool (one thread per core). Folds trained at
+    // once on that one pool hand work to each other's threads and leave cores idle (2 folds on
+    // 2 cores kept 1.77 of them busy), so each worker runs its folds on a pool of its own share
+    // of the cores (one thread each for 2 folds on 2 cores). One worker keeps the global pool.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let pools = if workers > 1 {
+        (0..workers)
+            .map(|k| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads((cores / workers).max(1))
+                    .thread_name(move |t| format!("cv-worker-{k}-{t}"))
+                    .build()
+                    .map(Some)
+                    .map_err(|e| CvError::ThreadPool(e.to_string()))
+            })
+            .collect::<Result<Vec<_>, _>>()?
+    } else {
+        vec![None]
+    };
     std::thread::scope(|scope| {
-        for _ in 0..workers {
-            scope.spawn(|| {
+        for pool in &pools {
+            let work = || {
                 use std::sync::atomic::Ordering;
                 while !failed.load(Ordering::SeqCst) {
                     let Some(&(i, fold)) = tasks.get(next.fetch_add(1, Ordering::SeqCst)) else {
@@ -476,6 +497,10 @@ pub fn run(
                     }
                     done.lock().unwrap_or_else(|p| p.into_inner()).push(r);
                 }
+            };
+            scope.spawn(move || match pool {
+                Some(pool) => pool.install(work),
+                None => work(),
             });
         }
     });

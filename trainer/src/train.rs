@@ -194,16 +194,17 @@ impl SampleRole {
 /// exceeded, each by at most 2.7 points, on three seeds) at two thirds of the cost (trainer
 /// README, "Cosine learning-rate decay").
 pub const DEFAULT_STEPS: usize = 400;
-/// Eight runs of one sample: eight samples from eight places of the training set per step.
+/// Twelve runs of one sample: twelve samples from twelve places of the training set per step.
 /// Consecutive frames are near duplicates, and a batch of a few runs of several samples each
 /// gives every batch norm statistics that jump from step to step; the running averages that
 /// evaluation and serving use then misrepresent the network, and an expert can collapse to one
 /// class in evaluation mode (trainer README, "Batch norm, held-out gates, more degradation").
-/// Every cost of a step is proportional to the runs (8 x 5 encoded frames per view, 8 state
-/// frames, 8 temporal heads): twelve runs, the defaults until 2026-12-18, put the onion
-/// cross-validation at an estimated 2.6 hours, eight at about 1.9 (trainer README, "The
-/// defaults of 2026-12-18").
-pub const DEFAULT_RUNS_PER_STEP: usize = 8;
+/// Every cost of a step is proportional to the runs (12 x 5 encoded frames per view, 12 state
+/// frames, 12 temporal heads). The cross-validation's budget needs 8 (`scripts/
+/// reproduce-models.sh` passes `--runs-per-step 8` to `evaluate`), which costs MVSA-Net 2-4
+/// points on average over 4 onion folds (trainer README, "The defaults of 2026-12-18"); a
+/// trained model keeps 12.
+pub const DEFAULT_RUNS_PER_STEP: usize = 12;
 pub const DEFAULT_SAMPLES_PER_RUN: usize = 1;
 /// A third of the training runs have one view degraded (noise or exposure), so the gates learn
 /// how each expert fails on a degraded view.
