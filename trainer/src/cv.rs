@@ -1202,6 +1202,41 @@ fn deltas(heads: &[String], rows: &[Row], robustness: &[Row]) -> String {
     s
 }
 
+/// The paper's degraded MVSA-Net rows (`MVSA-Net w/ ...`) against its clean MVSA-Net row, as
+/// [`deltas`] gives ours; empty when the paper has no such rows for the domain.
+fn paper_deltas(heads: &[String], paper: &[PaperRow]) -> String {
+    let Some(clean) = paper
+        .iter()
+        .find(|p| p.ours.as_deref() == Some(display_name("mvsa").as_str()))
+    else {
+        return String::new();
+    };
+    let degraded: Vec<&PaperRow> = paper
+        .iter()
+        .filter(|p| p.ours.is_none() && p.name.starts_with("MVSA-Net w/ "))
+        .collect();
+    if degraded.is_empty() {
+        return String::new();
+    }
+    let mut s = format!("| condition (paper) | {} |\n", heads.join(" | "));
+    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    for r in degraded {
+        let cells: Vec<String> = (0..heads.len())
+            .map(|h| {
+                match (
+                    r.mean.get(h).copied().flatten(),
+                    clean.mean.get(h).copied().flatten(),
+                ) {
+                    (Some(d), Some(c)) => format!("{:+.2}", d - c),
+                    _ => "-".into(),
+                }
+            })
+            .collect();
+        s.push_str(&format!("| {} | {} |\n", r.name, cells.join(" | ")));
+    }
+    s
+}
+
 fn hms(seconds: f64) -> String {
     let s = seconds.round() as u64;
     format!("{}h {:02}m {:02}s", s / 3600, s / 60 % 60, s % 60)
@@ -1374,6 +1409,15 @@ pub fn markdown(report: &Report) -> String {
         s.push_str(&table(&report.heads, &report.robustness));
         s.push_str("\nChange against clean MVSA-Net (percentage points):\n\n");
         s.push_str(&deltas(&report.heads, &report.rows, &report.robustness));
+        let theirs = paper_deltas(&report.heads, &report.paper);
+        if !theirs.is_empty() {
+            s.push_str(
+                "\nThe paper's MVSA-Net under its own robustness study (one stream noisy or \
+                 badly lit; it has no dead camera), change against its clean MVSA-Net \
+                 (percentage points, from Tables III and IV):\n\n",
+            );
+            s.push_str(&theirs);
+        }
     }
     if !report.experts.is_empty() {
         s.push_str(
@@ -1527,6 +1571,26 @@ mod tests {
                 ("drop with front:dead", "action"),
             ]
         );
+    }
+
+    #[test]
+    fn the_papers_robustness_drops_are_its_degraded_rows_minus_its_clean_row() {
+        let heads: Vec<String> = ["onion_loc", "eef_loc", "status", "action"]
+            .map(String::from)
+            .to_vec();
+        let t = paper_deltas(&heads, &paper_rows("onion_sorting"));
+        // Table III against Table I: noise 88.70 - 89.84, 89.69 - 95.68, 65.23 - 68.21,
+        // 92.97 - 97.67; bad lighting 89.04 - 89.84, ...
+        assert!(
+            t.contains("| MVSA-Net w/ noise | -1.14 | -5.99 | -2.98 | -4.70 |"),
+            "{t}"
+        );
+        assert!(
+            t.contains("| MVSA-Net w/ bad lighting | -0.80 | -4.98 | -0.19 | -4.79 |"),
+            "{t}"
+        );
+        assert_eq!(t.lines().count(), 4, "a header, a rule and two rows: {t}");
+        assert!(paper_deltas(&heads, &paper_rows("unknown")).is_empty());
     }
 
     #[test]
