@@ -1135,8 +1135,7 @@ fn cell(mean: f64, std: f64) -> String {
 }
 
 fn table(heads: &[String], rows: &[Row]) -> String {
-    let mut s = format!("| model | {} |\n", heads.join(" | "));
-    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    let mut s = header("model", heads);
     for r in rows {
         let cells: Vec<String> = r
             .mean
@@ -1149,9 +1148,17 @@ fn table(heads: &[String], rows: &[Row]) -> String {
     s
 }
 
+/// A markdown table's header row (`first`, then one column per head) and its rule.
+fn header(first: &str, heads: &[String]) -> String {
+    format!(
+        "| {first} | {} |\n| --- |{}\n",
+        heads.join(" | "),
+        " --- |".repeat(heads.len())
+    )
+}
+
 fn paper_table(heads: &[String], rows: &[PaperRow]) -> String {
-    let mut s = format!("| model (paper) | {} |\n", heads.join(" | "));
-    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    let mut s = header("model (paper)", heads);
     for r in rows {
         let cells: Vec<String> = r
             .mean
@@ -1169,8 +1176,7 @@ fn paper_table(heads: &[String], rows: &[PaperRow]) -> String {
 
 /// Our rows with the paper's matching figure beside each cell.
 fn side_by_side(heads: &[String], rows: &[Row], paper: &[PaperRow]) -> String {
-    let mut s = format!("| model | {} |\n", heads.join(" | "));
-    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    let mut s = header("model", heads);
     for r in rows {
         let theirs = paper.iter().find(|p| p.ours.as_deref() == Some(&r.name));
         let cells: Vec<String> = (0..heads.len())
@@ -1191,8 +1197,7 @@ fn deltas(heads: &[String], rows: &[Row], robustness: &[Row]) -> String {
     let Some(mvsa) = rows.iter().find(|r| r.name == display_name("mvsa")) else {
         return String::new();
     };
-    let mut s = format!("| condition | {} |\n", heads.join(" | "));
-    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    let mut s = header("condition", heads);
     for r in robustness {
         let cells: Vec<String> = (0..heads.len())
             .map(|h| format!("{:+.2}", r.mean[h] - mvsa.mean[h]))
@@ -1218,8 +1223,7 @@ fn paper_deltas(heads: &[String], paper: &[PaperRow]) -> String {
     if degraded.is_empty() {
         return String::new();
     }
-    let mut s = format!("| condition (paper) | {} |\n", heads.join(" | "));
-    s.push_str(&format!("| --- |{}\n", " --- |".repeat(heads.len())));
+    let mut s = header("condition (paper)", heads);
     for r in degraded {
         let cells: Vec<String> = (0..heads.len())
             .map(|h| {
