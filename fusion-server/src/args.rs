@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 use mvsa_domain::DomainSpec;
+use mvsa_model::health::HealthLimits;
 use mvsa_model::runtime::{Optimization, SessionOptions};
 use mvsa_proto::CameraId;
 use mvsa_proto::keys::CamPrefix;
@@ -79,6 +80,15 @@ pub struct Args {
     /// reference colour), else the defaults (experts assigned left to right).
     #[arg(long)]
     pub tracking: Option<PathBuf>,
+    /// A frame with more than this fraction of its pixels clipped to white is treated as an
+    /// absent view and counted (`mvsa_frames_unfit_total`); 1 turns the test off. The trainer
+    /// trains and scores with the default.
+    #[arg(long, default_value_t = HealthLimits::default().max_saturated_fraction)]
+    pub max_saturated_fraction: f32,
+    /// A frame whose RGB standard deviation (0..1 units) is below this is flat (a lens cap, a
+    /// black or frozen sensor) and treated as an absent view; 0 turns the test off.
+    #[arg(long, default_value_t = HealthLimits::default().min_rgb_std)]
+    pub min_rgb_std: f32,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -158,6 +168,22 @@ impl Args {
             }
             config.retention.max_bytes = Some(mib.saturating_mul(1 << 20));
         }
+        if !(0.0..=1.0).contains(&self.max_saturated_fraction) {
+            return Err(anyhow!(
+                "--max-saturated-fraction must be in 0..=1, got {}",
+                self.max_saturated_fraction
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.min_rgb_std) {
+            return Err(anyhow!(
+                "--min-rgb-std must be in 0..=1 (rgb values are scaled to 0..1), got {}",
+                self.min_rgb_std
+            ));
+        }
+        config.health = HealthLimits {
+            max_saturated_fraction: self.max_saturated_fraction,
+            min_rgb_std: self.min_rgb_std,
+        };
         config.ort_dylib = self.ort_dylib.clone();
         config.session = SessionOptions {
             optimization: Optimization::All,

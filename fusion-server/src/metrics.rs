@@ -105,6 +105,8 @@ pub struct Metrics {
     pub accepted: Vec<AtomicU64>,
     /// (camera or "-", cause) -> count.
     pub rejected: Mutex<BTreeMap<(String, &'static str), u64>>,
+    /// (camera, cause) -> accepted frames the view-health check treated as absent views.
+    pub unfit: Mutex<BTreeMap<(String, &'static str), u64>>,
     pub steps: AtomicU64,
     pub step_errors: AtomicU64,
     /// Frames the detector failed on (multi-expert domains); their experts count as unseen.
@@ -129,6 +131,7 @@ impl Metrics {
             accepted: (0..n).map(|_| AtomicU64::new(0)).collect(),
             cameras,
             rejected: Mutex::new(BTreeMap::new()),
+            unfit: Mutex::new(BTreeMap::new()),
             steps: AtomicU64::new(0),
             step_errors: AtomicU64::new(0),
             detector_errors: AtomicU64::new(0),
@@ -144,6 +147,20 @@ impl Metrics {
     pub fn reject(&self, camera: &str, cause: &'static str) {
         let mut r = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
         *r.entry((camera.to_owned(), cause)).or_default() += 1;
+    }
+
+    pub fn unfit(&self, camera: &str, cause: &'static str) {
+        let mut u = self.unfit.lock().unwrap_or_else(|p| p.into_inner());
+        *u.entry((camera.to_owned(), cause)).or_default() += 1;
+    }
+
+    /// One camera's unfit frames, by cause.
+    pub fn unfit_of(&self, camera: &str) -> BTreeMap<String, u64> {
+        let u = self.unfit.lock().unwrap_or_else(|p| p.into_inner());
+        u.iter()
+            .filter(|((c, _), _)| c == camera)
+            .map(|((_, cause), n)| ((*cause).to_owned(), *n))
+            .collect()
     }
 
     /// Refusals summed over cameras, by cause.
@@ -220,6 +237,15 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "mvsa_frames_rejected_total",
         "Frames refused, by camera and cause.",
         rejected
+            .iter()
+            .map(|((c, cause), n)| (format!("{{camera=\"{c}\",cause=\"{cause}\"}}"), *n))
+            .collect(),
+    );
+    let unfit = m.unfit.lock().map(|u| u.clone()).unwrap_or_default();
+    counter(
+        "mvsa_frames_unfit_total",
+        "Accepted frames the view-health check treated as absent views, by camera and cause.",
+        unfit
             .iter()
             .map(|((c, cause), n)| (format!("{{camera=\"{c}\",cause=\"{cause}\"}}"), *n))
             .collect(),
@@ -383,6 +409,9 @@ mod tests {
         Metrics::observe(&m.step_latency, 0.004);
         Metrics::observe(&m.step_latency, 0.2);
         m.reject("front", "malformed");
+        m.unfit("front", "saturated");
+        m.unfit("front", "saturated");
+        m.unfit("side", "flat");
         let text = render(&m, &Snapshot::default());
         assert!(
             text.contains("mvsa_step_latency_seconds_bucket{le=\"0.005\"} 1"),
@@ -392,6 +421,15 @@ mod tests {
         assert!(text.contains("mvsa_step_latency_seconds_count 2"));
         assert!(
             text.contains("mvsa_frames_rejected_total{camera=\"front\",cause=\"malformed\"} 1")
+        );
+        assert!(
+            text.contains("mvsa_frames_unfit_total{camera=\"front\",cause=\"saturated\"} 2"),
+            "{text}"
+        );
+        assert!(text.contains("mvsa_frames_unfit_total{camera=\"side\",cause=\"flat\"} 1"));
+        assert_eq!(
+            m.unfit_of("front"),
+            BTreeMap::from([("saturated".to_owned(), 2)])
         );
     }
 }

@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow};
 use mvsa_domain::DomainSpec;
 use mvsa_model::decision::Fused;
+use mvsa_model::health::{self, HealthLimits};
 use mvsa_model::manifest::Preprocessing;
 use mvsa_model::runtime::{self, SessionOptions};
 use mvsa_proto::keys::{self, CamPrefix};
@@ -56,6 +57,8 @@ pub struct Config {
     pub encoder_mode: EncoderMode,
     /// The detector stage; required by domains with several experts, unused otherwise.
     pub experts: Option<ExpertsConfig>,
+    /// Frames the view-health check judges unfit are treated as absent views.
+    pub health: HealthLimits,
     pub zenoh: zenoh::Config,
 }
 
@@ -77,6 +80,7 @@ impl Config {
             session: SessionOptions::default(),
             encoder_mode: EncoderMode::Cached,
             experts: None,
+            health: HealthLimits::default(),
             zenoh,
         }
     }
@@ -117,6 +121,7 @@ struct Shared {
     views: Vec<String>,
     prefix: CamPrefix,
     preprocessing: Preprocessing,
+    health: HealthLimits,
     model_id: String,
     model_variant: String,
     intake: Mutex<Intake>,
@@ -277,6 +282,7 @@ impl Server {
             model_id: engine.manifest().model_id.clone(),
             model_variant: format!("{:?}", engine.manifest().variant),
             preprocessing,
+            health: config.health,
             intake: Mutex::new(Intake::new(n, config.intake_queue)),
             intake_ready: Condvar::new(),
             sync: Mutex::new(Synchronizer::new(n, config.sync)),
@@ -668,6 +674,31 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
             };
             Ok((frame.capture_ns, frame.seq, inputs))
         });
+        // A frame that arrived intact but shows nothing usable (blown out, flat) is kept in
+        // the stream as an absent view, so the set still goes out with the other views.
+        let prepared = prepared.map(|(capture_ns, seq, inputs)| {
+            let inputs = inputs
+                .into_iter()
+                .map(|input| {
+                    let input = input?;
+                    match health::assess(&input, &s.preprocessing, &s.health) {
+                        None => Some(input),
+                        Some(unfit) => {
+                            s.metrics.unfit(camera, unfit.cause());
+                            if let Some(suppressed) = s.log.check(&format!("unfit/{camera}")) {
+                                tracing::warn!(
+                                    suppressed,
+                                    camera,
+                                    "frame treated as an absent view: {unfit}"
+                                );
+                            }
+                            None
+                        }
+                    }
+                })
+                .collect::<Vec<_>>();
+            (capture_ns, seq, inputs)
+        });
         let (capture_ns, seq, inputs) = match prepared {
             Ok(p) => p,
             Err(r) => {
@@ -762,7 +793,7 @@ fn process_set(
         })
         .collect();
     // An expert no view found: every label unknown, as in the paper, and its action window
-    // restarts. (Single-expert domains always have their present views' frames.)
+    // restarts. (In single-expert domains: every view absent or judged unfit.)
     let inference = if inputs.iter().all(Option::is_none) {
         history.push_absent(inputs.len(), engine.manifest().window);
         let mut unseen = lock(&s.metrics.experts_unseen);
@@ -927,6 +958,8 @@ struct CameraStatus {
     last_seq: Option<u64>,
     frames_received: u64,
     frames_accepted: u64,
+    /// Accepted frames the view-health check judged unfit (treated as absent), by cause.
+    frames_unfit: BTreeMap<String, u64>,
     intake_dropped: u64,
 }
 
@@ -1029,6 +1062,7 @@ fn status(s: &Shared) -> Status {
                 last_seq: states[i].last_seq,
                 frames_received: s.metrics.received[i].load(Ordering::Relaxed),
                 frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
+                frames_unfit: s.metrics.unfit_of(c.as_str()),
                 intake_dropped: snap.intake_dropped.get(i).copied().unwrap_or(0),
             })
             .collect(),

@@ -17,14 +17,19 @@ use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing};
 use support::*;
 
 fn frame(camera: &str, w: u32, h: u32, capture_ns: u64) -> Vec<u8> {
+    uniform_frame(camera, w, h, capture_ns, 0, 100)
+}
+
+/// A frame whose every RGB byte is `level` (100: flat grey; 255: blown out).
+fn uniform_frame(camera: &str, w: u32, h: u32, capture_ns: u64, seq: u64, level: u8) -> Vec<u8> {
     encode_frame(&Frame {
         camera: CameraId::new(camera).unwrap(),
-        seq: 0,
+        seq,
         capture_ns,
         width: w,
         height: h,
         rgb_encoding: RgbEncoding::RawRgb8,
-        rgb: vec![100; (w * h * 3) as usize],
+        rgb: vec![level; (w * h * 3) as usize],
         depth: Some(Depth {
             encoding: DepthEncoding::RawU16,
             units_per_m: 1000.0,
@@ -36,11 +41,13 @@ fn frame(camera: &str, w: u32, h: u32, capture_ns: u64) -> Vec<u8> {
 }
 
 fn counter(metrics: &str, cause: &str) -> u64 {
+    counter_of(metrics, "mvsa_frames_rejected_total", cause)
+}
+
+fn counter_of(metrics: &str, name: &str, cause: &str) -> u64 {
     metrics
         .lines()
-        .filter(|l| {
-            l.starts_with("mvsa_frames_rejected_total") && l.contains(&format!("cause=\"{cause}\""))
-        })
+        .filter(|l| l.starts_with(name) && l.contains(&format!("cause=\"{cause}\"")))
         .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
         .sum()
 }
@@ -272,5 +279,99 @@ async fn model_directories_that_do_not_match_are_refused_by_name() -> anyhow::Re
         missing.contains("nowhere") || missing.contains("manifest"),
         "{missing}"
     );
+    router.close().await
+}
+
+/// A camera that delivers intact frames showing nothing (blown out, or one flat grey) is not
+/// refused: its frames are accepted, judged unfit by the view-health check, counted per camera
+/// and cause, and the steps go on from the other views with that view absent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn frames_that_show_nothing_are_absent_views_counted_per_camera() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    let agents = agents(&router, &["side", "top"])?;
+    // The front camera is this test: alternately blown out and flat, at the agents' 10 Hz.
+    let front = {
+        let client = client.clone();
+        tokio::spawn(async move {
+            for seq in 0u64.. {
+                let now = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .unwrap()
+                    .as_nanos() as u64;
+                let level = if seq % 2 == 0 { 255 } else { 100 };
+                let bytes = uniform_frame("front", 160, 96, now, seq, level);
+                if client.put("cams/front/rgbd", bytes).await.is_err() {
+                    return;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+    };
+    let metrics = || async {
+        let (body, _) = get(&client, "mvsa/metrics").await.ok()?.ok()?;
+        String::from_utf8(body).ok()
+    };
+    let status = || async { get_json(&client, "mvsa/status").await.ok() };
+    let name = "mvsa_frames_unfit_total{camera=\"front\"";
+    let text = eventually_async(Duration::from_secs(30), "both causes counted", || async {
+        let text = metrics().await?;
+        let stored = status().await?["steps"]["stored"].as_u64()?;
+        (counter_of(&text, name, "saturated") >= 3
+            && counter_of(&text, name, "flat") >= 3
+            && stored >= 10)
+            .then_some(text)
+    })
+    .await?;
+    front.abort();
+    // Accepted, not refused.
+    let refused: u64 = text
+        .lines()
+        .filter(|l| l.starts_with("mvsa_frames_rejected_total{camera=\"front\""))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
+        .sum();
+    assert_eq!(refused, 0, "{text}");
+    let st = status().await.unwrap();
+    let cam = st["cameras"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["camera"] == "front")
+        .unwrap()
+        .clone();
+    let unfit = cam["frames_unfit"]["saturated"].as_u64().unwrap()
+        + cam["frames_unfit"]["flat"].as_u64().unwrap();
+    assert!(unfit >= 6, "{cam}");
+    assert!(cam["frames_accepted"].as_u64().unwrap() >= unfit, "{cam}");
+    for side in ["side", "top"] {
+        let c = st["cameras"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["camera"] == side)
+            .unwrap();
+        assert!(c["frames_unfit"].as_object().unwrap().is_empty(), "{c}");
+    }
+    // Every step has a decision from the other views and front absent, with no weight.
+    let steps = all_steps(&client).await?;
+    assert!(steps.len() >= 10);
+    for step in &steps {
+        let view = |name: &str| step.views.iter().find(|v| v.view == name).unwrap();
+        assert!(
+            !view("front").present && view("front").state_weight == 0.0,
+            "{step:?}"
+        );
+        assert!(view("side").present || view("top").present, "{step:?}");
+        assert!(step.states.iter().all(|p| p.index.is_some()), "{step:?}");
+    }
+
+    for a in agents {
+        a.stop().await?;
+    }
+    server.stop().await?;
+    close_session(client).await?;
     router.close().await
 }

@@ -4,6 +4,7 @@
 pub mod decision;
 pub mod detect;
 pub mod experts;
+pub mod health;
 pub mod manifest;
 pub mod onion_status;
 pub mod onnx_writer;

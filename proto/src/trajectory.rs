@@ -25,7 +25,8 @@ pub struct Prediction {
 pub struct ViewContribution {
     /// View name from the domain spec.
     pub view: String,
-    /// Whether a frame of this view was in the synchronized set.
+    /// Whether a usable frame of this view was in the synchronized set (a frame the view-health
+    /// check judged unfit, blown out or flat, counts as absent).
     pub present: bool,
     /// Gating weight of this view for the state variables (0 when absent).
     pub state_weight: f32,

@@ -799,6 +799,16 @@ pub fn aggregate(
         "Robustness: one view degraded at test time only (Gaussian noise sigma 0.1 on all input \
          channels; overexposure min(1, 0.4 + 2x) on RGB; dead = the view is absent)."
             .to_owned(),
+        if spec.n_experts() > 1 {
+            "The view-health check (mvsa_model::health) is off here: the inputs are masked per \
+             expert, so a view's frame is not judged."
+                .to_owned()
+        } else {
+            "A frame the view-health check (mvsa_model::health) judges unfit, more than half its \
+             pixels clipped to white on R, G and B or its RGB flat, is an absent view, in training, \
+             in scoring (after the degradation) and in the fusion server alike."
+                .to_owned()
+        },
         "Not implemented: the paper's two-stream VGG-Net action baseline (Tables I and II). It \
          needs optical-flow input and a VGG-16 per stream; neither a flow pipeline nor a VGG-sized \
          network fits this CPU-only training budget (one VGG-16 forward pass at 224x224 is about \

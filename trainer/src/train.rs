@@ -8,6 +8,7 @@ use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use mvsa_model::decision::{DecisionError, HeadShape, Presence, argmax, fuse_batch};
+use mvsa_model::health::{self, HealthLimits};
 use serde::{Deserialize, Serialize};
 
 use crate::data::Loaded;
@@ -286,11 +287,16 @@ pub enum Degrade {
     Dead,
 }
 
-/// Builds the tensors of one run: frames `[start, start + len)` of every view.
+/// Builds the tensors of one run: frames `[start, start + len)` of every view. A view whose
+/// frame the view-health check ([`mvsa_model::health`]) judges unfit is absent at that step, as
+/// the fusion server treats it; the action uses the step's mask like the states.
 struct RunInputs {
     frames: Vec<Tensor<4>>,
     /// `[samples * views]`, 1 present.
     mask: Vec<f32>,
+    /// `[samples * views]`: the view delivered a frame the view-health check passes (before
+    /// `mask_fn`, i.e. before view dropout).
+    fit: Vec<bool>,
     samples: usize,
 }
 
@@ -310,6 +316,11 @@ fn run_inputs(
     let fl = data.frame_len();
     let shape = [len, p.channels.len(), p.height as usize, p.width as usize];
     let mut degrade = degrade;
+    let limits = HealthLimits::default();
+    // Per view, per frame of the run: judged unfit by the view-health check (after the
+    // degradation, as the server judges what it receives), so absent at that step. The frame is
+    // left as it is: an absent view's features are zeroed by the mask in the networks.
+    let mut unfit = vec![vec![false; len]; ep.frames.len()];
     let frames = ep
         .frames
         .iter()
@@ -321,6 +332,9 @@ fn run_inputs(
             {
                 apply_degrade(&mut values, *kind, p.channels.len(), fl, rng);
             }
+            for (i, frame) in values.chunks(fl).enumerate() {
+                unfit[v][i] = health::assess(frame, p, &limits).is_some();
+            }
             Tensor::from_data(TensorData::new(values, shape), device)
         })
         .collect();
@@ -331,21 +345,30 @@ fn run_inputs(
         _ => None,
     };
     let mut mask = Vec::with_capacity(samples * views);
+    let mut fit = Vec::with_capacity(samples * views);
     for s in 0..samples {
         let t = start + window - 1 + s;
-        for v in 0..views {
-            let present = ep.present[t][v] && dead != Some(v);
-            mask.push(if mask_fn(s, v, present) { 1.0 } else { 0.0 });
+        for (v, unfit) in unfit.iter().enumerate() {
+            let delivered = ep.present[t][v] && dead != Some(v);
+            let healthy = delivered && !unfit[window - 1 + s];
+            fit.push(healthy);
+            // `mask_fn` (view dropout) sees what the camera delivered, so its random stream
+            // does not depend on the check; the check then takes the unfit view away.
+            let kept = mask_fn(s, v, delivered) && healthy;
+            mask.push(if kept { 1.0 } else { 0.0 });
         }
     }
     RunInputs {
         frames,
         mask,
+        fit,
         samples,
     }
 }
 
-fn apply_degrade(
+/// Applies `kind` to `values`, whole preprocessed frames of `frame_len` values with `channels`
+/// planes each (R, G, B first), as the robustness study and training's degradations do.
+pub fn apply_degrade(
     values: &mut [f32],
     kind: Degrade,
     channels: usize,
@@ -485,13 +508,19 @@ pub fn train(
             );
             rng = drop_rng;
             let mut mask = inputs.mask;
-            // Keep at least one view per sample: the first present one.
+            // Keep at least one view per sample: the first present one that the view-health
+            // check passes, else (every view unfit, e.g. a single view overexposed) the first
+            // present one as it is, so the sample still teaches something.
             for s in 0..inputs.samples {
                 let row = &mut mask[s * views..(s + 1) * views];
                 if row.iter().all(|m| *m == 0.0) {
                     let ep = &data.episodes[e];
                     let t = start + window - 1 + s;
-                    if let Some(v) = (0..views).find(|&v| ep.present[t][v]) {
+                    let fit = &inputs.fit[s * views..(s + 1) * views];
+                    let keep = (0..views)
+                        .find(|&v| fit[v])
+                        .or_else(|| (0..views).find(|&v| ep.present[t][v]));
+                    if let Some(v) = keep {
                         row[v] = 1.0;
                     }
                 }
@@ -1248,6 +1277,72 @@ mod tests {
             norms.iter().all(|b| b.gamma.val().is_require_grad()),
             "the gradients were left off"
         );
+    }
+
+    #[test]
+    fn a_view_the_health_check_judges_unfit_is_absent_at_those_steps_only() {
+        let data = random_episode_data(12);
+        let device = Device::default();
+        let (window, len) = (5, 12);
+        let mut rng = Rng::new(1);
+        // Blown out: every RGB value clipped to 1.
+        let white = Degrade::Exposure {
+            offset: 1.0,
+            gain: 0.0,
+        };
+        let inputs = run_inputs(
+            &data,
+            0,
+            0,
+            len,
+            window,
+            &device,
+            |_, _, p| p,
+            Some((1, white, &mut rng)),
+        );
+        assert_eq!(inputs.samples, len + 1 - window);
+        for s in 0..inputs.samples {
+            let row = &inputs.mask[s * VIEWS..(s + 1) * VIEWS];
+            assert_eq!(row, &[1.0, 0.0, 1.0], "sample {s}");
+            assert_eq!(
+                &inputs.fit[s * VIEWS..(s + 1) * VIEWS],
+                &[true, false, true]
+            );
+        }
+        // The same view only darker is healthy, so present.
+        let dark = Degrade::Exposure {
+            offset: 0.0,
+            gain: 0.5,
+        };
+        let inputs = run_inputs(
+            &data,
+            0,
+            0,
+            len,
+            window,
+            &device,
+            |_, _, p| p,
+            Some((1, dark, &mut rng)),
+        );
+        assert!(inputs.mask.iter().all(|m| *m == 1.0));
+        // Dropout (mask_fn) acts after the check: fit still says what the camera delivered.
+        let inputs = run_inputs(
+            &data,
+            0,
+            0,
+            len,
+            window,
+            &device,
+            |_, v, p| p && v != 0,
+            Some((1, white, &mut rng)),
+        );
+        for s in 0..inputs.samples {
+            assert_eq!(&inputs.mask[s * VIEWS..(s + 1) * VIEWS], &[0.0, 0.0, 1.0]);
+            assert_eq!(
+                &inputs.fit[s * VIEWS..(s + 1) * VIEWS],
+                &[true, false, true]
+            );
+        }
     }
 
     #[test]

@@ -676,3 +676,103 @@ fn concurrent_trainings_draw_the_weights_of_their_own_seed() {
         );
     }
 }
+
+/// The view-health check's limits against the simulator's frames as the robustness study sees
+/// them (the dataset recipe's cameras and sensor noise, the spec's input): clean and noisy
+/// frames are all healthy (far from both limits), and the study's overexposure makes most of the
+/// front view's frames unfit. Prints the distributions the trainer README quotes.
+#[test]
+fn the_view_health_check_keeps_clean_and_noisy_frames_and_drops_overexposed_ones() {
+    use mvsa_model::health::{self, HealthLimits};
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = DomainSpec::builtin("onion_sorting").unwrap();
+    let params = WorldParams {
+        episode_s: Some(20.0),
+        ..WorldParams::default()
+    };
+    let world = World::new(spec.clone(), 0, params).unwrap();
+    let cfg = GenerateConfig {
+        episodes: 1,
+        ..GenerateConfig::default()
+    };
+    generate(&world, tmp.path(), &cfg).unwrap();
+    let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
+    let ds = Dataset::open(tmp.path()).unwrap();
+    let loaded = data::load(
+        &ds,
+        &spec,
+        &s.views,
+        &s.preprocessing,
+        &data::Masking::GroundTruth,
+    )
+    .unwrap();
+    let pre = &loaded.preprocessing;
+    let fl = loaded.frame_len();
+    let limits = HealthLimits::default();
+    let mut rng = train::Rng::new(3);
+    let conditions = [
+        ("clean", None),
+        ("noise", Some(Degrade::Noise { sigma: 0.1 })),
+        ("overexpose", Some(Degrade::Overexpose)),
+    ];
+    for (v, frames) in loaded.episodes[0].frames.iter().enumerate() {
+        let view = &spec.views[s.views[v]].name;
+        for (name, kind) in conditions {
+            let mut values = frames.clone();
+            if let Some(kind) = kind {
+                train::apply_degrade(&mut values, kind, pre.channels.len(), fl, &mut rng);
+            }
+            let stats: Vec<_> = values
+                .chunks(fl)
+                .map(|f| health::measure(f, pre).unwrap())
+                .collect();
+            let unfit = values
+                .chunks(fl)
+                .filter(|f| health::assess(f, pre, &limits).is_some())
+                .count();
+            let range = |f: fn(&health::FrameStats) -> f32| {
+                let xs: Vec<f32> = stats.iter().map(f).collect();
+                let lo = xs.iter().copied().fold(f32::INFINITY, f32::min);
+                let hi = xs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                (lo, hi)
+            };
+            let mut sorted: Vec<f32> = stats.iter().map(|s| s.saturated_fraction).collect();
+            sorted.sort_by(f32::total_cmp);
+            let q = |p: f32| sorted[((sorted.len() - 1) as f32 * p) as usize];
+            eprintln!(
+                "  quartiles of the saturated fraction {:.3} {:.3} {:.3}",
+                q(0.25),
+                q(0.5),
+                q(0.75)
+            );
+            let sat = range(|s| s.saturated_fraction);
+            let std = range(|s| s.rgb_std);
+            eprintln!(
+                "{view} {name}: {unfit} of {} unfit; saturated fraction {:.3}..{:.3}, rgb std {:.4}..{:.4}",
+                stats.len(),
+                sat.0,
+                sat.1,
+                std.0,
+                std.1
+            );
+            match name {
+                // The study's overexposure, min(1, 0.4 + 2x), clips about two thirds of the
+                // front view's pixels, a third of the side's and under half of the top's.
+                "overexpose" if view == "front" => assert!(
+                    unfit * 2 >= stats.len(),
+                    "{view} {name}: only {unfit} of {} unfit",
+                    stats.len()
+                ),
+                "overexpose" => {}
+                // Clean and noisy frames: nowhere near either limit.
+                _ => {
+                    assert_eq!(unfit, 0, "{view} {name}");
+                    assert!(
+                        sat.1 < 0.1 && std.0 > 0.02,
+                        "{view} {name}: {sat:?} {std:?}"
+                    );
+                }
+            }
+        }
+    }
+}
