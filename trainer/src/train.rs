@@ -287,16 +287,15 @@ pub enum Degrade {
     Dead,
 }
 
-/// Builds the tensors of one run: frames `[start, start + len)` of every view. A view whose
-/// frame the view-health check ([`mvsa_model::health`]) judges unfit is absent at that step, as
-/// the fusion server treats it; the action uses the step's mask like the states.
+/// Builds the tensors of one run: frames `[start, start + len)` of every view. With `health`
+/// (scoring), a view whose frame the view-health check ([`mvsa_model::health`]) judges unfit is
+/// absent at that step, as the fusion server treats it; the action uses the step's mask like
+/// the states. Training passes `None`: its degraded frames stay present, so the gate also
+/// learns to weight down frames short of the limits (trainer README, "The view-health check").
 struct RunInputs {
     frames: Vec<Tensor<4>>,
     /// `[samples * views]`, 1 present.
     mask: Vec<f32>,
-    /// `[samples * views]`: the view delivered a frame the view-health check passes (before
-    /// `mask_fn`, i.e. before view dropout).
-    fit: Vec<bool>,
     samples: usize,
 }
 
@@ -310,13 +309,13 @@ fn run_inputs(
     device: &Device,
     mut mask_fn: impl FnMut(usize, usize, bool) -> bool,
     degrade: Option<(usize, Degrade, &mut Rng)>,
+    health: Option<&HealthLimits>,
 ) -> RunInputs {
     let ep = &data.episodes[episode];
     let p = &data.preprocessing;
     let fl = data.frame_len();
     let shape = [len, p.channels.len(), p.height as usize, p.width as usize];
     let mut degrade = degrade;
-    let limits = HealthLimits::default();
     // Per view, per frame of the run: judged unfit by the view-health check (after the
     // degradation, as the server judges what it receives), so absent at that step. The frame is
     // left as it is: an absent view's features are zeroed by the mask in the networks.
@@ -332,8 +331,10 @@ fn run_inputs(
             {
                 apply_degrade(&mut values, *kind, p.channels.len(), fl, rng);
             }
-            for (i, frame) in values.chunks(fl).enumerate() {
-                unfit[v][i] = health::assess(frame, p, &limits).is_some();
+            if let Some(limits) = health {
+                for (i, frame) in values.chunks(fl).enumerate() {
+                    unfit[v][i] = health::assess(frame, p, limits).is_some();
+                }
             }
             Tensor::from_data(TensorData::new(values, shape), device)
         })
@@ -345,13 +346,11 @@ fn run_inputs(
         _ => None,
     };
     let mut mask = Vec::with_capacity(samples * views);
-    let mut fit = Vec::with_capacity(samples * views);
     for s in 0..samples {
         let t = start + window - 1 + s;
         for (v, unfit) in unfit.iter().enumerate() {
             let delivered = ep.present[t][v] && dead != Some(v);
             let healthy = delivered && !unfit[window - 1 + s];
-            fit.push(healthy);
             // `mask_fn` (view dropout) sees what the camera delivered, so its random stream
             // does not depend on the check; the check then takes the unfit view away.
             let kept = mask_fn(s, v, delivered) && healthy;
@@ -361,7 +360,6 @@ fn run_inputs(
     RunInputs {
         frames,
         mask,
-        fit,
         samples,
     }
 }
@@ -505,22 +503,17 @@ pub fn train(
                 &device,
                 |_, _, present| present && drop_rng.unit() >= tc.view_dropout,
                 degrade.map(|(v, kind)| (v, kind, &mut noise_rng)),
+                None,
             );
             rng = drop_rng;
             let mut mask = inputs.mask;
-            // Keep at least one view per sample: the first present one that the view-health
-            // check passes, else (every view unfit, e.g. a single view overexposed) the first
-            // present one as it is, so the sample still teaches something.
+            // Keep at least one view per sample: the first present one.
             for s in 0..inputs.samples {
                 let row = &mut mask[s * views..(s + 1) * views];
                 if row.iter().all(|m| *m == 0.0) {
                     let ep = &data.episodes[e];
                     let t = start + window - 1 + s;
-                    let fit = &inputs.fit[s * views..(s + 1) * views];
-                    let keep = (0..views)
-                        .find(|&v| fit[v])
-                        .or_else(|| (0..views).find(|&v| ep.present[t][v]));
-                    if let Some(v) = keep {
+                    if let Some(v) = (0..views).find(|&v| ep.present[t][v]) {
                         row[v] = 1.0;
                     }
                 }
@@ -677,7 +670,17 @@ fn clean_windows(
     let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); views];
     let mut mask = Vec::with_capacity(places.len() * views);
     for &(e, start) in places {
-        let inputs = run_inputs(data, e, start, window, window, device, |_, _, p| p, None);
+        let inputs = run_inputs(
+            data,
+            e,
+            start,
+            window,
+            window,
+            device,
+            |_, _, p| p,
+            None,
+            None,
+        );
         mask.extend(inputs.mask);
         for (v, f) in inputs.frames.into_iter().enumerate() {
             frames[v].push(f);
@@ -929,6 +932,8 @@ pub fn evaluate(
     let window = cfg.arch.window;
     let chunk = 32;
     let mut rng = Rng::new(seed);
+    // Scored as the fusion server decides: unfit frames are absent views.
+    let limits = HealthLimits::default();
     let vars = cfg.state_classes.len();
     let mut correct_state = vec![0usize; vars];
     let mut correct_action = 0usize;
@@ -957,6 +962,7 @@ pub fn evaluate(
                 &device,
                 |_, _, present| present,
                 degrade.map(|(v, k)| (v, k, &mut rng)),
+                Some(&limits),
             );
             let views = cfg.views;
             let mask_t = Tensor::from_data(
@@ -1280,7 +1286,7 @@ mod tests {
     }
 
     #[test]
-    fn a_view_the_health_check_judges_unfit_is_absent_at_those_steps_only() {
+    fn in_scoring_a_view_the_health_check_judges_unfit_is_absent_at_those_steps() {
         let data = random_episode_data(12);
         let device = Device::default();
         let (window, len) = (5, 12);
@@ -1299,15 +1305,12 @@ mod tests {
             &device,
             |_, _, p| p,
             Some((1, white, &mut rng)),
+            Some(&HealthLimits::default()),
         );
         assert_eq!(inputs.samples, len + 1 - window);
         for s in 0..inputs.samples {
             let row = &inputs.mask[s * VIEWS..(s + 1) * VIEWS];
             assert_eq!(row, &[1.0, 0.0, 1.0], "sample {s}");
-            assert_eq!(
-                &inputs.fit[s * VIEWS..(s + 1) * VIEWS],
-                &[true, false, true]
-            );
         }
         // The same view only darker is healthy, so present.
         let dark = Degrade::Exposure {
@@ -1323,9 +1326,10 @@ mod tests {
             &device,
             |_, _, p| p,
             Some((1, dark, &mut rng)),
+            Some(&HealthLimits::default()),
         );
         assert!(inputs.mask.iter().all(|m| *m == 1.0));
-        // Dropout (mask_fn) acts after the check: fit still says what the camera delivered.
+        // Dropout (mask_fn) and the check both take views away.
         let inputs = run_inputs(
             &data,
             0,
@@ -1335,14 +1339,24 @@ mod tests {
             &device,
             |_, v, p| p && v != 0,
             Some((1, white, &mut rng)),
+            Some(&HealthLimits::default()),
         );
         for s in 0..inputs.samples {
             assert_eq!(&inputs.mask[s * VIEWS..(s + 1) * VIEWS], &[0.0, 0.0, 1.0]);
-            assert_eq!(
-                &inputs.fit[s * VIEWS..(s + 1) * VIEWS],
-                &[true, false, true]
-            );
         }
+        // Without the check (training), the blown-out view stays present.
+        let inputs = run_inputs(
+            &data,
+            0,
+            0,
+            len,
+            window,
+            &device,
+            |_, _, p| p,
+            Some((1, white, &mut rng)),
+            None,
+        );
+        assert!(inputs.mask.iter().all(|m| *m == 1.0));
     }
 
     #[test]
