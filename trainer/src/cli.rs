@@ -291,6 +291,10 @@ pub struct TrainingFlags {
     /// gate there, not its expert.
     #[arg(long)]
     pub clean_experts: bool,
+    /// Experimental (gated variants): a view that view dropout takes away from a training
+    /// sample still trains its own expert; dropout acts on the gate and the fused output only.
+    #[arg(long)]
+    pub experts_see_dropped_views: bool,
     /// Experimental (with the correctness gate): this fraction of the training episodes' 6 s
     /// blocks trains only the gates and the rest only the experts, so the gates learn how often
     /// each expert is right on frames it has not fitted.
@@ -339,6 +343,7 @@ impl TrainingFlags {
             independent_experts: self.independent_experts,
             correctness_gate: self.correctness_gate,
             clean_experts: self.clean_experts,
+            experts_see_dropped_views: self.experts_see_dropped_views,
             gate_holdout: self.gate_holdout,
             recalibrate_bn: self.recalibrate_bn,
             cosine_lr: self.cosine_lr,

@@ -1299,6 +1299,10 @@ pub fn markdown(report: &Report) -> String {
             t.clean_experts,
             "views degraded in training train only the gate, not their experts",
         ),
+        (
+            t.experts_see_dropped_views,
+            "views taken away by view dropout still train their own experts",
+        ),
         (t.per_variable_gating, "one state gate per variable"),
         (t.quality_features, "frame statistics in the features"),
         (

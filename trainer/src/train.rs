@@ -87,6 +87,12 @@ pub struct TrainConfig {
     /// the training set's degraded frames too).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub clean_experts: bool,
+    /// Experimental (gated variants): a view that view dropout takes away still trains its own
+    /// expert (whose classifier reads its features unmasked); dropout then acts on the gate and
+    /// the fused output only, so each expert learns from every frame its camera delivered
+    /// instead of `1 - view_dropout` of them.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub experts_see_dropped_views: bool,
     /// Experimental (gated variants with [`Self::correctness_gate`]): this fraction of the
     /// training episodes' time blocks ([`GATE_BLOCK_STEPS`] steps each, spread evenly) trains
     /// only the gates, the rest only the experts (stacking). On the frames an expert has fitted
@@ -230,6 +236,7 @@ impl Default for TrainConfig {
             independent_experts: false,
             correctness_gate: true,
             clean_experts: false,
+            experts_see_dropped_views: false,
             gate_holdout: 0.0,
             recalibrate_bn: true,
             cosine_lr: true,
@@ -296,6 +303,9 @@ struct RunInputs {
     frames: Vec<Tensor<4>>,
     /// `[samples * views]`, 1 present.
     mask: Vec<f32>,
+    /// `[samples * views]`, 1 where the view delivered a frame (judged fit, with `health`),
+    /// whatever `mask_fn` (view dropout) decided.
+    delivered: Vec<f32>,
     samples: usize,
 }
 
@@ -346,6 +356,7 @@ fn run_inputs(
         _ => None,
     };
     let mut mask = Vec::with_capacity(samples * views);
+    let mut delivered_mask = Vec::with_capacity(samples * views);
     for s in 0..samples {
         let t = start + window - 1 + s;
         for (v, unfit) in unfit.iter().enumerate() {
@@ -355,11 +366,13 @@ fn run_inputs(
             // does not depend on the check; the check then takes the unfit view away.
             let kept = mask_fn(s, v, delivered) && healthy;
             mask.push(if kept { 1.0 } else { 0.0 });
+            delivered_mask.push(if healthy { 1.0 } else { 0.0 });
         }
     }
     RunInputs {
         frames,
         mask,
+        delivered: delivered_mask,
         samples,
     }
 }
@@ -520,7 +533,13 @@ pub fn train(
             }
             samples += inputs.samples;
             let degraded = degrade.filter(|_| tc.clean_experts).map(|(v, _)| v);
-            let (experts, gate) = run_loss_masks(&mask, views, degraded, start, window, holdout);
+            let experts_from = if tc.experts_see_dropped_views {
+                &inputs.delivered
+            } else {
+                &mask
+            };
+            let (experts, gate) =
+                run_loss_masks(&mask, experts_from, views, degraded, start, window, holdout);
             expert_mask_all.extend(experts);
             gate_mask_all.extend(gate);
             mask_all.extend(mask);
@@ -721,17 +740,20 @@ fn expert_mask(mask: &[f32], views: usize, degraded: Option<usize>) -> Vec<f32> 
 }
 
 /// The experts' and the gate's loss rows of one run starting at frame `start` whose present
-/// views are `mask` (`[samples * views]`): [`expert_mask`], then the samples
-/// [`TrainConfig::gate_holdout`] gives to the other side zeroed.
+/// views are `mask` (`[samples * views]`): the gate's are `mask`, the experts' are
+/// [`expert_mask`] of `experts_from` (`mask`, or every delivered view with
+/// [`TrainConfig::experts_see_dropped_views`]), then the samples [`TrainConfig::gate_holdout`]
+/// gives to the other side zeroed.
 fn run_loss_masks(
     mask: &[f32],
+    experts_from: &[f32],
     views: usize,
     degraded: Option<usize>,
     start: usize,
     window: usize,
     holdout: f64,
 ) -> (Vec<f32>, Vec<f32>) {
-    let mut experts = expert_mask(mask, views, degraded);
+    let mut experts = expert_mask(experts_from, views, degraded);
     let mut gate = mask.to_vec();
     for s in 0..mask.len() / views.max(1) {
         let role = SampleRole::of(start + window - 1 + s, window, holdout);
@@ -1417,18 +1439,26 @@ mod tests {
         // view 1 degraded with --clean-experts: the expert sample keeps view 0 only, the gate
         // gets nothing (the block's edge).
         let mask = [1.0, 1.0, 1.0, 0.0, 1.0, 1.0];
-        let (experts, gate) = run_loss_masks(&mask, 2, Some(1), 175, window, 0.3);
+        let (experts, gate) = run_loss_masks(&mask, &mask, 2, Some(1), 175, window, 0.3);
         assert_eq!(experts, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         assert_eq!(gate, [0.0; 6]);
         // Well inside the gate block: the gate only, every present view.
-        let (experts, gate) = run_loss_masks(&mask, 2, Some(1), 200, window, 0.3);
+        let (experts, gate) = run_loss_masks(&mask, &mask, 2, Some(1), 200, window, 0.3);
         assert_eq!(experts, [0.0; 6]);
         assert_eq!(gate, mask);
         // Without the split, as before.
-        let (experts, gate) = run_loss_masks(&mask, 2, None, 200, window, 0.0);
+        let (experts, gate) = run_loss_masks(&mask, &mask, 2, None, 200, window, 0.0);
         assert_eq!(
             (experts.as_slice(), gate.as_slice()),
             (&mask[..], &mask[..])
+        );
+        // --experts-see-dropped-views: view 1 of sample 1 was delivered but dropped; its
+        // expert still learns from it, the gate does not see it.
+        let delivered = [1.0; 6];
+        let (experts, gate) = run_loss_masks(&mask, &delivered, 2, None, 200, window, 0.0);
+        assert_eq!(
+            (experts.as_slice(), gate.as_slice()),
+            (&delivered[..], &mask[..])
         );
     }
 
