@@ -82,7 +82,7 @@ pub struct Args {
     pub tracking: Option<PathBuf>,
     /// A frame with more than this fraction of its pixels clipped to white is treated as an
     /// absent view and counted (`mvsa_frames_unfit_total`); 1 turns the test off. The trainer
-    /// trains and scores with the default.
+    /// scores with the default.
     #[arg(long, default_value_t = HealthLimits::default().max_saturated_fraction)]
     pub max_saturated_fraction: f32,
     /// A frame whose RGB standard deviation (0..1 units) is below this is flat (a lens cap, a

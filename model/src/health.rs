@@ -2,14 +2,14 @@
 //!
 //! A camera that is blown out (most of the picture clipped to white) or that delivers a
 //! constant picture (a lens cap, a black or frozen grey sensor) carries next to nothing about
-//! the scene, yet the gating network, having seen few such frames, can still give it a large
-//! weight. Measured on the onion-sorting cross-validation before this check existed: an
-//! overexposed front view cost MVSA-Net 5.5 / 8.5 points on eef_loc / status, a dead one 3.1 /
-//! 4.2. So such a frame is treated as an absent view, exactly as a dead camera: zero gating
-//! weight, the other views renormalised ([`crate::decision`]). This module is the only copy of
-//! the rule: the trainer applies it to every frame it trains and scores on (after its
-//! degradations), the fusion server to every frame it receives, and counts what it flags per
-//! camera.
+//! the scene, yet the gating network can still give it weight. Measured on the onion-sorting
+//! cross-validation before this check existed: an overexposed front view cost MVSA-Net 5.5 /
+//! 8.5 points on eef_loc / status, a dead one 3.1 / 4.2. So such a frame is treated as an absent
+//! view, exactly as a dead camera: zero gating weight, the other views renormalised
+//! ([`crate::decision`]). This module is the only copy of the rule: the trainer's scoring applies
+//! it to every frame it scores (after its degradations), the fusion server to every frame it
+//! receives, and counts what it flags per camera. Training does not: its degraded frames stay
+//! present so the gate learns to weight down those short of the limits.
 //!
 //! The statistics are over the RGB planes of the network input (`rgb_scale` makes them 0..1;
 //! depth is not judged: a depth plane of zeros is a legal "no return everywhere").

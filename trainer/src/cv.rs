@@ -805,8 +805,8 @@ pub fn aggregate(
                 .to_owned()
         } else {
             "A frame the view-health check (mvsa_model::health) judges unfit, more than half its \
-             pixels clipped to white on R, G and B or its RGB flat, is an absent view, in training, \
-             in scoring (after the degradation) and in the fusion server alike."
+             pixels clipped to white on R, G and B or its RGB flat, is an absent view in scoring \
+             (after the degradation), as in the fusion server; training keeps its degraded frames."
                 .to_owned()
         },
         "Not implemented: the paper's two-stream VGG-Net action baseline (Tables I and II). It \
