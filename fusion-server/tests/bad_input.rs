@@ -298,10 +298,7 @@ async fn frames_that_show_nothing_are_absent_views_counted_per_camera() -> anyho
         let client = client.clone();
         tokio::spawn(async move {
             for seq in 0u64.. {
-                let now = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .unwrap()
-                    .as_nanos() as u64;
+                let now = mvsa_fusion_server::server::unix_now_ns();
                 let level = if seq % 2 == 0 { 255 } else { 100 };
                 let bytes = uniform_frame("front", 160, 96, now, seq, level);
                 if client.put("cams/front/rgbd", bytes).await.is_err() {

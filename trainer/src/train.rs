@@ -1313,25 +1313,31 @@ mod tests {
         let device = Device::default();
         let (window, len) = (5, 12);
         let mut rng = Rng::new(1);
+        let limits = HealthLimits::default();
+        // The mask of one run with view 1 degraded by `kind`.
+        let mut mask =
+            |keep: fn(usize, usize, bool) -> bool, kind: Degrade, health: Option<&HealthLimits>| {
+                let inputs = run_inputs(
+                    &data,
+                    0,
+                    0,
+                    len,
+                    window,
+                    &device,
+                    keep,
+                    Some((1, kind, &mut rng)),
+                    health,
+                );
+                assert_eq!(inputs.samples, len + 1 - window);
+                inputs.mask
+            };
         // Blown out: every RGB value clipped to 1.
         let white = Degrade::Exposure {
             offset: 1.0,
             gain: 0.0,
         };
-        let inputs = run_inputs(
-            &data,
-            0,
-            0,
-            len,
-            window,
-            &device,
-            |_, _, p| p,
-            Some((1, white, &mut rng)),
-            Some(&HealthLimits::default()),
-        );
-        assert_eq!(inputs.samples, len + 1 - window);
-        for s in 0..inputs.samples {
-            let row = &inputs.mask[s * VIEWS..(s + 1) * VIEWS];
+        let m = mask(|_, _, p| p, white, Some(&limits));
+        for (s, row) in m.chunks(VIEWS).enumerate() {
             assert_eq!(row, &[1.0, 0.0, 1.0], "sample {s}");
         }
         // The same view only darker is healthy, so present.
@@ -1339,46 +1345,18 @@ mod tests {
             offset: 0.0,
             gain: 0.5,
         };
-        let inputs = run_inputs(
-            &data,
-            0,
-            0,
-            len,
-            window,
-            &device,
-            |_, _, p| p,
-            Some((1, dark, &mut rng)),
-            Some(&HealthLimits::default()),
+        assert!(
+            mask(|_, _, p| p, dark, Some(&limits))
+                .iter()
+                .all(|m| *m == 1.0)
         );
-        assert!(inputs.mask.iter().all(|m| *m == 1.0));
         // Dropout (mask_fn) and the check both take views away.
-        let inputs = run_inputs(
-            &data,
-            0,
-            0,
-            len,
-            window,
-            &device,
-            |_, v, p| p && v != 0,
-            Some((1, white, &mut rng)),
-            Some(&HealthLimits::default()),
-        );
-        for s in 0..inputs.samples {
-            assert_eq!(&inputs.mask[s * VIEWS..(s + 1) * VIEWS], &[0.0, 0.0, 1.0]);
+        let m = mask(|_, v, p| p && v != 0, white, Some(&limits));
+        for row in m.chunks(VIEWS) {
+            assert_eq!(row, &[0.0, 0.0, 1.0]);
         }
         // Without the check (training), the blown-out view stays present.
-        let inputs = run_inputs(
-            &data,
-            0,
-            0,
-            len,
-            window,
-            &device,
-            |_, _, p| p,
-            Some((1, white, &mut rng)),
-            None,
-        );
-        assert!(inputs.mask.iter().all(|m| *m == 1.0));
+        assert!(mask(|_, _, p| p, white, None).iter().all(|m| *m == 1.0));
     }
 
     #[test]

@@ -36,6 +36,23 @@ fn tiny_domain_dataset(domain: &str, dir: &std::path::Path, episodes: u64) -> Do
     spec
 }
 
+/// One 20 s episode of `domain` in `dir` as the dataset recipe records it: the simulator's
+/// default cameras and sensor noise (the ones the shipped detector was trained on).
+fn recipe_episode(domain: &str, seed: u64, dir: &std::path::Path) -> DomainSpec {
+    let spec = DomainSpec::builtin(domain).unwrap();
+    let params = WorldParams {
+        episode_s: Some(20.0),
+        ..WorldParams::default()
+    };
+    let world = World::new(spec.clone(), seed, params).unwrap();
+    let cfg = GenerateConfig {
+        episodes: 1,
+        ..GenerateConfig::default()
+    };
+    generate(&world, dir, &cfg).unwrap();
+    spec
+}
+
 /// A tiny onion dataset of `episodes` in `dir`, loaded for MVSA-Net with ground-truth masks.
 fn tiny_mvsa_loaded(
     dir: &std::path::Path,
@@ -508,18 +525,7 @@ fn patrol_masks_one_frame_per_robot() {
 #[test]
 fn patrol_masks_with_the_shipped_detector_like_the_ground_truth() {
     let tmp = tempfile::tempdir().unwrap();
-    let spec = DomainSpec::builtin("patrol").unwrap();
-    // The simulator's default cameras: the ones the shipped detector was trained on.
-    let params = WorldParams {
-        episode_s: Some(20.0),
-        ..WorldParams::default()
-    };
-    let world = World::new(spec.clone(), 3, params).unwrap();
-    let cfg = GenerateConfig {
-        episodes: 1,
-        ..GenerateConfig::default()
-    };
-    generate(&world, tmp.path(), &cfg).unwrap();
+    let spec = recipe_episode("patrol", 3, tmp.path());
     let ds = Dataset::open(tmp.path()).unwrap();
     let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
     let detector =
@@ -685,17 +691,7 @@ fn concurrent_trainings_draw_the_weights_of_their_own_seed() {
 fn the_view_health_check_keeps_clean_and_noisy_frames_and_drops_overexposed_ones() {
     use mvsa_model::health::{self, HealthLimits};
     let tmp = tempfile::tempdir().unwrap();
-    let spec = DomainSpec::builtin("onion_sorting").unwrap();
-    let params = WorldParams {
-        episode_s: Some(20.0),
-        ..WorldParams::default()
-    };
-    let world = World::new(spec.clone(), 0, params).unwrap();
-    let cfg = GenerateConfig {
-        episodes: 1,
-        ..GenerateConfig::default()
-    };
-    generate(&world, tmp.path(), &cfg).unwrap();
+    let spec = recipe_episode("onion_sorting", 0, tmp.path());
     let s = setup(&spec, &Variant::Mvsa, 4.0).unwrap();
     let ds = Dataset::open(tmp.path()).unwrap();
     let loaded = data::load(
