@@ -254,6 +254,12 @@ pub fn add_map(scene: &mut Scene) {
 }
 
 /// Adds a robot (a TurtleBot-like base, mast and camera) to a scene.
+///
+/// The heading is visible from any side: the base and the top plate are split across the
+/// robot's axis into a light front half and a dark rear half of the robot's own hue (so the
+/// tracker's colour identity still tells the two robots apart), the sensor bar sits on the
+/// rear half and a yellow camera ball on the front. A camera sees a robot coming towards it
+/// light, going away dark, and crossing with its light half leading.
 pub fn add_robot(scene: &mut Scene, index: usize, pose: &RobotPose) -> u8 {
     let id = scene.object(ObjectKind::Robot { index: index as u8 });
     let color = if index == 0 {
@@ -261,29 +267,28 @@ pub fn add_robot(scene: &mut Scene, index: usize, pose: &RobotPose) -> u8 {
     } else {
         v3(0.2, 0.35, 0.85)
     };
+    // Brighter and darker in the same proportions on R, G and B, so the hue stays.
+    let front_color = color * 1.25;
+    let rear_color = color * 0.45;
     let rot = Mat3::rot_z(pose.yaw);
     let p = pose.position;
     let fwd = rot.mul_vec(v3(1.0, 0.0, 0.0));
-    scene.push(
-        Shape::Box {
-            c: p + v3(0.0, 0.0, 0.075),
-            half: v3(0.17, 0.17, 0.055),
-            rot,
-        },
-        color,
-        Texture::Plain,
-        id,
-    );
-    scene.push(
-        Shape::Box {
-            c: p + v3(0.0, 0.0, 0.33),
-            half: v3(0.15, 0.15, 0.012),
-            rot,
-        },
-        color * 1.15,
-        Texture::Plain,
-        id,
-    );
+    // Two halves along the robot's axis: base (half height 0.055 at 0.075) and top plate
+    // (half height 0.012 at 0.33).
+    for (z, half_len, half_h, scale) in [(0.075, 0.17, 0.055, 1.0), (0.33, 0.15, 0.012, 1.15)] {
+        for (side, c) in [(1.0f32, front_color), (-1.0, rear_color)] {
+            scene.push(
+                Shape::Box {
+                    c: p + fwd * (side * half_len * 0.5) + v3(0.0, 0.0, z),
+                    half: v3(half_len * 0.5, half_len, half_h),
+                    rot,
+                },
+                c * scale,
+                Texture::Plain,
+                id,
+            );
+        }
+    }
     scene.capsule(
         p + v3(0.0, 0.0, 0.13),
         p + v3(0.0, 0.0, 0.33),
@@ -293,7 +298,7 @@ pub fn add_robot(scene: &mut Scene, index: usize, pose: &RobotPose) -> u8 {
     );
     scene.push(
         Shape::Box {
-            c: p + fwd * 0.08 + v3(0.0, 0.0, 0.37),
+            c: p - fwd * 0.08 + v3(0.0, 0.0, 0.37),
             half: v3(0.03, 0.13, 0.025),
             rot,
         },
@@ -312,7 +317,10 @@ pub fn add_robot(scene: &mut Scene, index: usize, pose: &RobotPose) -> u8 {
 
 #[cfg(test)]
 mod tests {
+    use mvsa_domain::RgbdFrame;
+
     use super::*;
+    use crate::render::{Camera, RenderOpts, pick, render};
 
     #[test]
     fn robots_stay_in_the_hallway_and_headings_follow_motion() {
@@ -346,6 +354,80 @@ mod tests {
                 t += 0.1;
             }
         }
+    }
+
+    /// Robot A at the origin heading `yaw`, seen from `eye`: the mean RGB of its pixels, and
+    /// how far (in columns) its light pixels lean from its centre (the luma-weighted mean column
+    /// minus the mean column), with the camera.
+    fn robot_pixels(yaw: f32, eye: Vec3) -> (Vec3, f32, Camera) {
+        let pose = RobotPose {
+            position: Vec3::ZERO,
+            yaw,
+            state: [0, 0, heading_of(yaw)],
+            action: STOP,
+        };
+        let mut scene = Scene::new();
+        let id = add_robot(&mut scene, 0, &pose);
+        let cam = Camera::look_at(eye, v3(0.0, 0.0, 0.2), 30.0, 160, 96);
+        let mut frame = RgbdFrame::new(160, 96, 1000);
+        render(&scene, &cam, &RenderOpts::default(), &mut frame);
+        let (mut rgb_sum, mut n, mut u_sum, mut lu_sum, mut l_sum) =
+            (Vec3::ZERO, 0.0, 0.0, 0.0, 0.0);
+        for v in 0..96 {
+            for u in 0..160 {
+                let centre = (u as f32 + 0.5, v as f32 + 0.5);
+                if pick(&scene, &cam, centre.0, centre.1).map(|(o, _)| o) != Some(id) {
+                    continue;
+                }
+                let o = (v * 160 + u) * 3;
+                let c = v3(
+                    frame.rgb[o] as f32,
+                    frame.rgb[o + 1] as f32,
+                    frame.rgb[o + 2] as f32,
+                ) * (1.0 / 255.0);
+                let luma = (c.x + c.y + c.z) / 3.0;
+                rgb_sum = rgb_sum + c;
+                n += 1.0;
+                u_sum += centre.0;
+                lu_sum += luma * centre.0;
+                l_sum += luma;
+            }
+        }
+        assert!(n > 100.0, "the robot covers {n} pixels");
+        (rgb_sum * (1.0 / n), lu_sum / l_sum - u_sum / n, cam)
+    }
+
+    #[test]
+    fn a_robots_heading_shows_in_its_colours_from_any_side() {
+        let luma = |c: Vec3| (c.x + c.y + c.z) / 3.0;
+        // From a low camera like cam2's, 2.5 m away: coming towards it the robot is light,
+        // going away dark, and both keep robot A's red hue (the tracker's identity colour).
+        let eye = v3(2.5, 0.0, 0.6);
+        let (towards, _, _) = robot_pixels(0.0, eye);
+        let (away, _, _) = robot_pixels(PI, eye);
+        assert!(
+            luma(towards) > 1.5 * luma(away),
+            "towards {towards:?}, away {away:?}"
+        );
+        for c in [towards, away] {
+            assert!(c.x > c.y && c.x > c.z, "not red: {c:?}");
+        }
+        // Crossing the view, seen from the north: the light pixels lean to the front's side
+        // of the image, and turned round, to the other side.
+        let eye = v3(0.0, 2.5, 0.6);
+        let (_, lean_east, cam) = robot_pixels(0.0, eye);
+        let (_, lean_west, _) = robot_pixels(PI, eye);
+        let east_u = cam.project(v3(0.3, 0.0, 0.2)).unwrap().0;
+        let west_u = cam.project(v3(-0.3, 0.0, 0.2)).unwrap().0;
+        let east_side = (east_u - west_u).signum();
+        assert!(
+            lean_east * east_side > 1.0,
+            "heading east, light pixels lean {lean_east} px"
+        );
+        assert!(
+            lean_west * east_side < -1.0,
+            "heading west, light pixels lean {lean_west} px"
+        );
     }
 
     #[test]
