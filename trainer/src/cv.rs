@@ -79,6 +79,10 @@ pub struct FoldResult {
     /// Wall time of this fold: training and every scoring pass.
     #[serde(default)]
     pub seconds: f64,
+    /// The `evaluate` run that computed it: its [`RunLog::id`] in `results/runs.json`. Absent
+    /// in results written before it was recorded (2026-12-18).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<u64>,
     /// What it was computed with; a resumed run refuses a result whose setup differs from its
     /// own. Absent in results written before it was recorded (those are reused with a warning).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -198,6 +202,14 @@ pub struct Report {
     /// Those runs (`results/runs.json`).
     #[serde(default)]
     pub runs: Vec<RunLog>,
+    /// Per entry of `runs`, how many of the stored fold results it computed (a run's other
+    /// results were recomputed and replaced by a later run).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub stored_by_run: Vec<usize>,
+    /// Stored fold results whose run is not in `runs` (written before a result recorded its
+    /// run, or by a run whose entry is gone).
+    #[serde(default)]
+    pub stored_unattributed: usize,
     /// Labels-only reference: the training folds' majority class per head.
     #[serde(default)]
     pub reference: Option<Row>,
@@ -311,6 +323,7 @@ fn run_fold(
         clean,
         robustness,
         seconds: fold_started.elapsed().as_secs_f64(),
+        run: None,
         setup: Some(current.clone()),
     })
 }
@@ -394,6 +407,11 @@ pub fn run(
         }
         setups.push(s);
     }
+    // Longest first: a fold's cost grows with its view count (a single view costs about a third
+    // of a 3-view network), so the queue's tail, where a worker may run alone while the other
+    // has nothing left, holds the cheapest folds. The sort is stable, so the rest keep variant
+    // then fold order; each result depends only on its (variant, fold), never on the order.
+    tasks.sort_by_key(|&(i, _)| std::cmp::Reverse(setups[i].views.len()));
     // One loaded copy per distinct (views, preprocessing): MVSA-Net, no_gating and
     // no_state_action share theirs.
     let mut loaded: Vec<crate::data::Loaded> = Vec::new();
@@ -429,8 +447,10 @@ pub fn run(
         Ok(text) => serde_json::from_str(&text).map_err(|e| io_err(&runs_path, e))?,
         Err(_) => Vec::new(),
     };
+    let this_run = unix_now_ns();
     if !tasks.is_empty() {
         runs.push(RunLog {
+            id: this_run,
             finished_unix_s: unix_now(),
             seconds: 0.0,
             folds_computed: 0,
@@ -484,7 +504,8 @@ pub fn run(
                         &current,
                         progress,
                     )
-                    .and_then(|r| {
+                    .and_then(|mut r| {
+                        r.run = Some(this_run);
                         let path = result_dir(out, variant).join(format!("fold{fold}.json"));
                         let text =
                             serde_json::to_string_pretty(&r).map_err(|e| io_err(&path, e))?;
@@ -518,6 +539,21 @@ pub fn run(
     let runs = log.into_inner().unwrap_or_else(|p| p.into_inner());
     let mut report = aggregate(spec, cfg, &results, seconds);
     report.wall_seconds = runs.iter().fold(0.0, |acc, r| acc + r.seconds);
+    report.stored_by_run = vec![0; runs.len()];
+    for r in cfg
+        .variants
+        .iter()
+        .filter_map(|v| results.get(&v.to_string()))
+        .flatten()
+    {
+        let k = r
+            .run
+            .and_then(|id| runs.iter().position(|l| l.id != 0 && l.id == id));
+        match k.and_then(|k| report.stored_by_run.get_mut(k)) {
+            Some(n) => *n += 1,
+            None => report.stored_unattributed += 1,
+        }
+    }
     report.runs = runs;
     report.reference = majority(spec, dataset, &splits, spec.window)?;
     report.unseen_percent = unseen(spec, dataset, spec.window);
@@ -556,6 +592,10 @@ fn status_rules_section(out: &Path) -> String {
 /// assembled from several resumed runs still states the wall time they took together.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunLog {
+    /// When the run started (unix nanoseconds), naming it in the fold results it computed
+    /// ([`FoldResult::run`]); 0 in entries written before it was recorded.
+    #[serde(default)]
+    pub id: u64,
     /// When the entry was last written (the run's end, or its last finished fold result).
     pub finished_unix_s: u64,
     /// Wall time from the run's start to its end, or to its last finished fold result.
@@ -569,11 +609,15 @@ pub struct RunLog {
     pub in_progress: bool,
 }
 
-fn unix_now() -> u64 {
+fn unix_now_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
+        .map(|d| d.as_nanos() as u64)
         .unwrap_or(0)
+}
+
+fn unix_now() -> u64 {
+    unix_now_ns() / 1_000_000_000
 }
 
 fn write_runs(path: &Path, runs: &[RunLog]) -> Result<(), CvError> {
@@ -887,6 +931,8 @@ pub fn aggregate(
         seconds,
         wall_seconds: 0.0,
         runs: Vec::new(),
+        stored_by_run: Vec::new(),
+        stored_unattributed: 0,
         reference: None,
         unseen_percent: None,
         masking: None,
@@ -1251,6 +1297,68 @@ fn paper_deltas(heads: &[String], paper: &[PaperRow]) -> String {
     s
 }
 
+/// Which runs computed the stored fold results, when there is more than one run or a stored
+/// result does not say: a result recomputed by a later run has its work counted twice in the
+/// runs' wall time, so the paragraph also bounds what a regeneration from nothing takes.
+fn run_accounting(report: &Report) -> String {
+    let unattributed = report.stored_unattributed;
+    if report.runs.len() <= 1 && unattributed == 0 {
+        return String::new();
+    }
+    let mut s = String::new();
+    // Listed when some stored result names its run (all of them, but for old results).
+    let attributed = report.stored_by_run.len() == report.runs.len()
+        && report.stored_by_run.iter().any(|&n| n > 0);
+    if attributed {
+        let per_run: Vec<String> = report
+            .runs
+            .iter()
+            .zip(&report.stored_by_run)
+            .enumerate()
+            .map(|(k, (r, stored))| {
+                format!(
+                    "{} {}, {} computed, {stored} stored",
+                    k + 1,
+                    hms(r.seconds),
+                    r.folds_computed
+                )
+            })
+            .collect();
+        s.push_str(&format!("By run: {}.", per_run.join("; ")));
+    }
+    if unattributed > 0 {
+        s.push_str(&format!(
+            "{}{unattributed} stored fold result{} no run in `results/runs.json` (written before \
+             a result recorded its run, or by a run whose entry is gone).",
+            if s.is_empty() { "" } else { " " },
+            if unattributed == 1 {
+                " names"
+            } else {
+                "s name"
+            },
+        ));
+    }
+    let computed: usize = report.runs.iter().map(|r| r.folds_computed).sum();
+    let stored: usize = report.stored_by_run.iter().sum::<usize>() + unattributed;
+    if computed > stored {
+        s.push_str(&format!(
+            " At least {} of the fold results the runs computed were recomputed by a later run, \
+             so the wall time above counts their work twice.",
+            computed - stored
+        ));
+    }
+    if report.jobs > 0 {
+        s.push_str(&format!(
+            " A regeneration from nothing, {} folds at once, takes at least the stored folds' \
+             own wall times over {}: {}.",
+            report.jobs,
+            report.jobs,
+            hms(report.fold_seconds / report.jobs as f64)
+        ));
+    }
+    s.trim_start().to_owned() + "\n\n"
+}
+
 fn hms(seconds: f64) -> String {
     let s = seconds.round() as u64;
     format!("{}h {:02}m {:02}s", s / 3600, s / 60 % 60, s % 60)
@@ -1372,6 +1480,7 @@ pub fn markdown(report: &Report) -> String {
         hms(report.fold_seconds),
         report.fold_seconds,
     ));
+    s.push_str(&run_accounting(report));
     if !report.command.is_empty() {
         s.push_str(&format!(
             "Written by:\n\n```sh\n{}\n```\n\nRegenerate the full reports with \
@@ -1510,6 +1619,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("runs.json");
         let earlier = RunLog {
+            id: 7,
             finished_unix_s: 1,
             seconds: 100.0,
             folds_computed: 3,
@@ -1517,6 +1627,7 @@ mod tests {
             in_progress: false,
         };
         let this = RunLog {
+            id: 8,
             seconds: 0.0,
             folds_computed: 0,
             in_progress: true,
@@ -1544,6 +1655,7 @@ mod tests {
         )
         .unwrap();
         assert!(!old.in_progress);
+        assert_eq!(old.id, 0);
     }
 
     #[test]

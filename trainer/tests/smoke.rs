@@ -387,6 +387,32 @@ fn cross_validation_writes_a_resumable_report() {
         md.contains("in 2 runs of `evaluate`, which computed 5 fold results (2, 2 folds at once);"),
         "{md}"
     );
+    // Each result names the run that computed it, so the report tells which runs' results are
+    // still stored: the first run's no_gating fold 1 was recomputed by the second.
+    let runs: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results/runs.json")).unwrap())
+            .unwrap();
+    let run_of = |path: &std::path::Path| {
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        r["run"].as_u64().unwrap()
+    };
+    let (first, second) = (
+        runs[0]["id"].as_u64().unwrap(),
+        runs[1]["id"].as_u64().unwrap(),
+    );
+    assert!(first > 0 && second > first, "{runs}");
+    assert_eq!(run_of(&kept), first);
+    assert_eq!(run_of(&redone), second);
+    for needle in [
+        ", 4 computed, 3 stored; 2 ",
+        ", 1 computed, 1 stored.",
+        "At least 1 of the fold results the runs computed were recomputed by a later run",
+        "A regeneration from nothing, 2 folds at once, takes at least the stored folds' own wall \
+         times over 2: ",
+    ] {
+        assert!(md.contains(needle), "{needle:?} not in {md}");
+    }
 
     // A run stopped before its end leaves its entry marked in progress (cv::log_run, unit
     // test the_run_log_is_kept_up_to_date_fold_by_fold); the report says so.
@@ -423,6 +449,10 @@ fn cross_validation_writes_a_resumable_report() {
         md.contains(
             "at least 3 of the 4 stored results were computed by runs stopped before their end"
         ),
+        "{md}"
+    );
+    assert!(
+        md.contains("3 stored fold results name no run in `results/runs.json`"),
         "{md}"
     );
 
