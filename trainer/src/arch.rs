@@ -127,11 +127,22 @@ impl Arch {
     /// convolutions keep the paper's 3x3/2 (padded) and pool 4x4/3; each ConvGRU input
     /// convolution strides 2 (the paper's value) only if its input is at least 12x12, else 1.
     pub fn for_input(height: usize, width: usize, in_channels: usize) -> Result<Self, ArchError> {
-        let s1 = match height {
+        Self::for_input_with(height, width, in_channels, None)
+    }
+
+    /// [`Self::for_input`], with the first state convolution's stride given (`None`: the rule
+    /// above); the strides that depend on the map reaching them follow from it.
+    pub fn for_input_with(
+        height: usize,
+        width: usize,
+        in_channels: usize,
+        state_conv1_stride: Option<usize>,
+    ) -> Result<Self, ArchError> {
+        let s1 = state_conv1_stride.unwrap_or(match height {
             0..48 => 1,
             48..180 => 2,
             _ => 3,
-        };
+        });
         let conv = |stride: usize| ConvSpec {
             kernel: KERNEL_3X9,
             stride: [stride, stride],
@@ -327,6 +338,22 @@ mod tests {
         assert_eq!(s.state_layers.last().unwrap().1, [32, 3, 6]);
         assert_eq!(s.encoding, [32, 29, 53]);
         assert_eq!(s.action_features, 32 * 8 * 14);
+    }
+
+    #[test]
+    fn a_given_first_stride_sets_the_strides_that_follow_from_it() {
+        let arch = Arch::for_input_with(60, 100, 4, Some(1)).unwrap();
+        assert_eq!(arch.state_convs[0].stride, [1, 1]);
+        // pool 1 leaves 19x33, so pool 2 keeps the paper's stride 3 (6x11), conv 5 stays at 1
+        assert_eq!(arch.state_pools[1].stride, [3, 3]);
+        assert_eq!(arch.state_convs[4].stride, [1, 1]);
+        let s = arch.shapes().unwrap();
+        assert_eq!(s.state_layers.last().unwrap().1, [32, 3, 5]);
+        assert_eq!(s.state_features, 32 * 3 * 5);
+        assert_eq!(
+            Arch::for_input_with(60, 100, 4, None).unwrap(),
+            Arch::for_input(60, 100, 4).unwrap()
+        );
     }
 
     #[test]

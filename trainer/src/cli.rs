@@ -276,6 +276,11 @@ pub struct TrainingFlags {
     #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
           action = clap::ArgAction::Set)]
     pub quality_features: bool,
+    /// Experimental: the first state convolution's stride (default: 1 below 48 input rows, 2
+    /// below 180, 3 above). Stride 1 at 60x100 keeps a far robot several cells wide past the
+    /// first pool, at about three times the state branch's cost.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=4))]
+    pub state_conv1_stride: Option<u8>,
     /// Experimental (gated variants): the fused loss trains only the gates; each view's
     /// classifier learns from its own loss at full weight (replaces --aux-weight).
     #[arg(long)]
@@ -340,6 +345,7 @@ impl TrainingFlags {
             degrade_prob: self.degrade_prob,
             per_variable_gating: self.per_variable_gating,
             quality_features: self.quality_features,
+            state_conv1_stride: self.state_conv1_stride.map(usize::from),
             independent_experts: self.independent_experts,
             correctness_gate: self.correctness_gate,
             clean_experts: self.clean_experts,
@@ -680,7 +686,7 @@ fn train_setup(args: &TrainArgs) -> anyhow::Result<(DomainSpec, Variant, Setup)>
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let variant = parse_variant(&args.variant).context("--variant")?;
     let setup =
-        setup(&spec, &variant, args.training.depth_clip_m)?.shaped_by(&args.training.config());
+        setup(&spec, &variant, args.training.depth_clip_m)?.shaped_by(&args.training.config())?;
     Ok((spec, variant, setup))
 }
 
@@ -913,5 +919,26 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("maybe"), "{err}");
+    }
+
+    /// `--state-conv1-stride` reaches the trained network's architecture, and a stride the
+    /// network cannot take is refused by the parser.
+    #[test]
+    fn the_first_state_stride_shapes_the_network() {
+        let setup = |extra: &[&str]| match parse(extra).unwrap().command {
+            Command::Train(t) => train_setup(&t).unwrap().2,
+            other => panic!("parsed as {other:?}"),
+        };
+        assert_eq!(training(&[]).state_conv1_stride, None);
+        assert_eq!(setup(&[]).net.arch.state_convs[0].stride, [2, 2]);
+        let s1 = setup(&["--state-conv1-stride", "1"]).net.arch;
+        assert_eq!(s1.state_convs[0].stride, [1, 1]);
+        assert!(s1.quality_features, "the other shaping flags still apply");
+        for bad in ["0", "5", "two"] {
+            let err = parse(&["--state-conv1-stride", bad])
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(bad), "{err}");
+        }
     }
 }

@@ -374,7 +374,7 @@ pub fn run(
     let mut setups = Vec::with_capacity(cfg.variants.len());
     let mut tasks: Vec<(usize, usize)> = Vec::new();
     for (i, variant) in cfg.variants.iter().enumerate() {
-        let s = setup(spec, variant, cfg.depth_clip_m)?.shaped_by(&cfg.train);
+        let s = setup(spec, variant, cfg.depth_clip_m)?.shaped_by(&cfg.train)?;
         let dir = result_dir(out, variant);
         for fold in 0..splits.len() {
             let path = dir.join(format!("fold{fold}.json"));
@@ -1432,6 +1432,9 @@ pub fn markdown(report: &Report) -> String {
             100.0 * t.gate_holdout,
             train::GATE_BLOCK_STEPS
         ));
+    }
+    if let Some(stride) = t.state_conv1_stride {
+        options.push(format!("first state convolution at stride {stride}"));
     }
     if !options.is_empty() {
         s.push_str(&format!("Training options: {}.\n\n", options.join("; ")));

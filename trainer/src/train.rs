@@ -68,6 +68,12 @@ pub struct TrainConfig {
     /// stored configuration without the field is one written before, and had it off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub quality_features: bool,
+    /// Experimental: the first state convolution's stride instead of the resolution's rule
+    /// ([`crate::arch::Arch::for_input_with`]); a smaller stride keeps small objects (the
+    /// patrol robots in a far view) several cells wide past the first pool, at about three
+    /// times the state branch's cost for stride 1 against 2.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_conv1_stride: Option<usize>,
     /// Experimental (gated variants): the fused loss trains only the gating networks (the
     /// experts' logits enter it detached) and each view's classifier learns from its own NLL at
     /// full weight, as a single-view SA-Net would, instead of `aux_weight`. Against the
@@ -233,6 +239,7 @@ impl Default for TrainConfig {
             degrade_prob: DEFAULT_DEGRADE_PROB,
             per_variable_gating: false,
             quality_features: true,
+            state_conv1_stride: None,
             independent_experts: false,
             correctness_gate: true,
             clean_experts: false,

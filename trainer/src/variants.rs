@@ -63,11 +63,17 @@ pub struct Setup {
 
 impl Setup {
     /// This setup with the training options that change the network's shape (one state gate
-    /// per variable, the quality features) applied: what `train` and `evaluate` train.
-    pub fn shaped_by(mut self, train: &crate::train::TrainConfig) -> Self {
+    /// per variable, the quality features, the first state convolution's stride) applied:
+    /// what `train` and `evaluate` train.
+    pub fn shaped_by(mut self, train: &crate::train::TrainConfig) -> Result<Self, VariantError> {
+        if let Some(stride) = train.state_conv1_stride {
+            let arch = &self.net.arch;
+            self.net.arch =
+                Arch::for_input_with(arch.input[0], arch.input[1], arch.in_channels, Some(stride))?;
+        }
         self.net.gate_per_variable = train.per_variable_gating;
         self.net.arch.quality_features = train.quality_features;
-        self
+        Ok(self)
     }
 }
 
