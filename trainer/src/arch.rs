@@ -90,6 +90,10 @@ pub struct Arch {
     /// horizontal neighbours), so the classifiers and the gating see exposure and noise.
     #[serde(default)]
     pub quality_features: bool,
+    /// Experimental (`--state-bn-every-conv`): batch norm after each of the state convolutions
+    /// 1-4 too, not only after conv 5 (the paper's), before its LeakyReLU.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub state_bn_every_conv: bool,
 }
 
 /// Tensor shapes (per sample, channels first) that an [`Arch`] produces.
@@ -183,6 +187,7 @@ impl Arch {
             leaky_slope: 0.01,
             window: 5,
             quality_features: false,
+            state_bn_every_conv: false,
         };
         // Decide the strides that depend on the map reaching them, then check the whole thing.
         let before_pool2 = arch.state_map_before_pool2()?;

@@ -281,6 +281,10 @@ pub struct TrainingFlags {
     /// first pool, at about three times the state branch's cost.
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=4))]
     pub state_conv1_stride: Option<u8>,
+    /// Experimental: batch norm after each of the state convolutions 1-4 too, not only after
+    /// conv 5 (the paper's).
+    #[arg(long)]
+    pub state_bn_every_conv: bool,
     /// Experimental (gated variants): the fused loss trains only the gates; each view's
     /// classifier learns from its own loss at full weight (replaces --aux-weight).
     #[arg(long)]
@@ -346,6 +350,7 @@ impl TrainingFlags {
             per_variable_gating: self.per_variable_gating,
             quality_features: self.quality_features,
             state_conv1_stride: self.state_conv1_stride.map(usize::from),
+            state_bn_every_conv: self.state_bn_every_conv,
             independent_experts: self.independent_experts,
             correctness_gate: self.correctness_gate,
             clean_experts: self.clean_experts,

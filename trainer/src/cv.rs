@@ -1414,6 +1414,10 @@ pub fn markdown(report: &Report) -> String {
         (t.per_variable_gating, "one state gate per variable"),
         (t.quality_features, "frame statistics in the features"),
         (
+            t.state_bn_every_conv,
+            "batch norm after every state convolution",
+        ),
+        (
             t.recalibrate_bn,
             "batch norm statistics re-estimated on clean training windows after training",
         ),

@@ -136,6 +136,8 @@ pub struct StateBranch {
     convs: Vec<Conv2d>,
     pools: Vec<MaxPool2d>,
     bn: BatchNorm,
+    /// After convolutions 1-4 with [`Arch::state_bn_every_conv`]; empty otherwise.
+    bns: Vec<BatchNorm>,
     slope: f64,
     quality: bool,
 }
@@ -160,8 +162,24 @@ impl StateBranch {
             convs,
             pools: arch.state_pools.iter().map(pool).collect(),
             bn: BatchNormConfig::new(f).init(device),
+            bns: if arch.state_bn_every_conv {
+                (0..4)
+                    .map(|_| BatchNormConfig::new(f).init(device))
+                    .collect()
+            } else {
+                Vec::new()
+            },
             slope: arch.leaky_slope,
             quality: arch.quality_features,
+        }
+    }
+
+    /// Convolution `i` (0-based, 0-3), then its batch norm if there is one.
+    fn conv_bn(&self, i: usize, x: Tensor<4>) -> Tensor<4> {
+        let x = self.convs[i].forward(x);
+        match self.bns.get(i) {
+            Some(bn) => bn.forward(x),
+            None => x,
         }
     }
 
@@ -169,10 +187,10 @@ impl StateBranch {
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         let s = self.slope;
         let input = x.clone();
-        let x = self.pools[0].forward(leaky(self.convs[0].forward(x), s));
-        let x = leaky(self.convs[1].forward(x), s);
-        let x = self.pools[1].forward(leaky(self.convs[2].forward(x), s));
-        let x = leaky(self.convs[3].forward(x), s);
+        let x = self.pools[0].forward(leaky(self.conv_bn(0, x), s));
+        let x = leaky(self.conv_bn(1, x), s);
+        let x = self.pools[1].forward(leaky(self.conv_bn(2, x), s));
+        let x = leaky(self.conv_bn(3, x), s);
         let x = self.bn.forward(self.convs[4].forward(x));
         let f = flatten(self.pools[2].forward(leaky(x, s)));
         if self.quality {
@@ -625,7 +643,11 @@ impl MvsaNet {
         let mlps = Mlp::batch_norms_mut;
         let state = &mut self.state;
         let head = &mut self.action.head;
-        let mut all: Vec<&mut BatchNorm> = state.branches.iter_mut().map(|b| &mut b.bn).collect();
+        let mut all: Vec<&mut BatchNorm> = state
+            .branches
+            .iter_mut()
+            .flat_map(|b| std::iter::once(&mut b.bn).chain(b.bns.iter_mut()))
+            .collect();
         all.extend(state.classifiers.iter_mut().flat_map(mlps));
         all.extend(state.gating.iter_mut().flat_map(mlps));
         all.extend(head.temporal.iter_mut().map(|t| &mut t.bn));
@@ -686,6 +708,27 @@ mod tests {
             .collect();
         assert!(gates.iter().all(|g| g.len() == 4));
         assert_ne!(gates[0], gates[1], "separate heads, separate weights");
+    }
+
+    #[test]
+    fn batch_norm_after_every_state_convolution_keeps_the_features_shape() {
+        let device = Device::default();
+        let mask = Tensor::<2>::ones([2, 2], &device);
+        let x = frames(2, |i| (i % 5) as f32 / 5.0);
+        let mut cfg = small(false, false);
+        let plain = StateNet::new(&cfg, &device).forward(x.clone(), mask.clone());
+        cfg.arch.state_bn_every_conv = true;
+        let mut net = MvsaNet::new(&cfg, &device);
+        let before = MvsaNet::new(&small(false, false), &device)
+            .batch_norms_mut()
+            .len();
+        assert_eq!(
+            net.batch_norms_mut().len(),
+            before + 2 * 4,
+            "4 more per view"
+        );
+        let with = net.state.forward(x, mask);
+        assert_eq!(with.features[0].dims(), plain.features[0].dims());
     }
 
     #[test]

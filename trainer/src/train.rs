@@ -74,6 +74,10 @@ pub struct TrainConfig {
     /// times the state branch's cost for stride 1 against 2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state_conv1_stride: Option<usize>,
+    /// Experimental: batch norm after every state convolution
+    /// ([`crate::arch::Arch::state_bn_every_conv`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub state_bn_every_conv: bool,
     /// Experimental (gated variants): the fused loss trains only the gating networks (the
     /// experts' logits enter it detached) and each view's classifier learns from its own NLL at
     /// full weight, as a single-view SA-Net would, instead of `aux_weight`. Against the
@@ -240,6 +244,7 @@ impl Default for TrainConfig {
             per_variable_gating: false,
             quality_features: true,
             state_conv1_stride: None,
+            state_bn_every_conv: false,
             independent_experts: false,
             correctness_gate: true,
             clean_experts: false,

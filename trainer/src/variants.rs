@@ -73,6 +73,7 @@ impl Setup {
         }
         self.net.gate_per_variable = train.per_variable_gating;
         self.net.arch.quality_features = train.quality_features;
+        self.net.arch.state_bn_every_conv = train.state_bn_every_conv;
         Ok(self)
     }
 }
