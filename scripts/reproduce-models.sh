@@ -44,6 +44,17 @@ mask_args() {
   esac
 }
 
+# The shipped models' training beyond the trainer's defaults. The patrol model trains 1,600
+# steps instead of 400: its heading, a cue a few pixels wide, is learnt slowly (38.0 % held out
+# at 400 steps, 62.8 % at 1,600; trainer README, "The patrol heading is in the picture, and
+# learnt slowly"). It is trained once, outside the cross-validation's budget.
+model_args() {
+  case "$1" in
+    patrol) echo "--steps 1600" ;;
+    *) echo "" ;;
+  esac
+}
+
 has_stage() { [[ " $stages " == *" $1 "* ]]; }
 
 bash scripts/setup-ort.sh
@@ -80,7 +91,7 @@ for domain in $domains; do
     SECONDS=0
     # shellcheck disable=SC2046 # the recipe is a list of arguments
     nice -n "$nice_level" "$trainer" train --domain "$domain" --data "$data" --out "$model" \
-      $(mask_args "$domain") --quiet
+      $(mask_args "$domain") $(model_args "$domain") --quiet
     echo "model $domain trained and exported in ${SECONDS} s"
   fi
 done
