@@ -68,8 +68,11 @@ impl Setup {
     pub fn shaped_by(mut self, train: &crate::train::TrainConfig) -> Result<Self, VariantError> {
         if let Some(stride) = train.state_conv1_stride {
             let arch = &self.net.arch;
+            let window = arch.window;
             self.net.arch =
                 Arch::for_input_with(arch.input[0], arch.input[1], arch.in_channels, Some(stride))?;
+            // `setup` sets the domain's window after `Arch::for_input`; keep it.
+            self.net.arch.window = window;
         }
         self.net.gate_per_variable = train.per_variable_gating;
         self.net.arch.quality_features = train.quality_features;
