@@ -320,6 +320,11 @@ pub struct TrainingFlags {
     #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
           action = clap::ArgAction::Set)]
     pub cosine_lr: bool,
+    /// Experimental: per step, this many more frames per view, from places where the view
+    /// delivered a frame, train that view's own state classifier alone (the experts with
+    /// gating, a single-view network's classifier). 0: none.
+    #[arg(long, default_value_t = 0)]
+    pub state_extra_samples: usize,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -358,6 +363,7 @@ impl TrainingFlags {
             gate_holdout: self.gate_holdout,
             recalibrate_bn: self.recalibrate_bn,
             cosine_lr: self.cosine_lr,
+            state_extra_samples: self.state_extra_samples,
             seed: self.seed,
         }
     }
@@ -604,8 +610,9 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
             &loaded,
             &training,
             meta.seed,
-            train::BN_RECALIBRATION_BATCH,
-            train::BN_RECALIBRATION_PASSES,
+            // The checkpoint does not say whether training drew extra state frames
+            // (`--state-extra-samples`): the re-estimate is over the windows alone.
+            train::Recalibration::DEFAULT,
         )?;
         net.valid()
     } else {

@@ -1440,6 +1440,12 @@ pub fn markdown(report: &Report) -> String {
     if let Some(stride) = t.state_conv1_stride {
         options.push(format!("first state convolution at stride {stride}"));
     }
+    if t.state_extra_samples > 0 {
+        options.push(format!(
+            "{} extra frames per view per step train each view's own state classifier",
+            t.state_extra_samples
+        ));
+    }
     if !options.is_empty() {
         s.push_str(&format!("Training options: {}.\n\n", options.join("; ")));
     }

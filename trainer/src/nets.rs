@@ -317,12 +317,63 @@ impl StateNet {
 
     /// `frames[n]`: `[b, in_channels, H, W]` of view n; `mask`: `[b, views]`, 1 present, 0 absent.
     pub fn forward(&self, frames: Vec<Tensor<4>>, mask: Tensor<2>) -> StateOut {
-        let features: Vec<Tensor<2>> = self
+        let views = frames.len();
+        self.forward_with_extras(frames, mask, vec![None; views]).0
+    }
+
+    /// The views whose classifier reads that view's features alone, so that a frame of that
+    /// view without the others can train it: every view with gating (its expert), the one view
+    /// of a single-view network; none for a multi-view network without gating.
+    pub fn single_view_classifiers(&self) -> Vec<usize> {
+        match (&self.gating, self.branches.len()) {
+            (Some(_), n) => (0..n).collect(),
+            (None, 1) => vec![0],
+            (None, _) => Vec::new(),
+        }
+    }
+
+    /// [`Self::forward`], plus `extras[n]`: more frames of view n alone, `[e_n, C, H, W]`, for
+    /// training its classifier (the views of [`Self::single_view_classifiers`]; others must be
+    /// `None`). Each view's state branch and classifier run once on its frames and extras
+    /// together, so their batch norms normalise both with one batch's statistics; the gating and
+    /// the outputs see only `frames`. Returns, per view, its classifier's logits on the extras,
+    /// one `[e_n, classes]` per state variable.
+    pub fn forward_with_extras(
+        &self,
+        frames: Vec<Tensor<4>>,
+        mask: Tensor<2>,
+        extras: Vec<Option<Tensor<4>>>,
+    ) -> (StateOut, Vec<Option<Vec<Tensor<2>>>>) {
+        let b = frames.first().map(|f| f.dims()[0]).unwrap_or(0);
+        let mut extras: Vec<Option<Tensor<4>>> = extras;
+        extras.resize(frames.len(), None);
+        // Per view: the main rows' features, and the extras' (if any).
+        let (features, extra_features): (Vec<Tensor<2>>, Vec<Option<Tensor<2>>>) = self
             .branches
             .iter()
             .zip(frames)
-            .map(|(branch, x)| branch.forward(x))
+            .zip(extras)
+            .map(|((branch, x), extra)| match extra {
+                Some(e) => {
+                    let n = e.dims()[0];
+                    let f = branch.forward(Tensor::cat(vec![x, e], 0));
+                    (f.clone().narrow(0, 0, b), Some(f.narrow(0, b, n)))
+                }
+                None => (branch.forward(x), None),
+            })
             .collect();
+        // A classifier over `main` rows and, when `extra` is there, the extra rows in the same
+        // batch: (the main rows' heads, the extra rows' heads).
+        let classify = |c: &Mlp, main: Tensor<2>, extra: Option<Tensor<2>>| match extra {
+            Some(e) => {
+                let n = e.dims()[0];
+                let heads = c.forward(Tensor::cat(vec![main, e], 0));
+                let extra = heads.iter().map(|h| h.clone().narrow(0, b, n)).collect();
+                let main = heads.into_iter().map(|h| h.narrow(0, 0, b)).collect();
+                (main, Some(extra))
+            }
+            None => (c.forward(main), None),
+        };
         let masked = || {
             let cols: Vec<Tensor<2>> = features
                 .iter()
@@ -331,13 +382,20 @@ impl StateNet {
                 .collect();
             Tensor::cat(cols, 1)
         };
+        let mut extra_logits = vec![None; features.len()];
         let (logits, gates) = match &self.gating {
             Some(gating) => {
                 let per_view: Vec<Vec<Tensor<2>>> = self
                     .classifiers
                     .iter()
                     .zip(&features)
-                    .map(|(c, f)| c.forward(f.clone()))
+                    .zip(extra_features)
+                    .zip(&mut extra_logits)
+                    .map(|(((c, f), e), out)| {
+                        let (main, extra) = classify(c, f.clone(), e);
+                        *out = extra;
+                        main
+                    })
                     .collect();
                 let vars = per_view.first().map(Vec::len).unwrap_or(0);
                 let logits = (0..vars)
@@ -346,19 +404,30 @@ impl StateNet {
                 (logits, gating.forward(masked()))
             }
             None => {
-                let heads = self.classifiers[0].forward(masked());
+                // Only a single-view network's classifier reads one view's features alone.
+                let extra = match extra_features.into_iter().next() {
+                    Some(e) if features.len() == 1 => e,
+                    _ => None,
+                };
+                let (heads, extra) = classify(&self.classifiers[0], masked(), extra);
+                if let Some(slot) = extra_logits.first_mut() {
+                    *slot = extra;
+                }
                 (
                     heads.into_iter().map(|h| stack_views(vec![h])).collect(),
                     Vec::new(),
                 )
             }
         };
-        StateOut {
-            features,
-            gating: gates.first().cloned(),
-            gating_per_variable: if gates.len() > 1 { gates } else { Vec::new() },
-            logits,
-        }
+        (
+            StateOut {
+                features,
+                gating: gates.first().cloned(),
+                gating_per_variable: if gates.len() > 1 { gates } else { Vec::new() },
+                logits,
+            },
+            extra_logits,
+        )
     }
 }
 
@@ -685,6 +754,66 @@ mod tests {
                 Tensor::from_data(TensorData::new(data, [b, 4, 36, 60]), &Device::default())
             })
             .collect()
+    }
+
+    fn values(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    /// In evaluation mode (running statistics) a frame's outputs do not depend on its batch:
+    /// the extras leave the main rows' logits as they were, and their own logits are what the
+    /// classifier gives them as main rows. Gated networks take extras for every view, a
+    /// single-view network for its view, a multi-view one without gating for none.
+    #[test]
+    fn extra_state_frames_are_classified_by_their_views_classifier() {
+        let cfg = small(false, true);
+        let net = MvsaNet::new(&cfg, &Device::default());
+        assert_eq!(net.state.single_view_classifiers(), vec![0, 1]);
+        let main = frames(3, |i| ((i * 7919) % 101) as f32 / 101.0);
+        let extra = frames(2, |i| ((i * 104_729) % 97) as f32 / 97.0);
+        let mask = Tensor::<2>::ones([3, 2], &Device::default());
+        let plain = net.state.forward(main.clone(), mask.clone());
+        let (with, extra_logits) =
+            net.state
+                .forward_with_extras(main, mask, vec![None, Some(extra[1].clone())]);
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4);
+        for (a, b) in plain.logits.iter().zip(&with.logits) {
+            let flat = |t: &Tensor<3>| t.clone().into_data().try_to_vec::<f32>().unwrap();
+            assert!(
+                close(&flat(a), &flat(b)),
+                "the extras changed the main rows"
+            );
+        }
+        assert!(extra_logits[0].is_none());
+        let heads = extra_logits[1].as_ref().unwrap();
+        assert_eq!(heads.len(), 3);
+        let alone = net
+            .state
+            .forward(extra.clone(), Tensor::ones([2, 2], &Device::default()));
+        for (k, h) in heads.iter().enumerate() {
+            assert_eq!(h.dims(), [2, cfg.state_classes[k]]);
+            // View 1's row of the logits' view axis.
+            let expected = alone.logits[k]
+                .clone()
+                .narrow(1, 1, 1)
+                .reshape([2, cfg.state_classes[k]]);
+            let (got, expected) = (values(h.clone()), values(expected));
+            assert!(close(&got, &expected), "{got:?} against {expected:?}");
+        }
+
+        let single = NetConfig {
+            views: 1,
+            fusion: Fusion::Concat,
+            ..cfg.clone()
+        };
+        let net = MvsaNet::new(&single, &Device::default());
+        assert_eq!(net.state.single_view_classifiers(), vec![0]);
+        let no_gating = NetConfig {
+            fusion: Fusion::Concat,
+            ..cfg
+        };
+        let net = MvsaNet::new(&no_gating, &Device::default());
+        assert!(net.state.single_view_classifiers().is_empty());
     }
 
     #[test]

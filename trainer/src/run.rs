@@ -41,6 +41,20 @@ pub fn forward_runs(
     mask: Tensor<2>,
     window: usize,
 ) -> RunOut {
+    let views = frames.len();
+    forward_runs_with_extras(net, frames, len, mask, window, vec![None; views]).0
+}
+
+/// [`forward_runs`], plus extra single frames per view for its state classifier alone
+/// ([`crate::nets::StateNet::forward_with_extras`], which says what comes back).
+pub fn forward_runs_with_extras(
+    net: &MvsaNet,
+    frames: Vec<Tensor<4>>,
+    len: usize,
+    mask: Tensor<2>,
+    window: usize,
+    extras: Vec<Option<Tensor<4>>>,
+) -> (RunOut, Vec<Option<Vec<Tensor<2>>>>) {
     let total = frames.first().map(|f| f.dims()[0]).unwrap_or(0);
     let runs = total.checked_div(len).unwrap_or(0);
     let samples = (len + 1).saturating_sub(window);
@@ -61,9 +75,9 @@ pub fn forward_runs(
         .map(|e| (0..window).map(|k| pick(e, k)).collect())
         .collect();
     let latest: Vec<Tensor<4>> = frames.iter().map(|f| pick(f, window - 1)).collect();
-    let state = net.state.forward(latest, mask.clone());
+    let (state, extra) = net.state.forward_with_extras(latest, mask.clone(), extras);
     let action = net.action.head(windows, state.features.clone(), mask);
-    RunOut { state, action }
+    (RunOut { state, action }, extra)
 }
 
 /// Added to absent views' gating logits so their weight is zero in the loss; finite so the

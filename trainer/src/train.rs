@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::Loaded;
 use crate::nets::{MvsaNet, NetConfig};
 use crate::run::{
-    RunOut, forward_run, forward_runs, fused_nll, gate_correctness_bce, per_view_nll,
+    RunOut, forward_run, forward_runs_with_extras, fused_nll, gate_correctness_bce, per_view_nll,
 };
 use crate::seeding::SeededInit;
 
@@ -122,6 +122,16 @@ pub struct TrainConfig {
     /// before it was) trained at a constant rate and reads as off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub cosine_lr: bool,
+    /// Experimental: per step, this many more frames per view, each from a place of the
+    /// training set where the view delivered a frame, train that view's own state classifier
+    /// alone (each expert with gating, the one classifier of a single-view network; a
+    /// multi-view network without gating has none). The runs' 12 state frames per step are a
+    /// small part of a step's cost (the action branch encodes 60 frames per view), and a slowly
+    /// learnt state variable (the patrol heading) gets more frames for little more time. They
+    /// share the batch norms' batch with the runs' frames, and the recalibration draws them in
+    /// the same proportion ([`recalibrate_batch_norm`]). 0 (the default): none.
+    #[serde(default, skip_serializing_if = "is_zero_count")]
+    pub state_extra_samples: usize,
     pub seed: u64,
 }
 
@@ -152,6 +162,10 @@ pub fn cosine_learning_rate(peak: f64, step: usize, steps: usize) -> f64 {
 
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
+}
+
+fn is_zero_count(x: &usize) -> bool {
+    *x == 0
 }
 
 /// Steps per time block of [`TrainConfig::gate_holdout`]'s split (6 s at the simulated 10 Hz).
@@ -252,6 +266,7 @@ impl Default for TrainConfig {
             gate_holdout: 0.0,
             recalibrate_bn: true,
             cosine_lr: true,
+            state_extra_samples: 0,
             seed: 0,
         }
     }
@@ -503,6 +518,7 @@ pub fn train(
     let started = std::time::Instant::now();
     let mut losses = Vec::with_capacity(tc.steps);
     let mut samples = 0;
+    let mut extra = ExtraStates::new(cfg, &net, data, episodes, tc, holdout);
     for step in 0..tc.steps {
         let views = cfg.views;
         let mut frames: Vec<Vec<Tensor<4>>> = vec![Vec::new(); views];
@@ -569,7 +585,9 @@ pub fn train(
             TensorData::new(expert_mask_all, [labels.len(), views]),
             &device,
         );
-        let out = forward_runs(&net, frames, len, mask, window);
+        let drawn = extra.draw(data, &device);
+        let (out, extra_logits) =
+            forward_runs_with_extras(&net, frames, len, mask, window, drawn.frames);
         if let Some(init) = init.take() {
             init.finish(&net);
         }
@@ -580,7 +598,12 @@ pub fn train(
             ),
             experts: expert_mask,
         };
-        let loss = run_loss(cfg, data, &labels, out, &masks, tc, &device);
+        let mut loss = run_loss(cfg, data, &labels, out, &masks, tc, &device);
+        if let Some(term) =
+            extra_state_loss(data, &drawn.places, extra_logits, extra.weight, &device)
+        {
+            loss = loss + term;
+        }
         let value = scalar(&loss)?;
         if !value.is_finite() {
             return Err(TrainError::Diverged { step, value });
@@ -599,8 +622,7 @@ pub fn train(
             data,
             episodes,
             tc.seed,
-            BN_RECALIBRATION_BATCH,
-            BN_RECALIBRATION_PASSES,
+            Recalibration::for_training(tc),
         )?;
     }
     let tenth = (losses.len() / 10).max(1);
@@ -631,12 +653,42 @@ fn scalar(t: &Tensor<1>) -> Result<f32, TrainError> {
 pub const BN_RECALIBRATION_BATCH: usize = 32;
 pub const BN_RECALIBRATION_PASSES: usize = 40;
 
-/// Re-estimates every batch norm's running statistics ("precise batch norm"): `passes` forward
-/// passes in training mode, without a backward pass, over `batch` windows each drawn from
+/// What the passes of [`recalibrate_batch_norm`] draw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Recalibration {
+    /// Windows per pass.
+    pub batch: usize,
+    pub passes: usize,
+    /// Extra state frames per view per pass ([`TrainConfig::state_extra_samples`]).
+    pub extra_states: usize,
+}
+
+impl Recalibration {
+    /// [`BN_RECALIBRATION_BATCH`] windows per pass, [`BN_RECALIBRATION_PASSES`] passes, no extra
+    /// state frames.
+    pub const DEFAULT: Self = Self {
+        batch: BN_RECALIBRATION_BATCH,
+        passes: BN_RECALIBRATION_PASSES,
+        extra_states: 0,
+    };
+
+    /// The default, with extra state frames in the proportion to the windows that `tc`'s
+    /// training steps had.
+    pub fn for_training(tc: &TrainConfig) -> Self {
+        Self {
+            extra_states: (tc.state_extra_samples * BN_RECALIBRATION_BATCH)
+                .div_ceil(tc.runs_per_step.max(1)),
+            ..Self::DEFAULT
+        }
+    }
+}
+
+/// Re-estimates every batch norm's running statistics ("precise batch norm"): `how.passes`
+/// forward passes in training mode, without a backward pass, over `how.batch` windows each drawn from
 /// distinct places of `episodes`, clean and with every view present, at momentum `1 / k` on
 /// pass `k` so that the running statistics end up the plain average of the passes' batch
-/// statistics, whatever they were before ([`BN_RECALIBRATION_BATCH`] and
-/// [`BN_RECALIBRATION_PASSES`] in training and `score`). No more passes than it takes to draw
+/// statistics, whatever they were before ([`Recalibration::DEFAULT`]'s in training and
+/// `score`). No more passes than it takes to draw
 /// as many windows as `episodes` hold.
 ///
 /// Training batches hold a few runs of near-identical consecutive frames, some with a degraded
@@ -644,6 +696,10 @@ pub const BN_RECALIBRATION_PASSES: usize = 40;
 /// evaluation and serving use follow the last few of them; an expert can then score far below
 /// its training-mode self. `net` must be on an autodiff device (as [`train`] returns it); the
 /// weights are unchanged and the momentum is restored.
+///
+/// With `how.extra_states` > 0, each pass also takes that many frames per view for its state
+/// classifier alone, as training with [`TrainConfig::state_extra_samples`] does (in the same
+/// proportion to the windows), so the statistics are those of the batches it trained on.
 ///
 /// The passes run with every parameter's gradient off (burn's `no_grad`, which keeps batch
 /// norm in training mode): a tracked forward pass that is never followed by a backward pass
@@ -655,9 +711,13 @@ pub fn recalibrate_batch_norm(
     data: &Loaded,
     episodes: &[usize],
     seed: u64,
-    batch: usize,
-    passes: usize,
+    how: Recalibration,
 ) -> Result<MvsaNet, TrainError> {
+    let Recalibration {
+        batch,
+        passes,
+        extra_states,
+    } = how;
     let window = cfg.arch.window;
     let runs = training_runs(data, episodes, window, 1);
     if runs.is_empty() {
@@ -670,6 +730,7 @@ pub fn recalibrate_batch_norm(
     let mut net = net.no_grad();
     let mut rng = Rng::new(seed ^ 0x6261_7463_686e_6f72);
     let momentum: Vec<f64> = net.batch_norms_mut().iter().map(|b| b.momentum).collect();
+    let mut extra = ExtraStates::for_recalibration(cfg, &net, data, episodes, extra_states, seed);
     // Pass k (1-based) at momentum 1/k; a last pass at momentum 0 moves the last update into
     // the value evaluation reads (burn's running state lags one update behind).
     for k in 1..=passes + 1 {
@@ -679,13 +740,193 @@ pub fn recalibrate_batch_norm(
         }
         let places: Vec<(usize, usize)> = (0..batch).map(|_| runs[rng.below(runs.len())]).collect();
         let (frames, mask) = clean_windows(data, &places, window, &device);
+        let drawn = extra.draw(data, &device);
         // The outputs are dropped; the forward pass has updated the running statistics.
-        let _ = forward_runs(&net, frames, window, mask, window);
+        let _ = forward_runs_with_extras(&net, frames, window, mask, window, drawn.frames);
     }
     for (b, m) in net.batch_norms_mut().into_iter().zip(momentum) {
         b.momentum = m;
     }
     Ok(net.set_require_grad(true))
+}
+
+/// Where and how [`TrainConfig::state_extra_samples`] draws its frames.
+struct ExtraStates {
+    /// Per view: the (episode, frame) places to draw from; empty for a view whose classifier
+    /// does not read it alone, and for every view when there are no extras.
+    places: Vec<Vec<(usize, usize)>>,
+    per_view: usize,
+    /// Probability that one extra frame is degraded (as a training run's view is).
+    degrade_prob: f64,
+    /// The weight of their loss: the experts' term's with gating, 1 for a single view.
+    weight: f32,
+    rng: Rng,
+}
+
+/// One step's extra frames: per view, `[n, C, H, W]` (`None` without) and their places.
+struct DrawnExtras {
+    frames: Vec<Option<Tensor<4>>>,
+    places: Vec<Vec<(usize, usize)>>,
+}
+
+impl ExtraStates {
+    /// For training: the frames of `episodes` that each view delivered, whose sample trains
+    /// the experts (under `holdout`, [`TrainConfig::gate_holdout`]), with a window behind them.
+    fn new(
+        cfg: &NetConfig,
+        net: &MvsaNet,
+        data: &Loaded,
+        episodes: &[usize],
+        tc: &TrainConfig,
+        holdout: f64,
+    ) -> Self {
+        let mut extra = Self::places_of(cfg, net, data, episodes, tc.state_extra_samples, |t| {
+            SampleRole::of(t, cfg.arch.window, holdout).trains_experts()
+        });
+        extra.degrade_prob = if tc.clean_experts {
+            0.0
+        } else {
+            tc.degrade_prob / cfg.views.max(1) as f64
+        };
+        extra.weight = if cfg.has_gating() {
+            LossTerms::of(cfg, tc).expert_weight
+        } else {
+            1.0
+        };
+        // Its own stream: the runs' draws are those of training without extras.
+        extra.rng = Rng::new(tc.seed ^ 0x7374_6174_6578_7472);
+        extra
+    }
+
+    /// For [`recalibrate_batch_norm`]: clean frames from every delivered place.
+    fn for_recalibration(
+        cfg: &NetConfig,
+        net: &MvsaNet,
+        data: &Loaded,
+        episodes: &[usize],
+        per_view: usize,
+        seed: u64,
+    ) -> Self {
+        let mut extra = Self::places_of(cfg, net, data, episodes, per_view, |_| true);
+        extra.rng = Rng::new(seed ^ 0x7265_6361_6c65_7874);
+        extra
+    }
+
+    fn places_of(
+        cfg: &NetConfig,
+        net: &MvsaNet,
+        data: &Loaded,
+        episodes: &[usize],
+        per_view: usize,
+        keep: impl Fn(usize) -> bool,
+    ) -> Self {
+        let window = cfg.arch.window;
+        let mut places = vec![Vec::new(); cfg.views];
+        if per_view > 0 {
+            let ends: Vec<(usize, usize)> = training_runs(data, episodes, window, 1)
+                .into_iter()
+                .map(|(e, s)| (e, s + window - 1))
+                .filter(|&(_, t)| keep(t))
+                .collect();
+            for v in net.state.single_view_classifiers() {
+                places[v] = ends
+                    .iter()
+                    .copied()
+                    .filter(|&(e, t)| data.episodes[e].present[t][v])
+                    .collect();
+            }
+        }
+        Self {
+            places,
+            per_view,
+            degrade_prob: 0.0,
+            weight: 0.0,
+            rng: Rng::new(0),
+        }
+    }
+
+    fn draw(&mut self, data: &Loaded, device: &Device) -> DrawnExtras {
+        let p = &data.preprocessing;
+        let fl = data.frame_len();
+        let channels = p.channels.len();
+        let rng = &mut self.rng;
+        let mut frames = Vec::with_capacity(self.places.len());
+        let mut drawn = Vec::with_capacity(self.places.len());
+        for (v, places) in self.places.iter().enumerate() {
+            if places.is_empty() || self.per_view == 0 {
+                frames.push(None);
+                drawn.push(Vec::new());
+                continue;
+            }
+            let picked: Vec<(usize, usize)> = (0..self.per_view)
+                .map(|_| places[rng.below(places.len())])
+                .collect();
+            let mut values = Vec::with_capacity(picked.len() * fl);
+            for &(e, t) in &picked {
+                let start = values.len();
+                values.extend_from_slice(&data.episodes[e].frames[v][t * fl..(t + 1) * fl]);
+                if self.degrade_prob > 0.0 && rng.unit() < self.degrade_prob {
+                    let kind = training_degradation(rng);
+                    apply_degrade(&mut values[start..], kind, channels, fl, rng);
+                }
+            }
+            let shape = [picked.len(), channels, p.height as usize, p.width as usize];
+            frames.push(Some(Tensor::from_data(
+                TensorData::new(values, shape),
+                device,
+            )));
+            drawn.push(picked);
+        }
+        DrawnExtras {
+            frames,
+            places: drawn,
+        }
+    }
+}
+
+/// The loss of the extra frames ([`TrainConfig::state_extra_samples`]): per state variable,
+/// the NLL of each view's classifier on its extras, averaged over every view's extras, summed
+/// over the variables (as the runs' heads are), times `weight`. `None` without extras.
+fn extra_state_loss(
+    data: &Loaded,
+    places: &[Vec<(usize, usize)>],
+    logits: Vec<Option<Vec<Tensor<2>>>>,
+    weight: f32,
+    device: &Device,
+) -> Option<Tensor<1>> {
+    let total: usize = places.iter().map(Vec::len).sum();
+    if total == 0 || weight == 0.0 {
+        return None;
+    }
+    let mut loss: Option<Tensor<1>> = None;
+    for (places, heads) in places.iter().zip(logits) {
+        let Some(heads) = heads else { continue };
+        let n = places.len();
+        let share = weight * n as f32 / total as f32;
+        for (k, h) in heads.into_iter().enumerate() {
+            let classes = h.dims()[1];
+            let y = targets(
+                places
+                    .iter()
+                    .map(|&(e, t)| {
+                        data.episodes[e].state[t]
+                            .as_ref()
+                            .and_then(|s| s.get(k))
+                            .copied()
+                            .unwrap_or(0) as i64
+                    })
+                    .collect(),
+                device,
+            );
+            let ones = Tensor::ones([n, 1], device);
+            let term = per_view_nll(h.reshape([n, 1, classes]), ones, y).mul_scalar(share);
+            loss = Some(match loss {
+                Some(l) => l + term,
+                None => term,
+            });
+        }
+    }
+    loss
 }
 
 /// One batch of single windows, clean and with the views that are there: `places` are
@@ -1153,6 +1394,7 @@ mod tests {
     use super::*;
     use crate::arch::Arch;
     use crate::nets::Fusion;
+    use crate::run::forward_runs;
     use mvsa_model::manifest::Preprocessing;
 
     const B: usize = 2;
@@ -1276,6 +1518,55 @@ mod tests {
             .unwrap()
     }
 
+    /// The extra state frames come from where their view delivered a frame, never from a view
+    /// the classifier does not read alone, and degraded at the rate a run's view is; their
+    /// loss is finite, and training with them runs.
+    #[test]
+    fn extra_state_frames_come_from_delivered_frames_of_their_view() {
+        let mut data = random_episode_data(40);
+        // View 1 delivers every third frame only; view 2 none.
+        for (t, present) in data.episodes[0].present.iter_mut().enumerate() {
+            present[1] = t % 3 == 0;
+            present[2] = false;
+        }
+        let cfg = net_config(Fusion::Gated);
+        let device = Device::default();
+        let net = MvsaNet::new(&cfg, &device);
+        let tc = TrainConfig {
+            state_extra_samples: 6,
+            steps: 2,
+            ..TrainConfig::default()
+        };
+        let mut extra = ExtraStates::new(&cfg, &net, &data, &[0], &tc, 0.0);
+        assert_eq!(
+            extra.weight, 1.0,
+            "the correctness gate's experts learn at full weight"
+        );
+        assert!((extra.degrade_prob - 0.1).abs() < 1e-12);
+        let window = cfg.arch.window;
+        assert_eq!(extra.places[0].len(), 40 + 1 - window);
+        assert!(
+            extra.places[1]
+                .iter()
+                .all(|&(_, t)| t % 3 == 0 && t + 1 >= window)
+        );
+        assert!(!extra.places[1].is_empty());
+        assert!(extra.places[2].is_empty());
+        let drawn = extra.draw(&data, &device);
+        assert_eq!(drawn.frames[0].as_ref().unwrap().dims(), [6, 4, 36, 60]);
+        assert_eq!(drawn.places[1].len(), 6);
+        assert!(drawn.frames[2].is_none() && drawn.places[2].is_empty());
+
+        let no_gating = net_config(Fusion::Concat);
+        let flat = MvsaNet::new(&no_gating, &device);
+        let extra = ExtraStates::new(&no_gating, &flat, &data, &[0], &tc, 0.0);
+        assert!(extra.places.iter().all(Vec::is_empty));
+
+        let (_, stats) = train(&cfg, &data, &[0], &tc, false).unwrap();
+        assert_eq!(stats.steps, 2);
+        assert!(stats.last_loss.is_finite());
+    }
+
     /// After recalibration the running statistics are the data's: evaluation mode gives what
     /// training mode gives on a batch of the same data, which a fresh network's initial
     /// statistics (mean 0, variance 1) do not. The weights are untouched: training mode, which
@@ -1295,7 +1586,19 @@ mod tests {
             (train, mean)
         };
         let (train_before, before) = distance(&net);
-        let mut net = recalibrate_batch_norm(net, &cfg, &data, &[0], 3, 16, 8).unwrap();
+        let mut net = recalibrate_batch_norm(
+            net,
+            &cfg,
+            &data,
+            &[0],
+            3,
+            Recalibration {
+                batch: 16,
+                passes: 8,
+                extra_states: 0,
+            },
+        )
+        .unwrap();
         let (train_after, after) = distance(&net);
         assert_eq!(train_before, train_after, "the weights changed");
         assert!(
