@@ -905,19 +905,7 @@ fn extra_state_loss(
         let share = weight * n as f32 / total as f32;
         for (k, h) in heads.into_iter().enumerate() {
             let classes = h.dims()[1];
-            let y = targets(
-                places
-                    .iter()
-                    .map(|&(e, t)| {
-                        data.episodes[e].state[t]
-                            .as_ref()
-                            .and_then(|s| s.get(k))
-                            .copied()
-                            .unwrap_or(0) as i64
-                    })
-                    .collect(),
-                device,
-            );
+            let y = state_targets(data, places, k, device);
             let ones = Tensor::ones([n, 1], device);
             let term = per_view_nll(h.reshape([n, 1, classes]), ones, y).mul_scalar(share);
             loss = Some(match loss {
@@ -1032,6 +1020,29 @@ pub struct LossMasks {
     pub experts: Tensor<2>,
 }
 
+/// State variable `k`'s class at each (episode, frame) of `places` (0 where unlabelled: the
+/// training places are all labelled).
+fn state_targets(
+    data: &Loaded,
+    places: &[(usize, usize)],
+    k: usize,
+    device: &Device,
+) -> Tensor<1, Int> {
+    targets(
+        places
+            .iter()
+            .map(|&(e, t)| {
+                data.episodes[e].state[t]
+                    .as_ref()
+                    .and_then(|s| s.get(k))
+                    .copied()
+                    .unwrap_or(0) as i64
+            })
+            .collect(),
+        device,
+    )
+}
+
 /// The training loss of one step: `labels[i]` = (episode, frame) of sample `i` of `out`.
 fn run_loss(
     cfg: &NetConfig,
@@ -1055,19 +1066,7 @@ fn run_loss(
         .map(|k| out.state.gate(k))
         .collect();
     for ((k, logits), gate) in out.state.logits.into_iter().enumerate().zip(gates) {
-        let y = targets(
-            labels
-                .iter()
-                .map(|&(e, t)| {
-                    data.episodes[e].state[t]
-                        .as_ref()
-                        .and_then(|s| s.get(k))
-                        .copied()
-                        .unwrap_or(0) as i64
-                })
-                .collect(),
-            device,
-        );
+        let y = state_targets(data, labels, k, device);
         loss = loss + terms.head(logits, gate, masks, y);
     }
     loss
