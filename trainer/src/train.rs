@@ -780,22 +780,25 @@ impl ExtraStates {
         tc: &TrainConfig,
         holdout: f64,
     ) -> Self {
-        let mut extra = Self::places_of(cfg, net, data, episodes, tc.state_extra_samples, |t| {
-            SampleRole::of(t, cfg.arch.window, holdout).trains_experts()
-        });
-        extra.degrade_prob = if tc.clean_experts {
-            0.0
-        } else {
-            tc.degrade_prob / cfg.views.max(1) as f64
-        };
-        extra.weight = if cfg.has_gating() {
-            LossTerms::of(cfg, tc).expert_weight
-        } else {
-            1.0
-        };
-        // Its own stream: the runs' draws are those of training without extras.
-        extra.rng = Rng::new(tc.seed ^ 0x7374_6174_6578_7472);
-        extra
+        let per_view = tc.state_extra_samples;
+        Self {
+            places: Self::places_of(cfg, net, data, episodes, per_view, |t| {
+                SampleRole::of(t, cfg.arch.window, holdout).trains_experts()
+            }),
+            per_view,
+            degrade_prob: if tc.clean_experts {
+                0.0
+            } else {
+                tc.degrade_prob / cfg.views.max(1) as f64
+            },
+            weight: if cfg.has_gating() {
+                LossTerms::of(cfg, tc).expert_weight
+            } else {
+                1.0
+            },
+            // Its own stream: the runs' draws are those of training without extras.
+            rng: Rng::new(tc.seed ^ 0x7374_6174_6578_7472),
+        }
     }
 
     /// For [`recalibrate_batch_norm`]: clean frames from every delivered place.
@@ -807,11 +810,18 @@ impl ExtraStates {
         per_view: usize,
         seed: u64,
     ) -> Self {
-        let mut extra = Self::places_of(cfg, net, data, episodes, per_view, |_| true);
-        extra.rng = Rng::new(seed ^ 0x7265_6361_6c65_7874);
-        extra
+        Self {
+            places: Self::places_of(cfg, net, data, episodes, per_view, |_| true),
+            per_view,
+            degrade_prob: 0.0,
+            // Recalibration computes no loss.
+            weight: 0.0,
+            rng: Rng::new(seed ^ 0x7265_6361_6c65_7874),
+        }
     }
 
+    /// Per view, the ends `t` (kept by `keep`) of the training windows where the view
+    /// delivered its frame; every list is empty when `per_view` is 0.
     fn places_of(
         cfg: &NetConfig,
         net: &MvsaNet,
@@ -819,7 +829,7 @@ impl ExtraStates {
         episodes: &[usize],
         per_view: usize,
         keep: impl Fn(usize) -> bool,
-    ) -> Self {
+    ) -> Vec<Vec<(usize, usize)>> {
         let window = cfg.arch.window;
         let mut places = vec![Vec::new(); cfg.views];
         if per_view > 0 {
@@ -836,13 +846,7 @@ impl ExtraStates {
                     .collect();
             }
         }
-        Self {
-            places,
-            per_view,
-            degrade_prob: 0.0,
-            weight: 0.0,
-            rng: Rng::new(0),
-        }
+        places
     }
 
     fn draw(&mut self, data: &Loaded, device: &Device) -> DrawnExtras {
@@ -853,7 +857,7 @@ impl ExtraStates {
         let mut frames = Vec::with_capacity(self.places.len());
         let mut drawn = Vec::with_capacity(self.places.len());
         for (v, places) in self.places.iter().enumerate() {
-            if places.is_empty() || self.per_view == 0 {
+            if places.is_empty() {
                 frames.push(None);
                 drawn.push(Vec::new());
                 continue;
