@@ -10,6 +10,7 @@ use mvsa_model::manifest::{TrainingInfo, Variant};
 use serde::{Deserialize, Serialize};
 
 use crate::nets::{MvsaNet, NetConfig};
+use crate::train::TrainConfig;
 
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -38,6 +39,11 @@ pub struct CheckpointMeta {
     pub depth_clip_m: f32,
     pub training: TrainingInfo,
     pub metrics: BTreeMap<String, f64>,
+    /// The configuration it was trained with, so that `score --recalibrate-bn` re-estimates the
+    /// batch norms as training did. Absent in checkpoints written before it was recorded
+    /// (2026-12-20).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train: Option<TrainConfig>,
 }
 
 fn paths(path: &Path) -> (PathBuf, PathBuf) {

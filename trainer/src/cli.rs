@@ -540,6 +540,22 @@ fn load_checkpoint_for(
     Ok((net, meta))
 }
 
+/// How `score --recalibrate-bn` re-estimates a checkpoint's batch norms: as its training did
+/// (with extra state frames in the proportion it drew them, [`train::Recalibration::for_training`]),
+/// or over the windows alone for a checkpoint that does not record its training configuration.
+fn recalibration_of(meta: &crate::checkpoint::CheckpointMeta) -> train::Recalibration {
+    match &meta.train {
+        Some(tc) => train::Recalibration::for_training(tc),
+        None => {
+            tracing::warn!(
+                "the checkpoint does not record its training configuration: the batch norms are \
+                 re-estimated over the windows alone, without extra state frames"
+            );
+            train::Recalibration::DEFAULT
+        }
+    }
+}
+
 fn export_command(args: &ExportArgs) -> anyhow::Result<()> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
     let (net, meta) = load_checkpoint_for(&spec, &args.checkpoint)?;
@@ -610,9 +626,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
             &loaded,
             &training,
             meta.seed,
-            // The checkpoint does not say whether training drew extra state frames
-            // (`--state-extra-samples`): the re-estimate is over the windows alone.
-            train::Recalibration::DEFAULT,
+            recalibration_of(&meta),
         )?;
         net.valid()
     } else {
@@ -818,6 +832,7 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
             depth_clip_m: info.depth_clip_m,
             training: info.training.clone(),
             metrics: info.metrics.clone(),
+            train: Some(tc.clone()),
         };
         crate::checkpoint::save(&valid, &meta, path)?;
     }

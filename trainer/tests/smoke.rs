@@ -101,6 +101,8 @@ fn train_evaluate_export_and_load() {
         "2",
         "--samples-per-run",
         "4",
+        "--state-extra-samples",
+        "6",
         "--holdout-every",
         "3",
         "--checkpoint",
@@ -183,6 +185,42 @@ fn train_evaluate_export_and_load() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("trained for another domain spec"), "{err}");
+
+    // `score --recalibrate-bn` re-estimates the batch norms as training did, extra state frames
+    // included (the checkpoint records the training configuration), so it reproduces the
+    // held-out figures too, down to the mean gating weights that any change of the statistics
+    // moves.
+    let (_, meta) = mvsa_trainer::checkpoint::load(&ckpt).unwrap();
+    let recorded = meta
+        .train
+        .as_ref()
+        .expect("the checkpoint records its training");
+    assert_eq!(recorded.state_extra_samples, 6);
+    assert_eq!(
+        train::Recalibration::for_training(recorded).extra_states,
+        6 * train::BN_RECALIBRATION_BATCH / recorded.runs_per_step
+    );
+    let recalibrated = mvsa_trainer::cli::score(&mvsa_trainer::cli::ScoreArgs {
+        recalibrate_bn: true,
+        no_robustness: true,
+        ..score_args("onion_sorting")
+    })
+    .unwrap();
+    for (k, key) in ["test/onion_loc", "test/eef_loc", "test/status"]
+        .iter()
+        .enumerate()
+    {
+        same(&recalibrated["clean"]["state"][k], key);
+    }
+    same(&recalibrated["clean"]["action"], "test/action");
+    for (v, view) in ["front", "side", "top"].iter().enumerate() {
+        for (h, head) in [(0, "onion_loc"), (3, "action")] {
+            same(
+                &recalibrated["clean"]["views"][v]["gate"][h],
+                &format!("test/gate/{view}/{head}"),
+            );
+        }
+    }
 
     // `export` from the checkpoint reproduces the very same graphs.
     let again = tmp.path().join("model2");
