@@ -13,7 +13,7 @@ use mvsa_model::manifest::{TrainingInfo, Variant};
 use crate::data;
 use crate::export::{ExportInfo, export_model_dir};
 use crate::nets::NetConfig;
-use crate::train::{self, TrainConfig};
+use crate::train::{self, Degrade, TrainConfig};
 use crate::variants::{Setup, parse_variant, setup};
 
 #[derive(Debug, Parser)]
@@ -204,6 +204,11 @@ pub struct ScoreArgs {
     /// Clean only, no degraded view.
     #[arg(long)]
     pub no_robustness: bool,
+    /// Degrade each view in turn with these instead of the report's conditions (repeatable):
+    /// `noise:SIGMA`, `exposure:OFFSET,GAIN` (RGB through `min(1, OFFSET + GAIN x)`),
+    /// `overexpose` (`exposure:0.4,2`) or `dead`. Results are keyed `view:SPEC`.
+    #[arg(long = "degrade", value_name = "SPEC", value_parser = parse_degrade)]
+    pub degrade: Vec<(String, Degrade)>,
     /// Diagnosis: before scoring, re-estimate the batch norms' running statistics on the
     /// episodes not scored (the training episodes), as `train --recalibrate-bn` does.
     #[arg(long)]
@@ -325,6 +330,9 @@ pub struct TrainingFlags {
     /// gating, a single-view network's classifier). 0: none.
     #[arg(long, default_value_t = 0)]
     pub state_extra_samples: usize,
+    /// Experimental: the largest noise sigma of training's degradations (default 0.2).
+    #[arg(long, value_parser = parse_noise_sigma_max)]
+    pub noise_sigma_max: Option<f32>,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -364,6 +372,7 @@ impl TrainingFlags {
             recalibrate_bn: self.recalibrate_bn,
             cosine_lr: self.cosine_lr,
             state_extra_samples: self.state_extra_samples,
+            noise_sigma_max: self.noise_sigma_max,
             seed: self.seed,
         }
     }
@@ -594,6 +603,54 @@ fn load_for(
     )?)
 }
 
+/// `--noise-sigma-max`: above training's smallest sigma (0.03), at most 1 (inputs are 0..1).
+fn parse_noise_sigma_max(text: &str) -> Result<f32, String> {
+    match text.parse::<f32>() {
+        Ok(x) if x > 0.03 && x <= 1.0 => Ok(x),
+        Ok(x) => Err(format!("must be above 0.03 and at most 1, got {x}")),
+        Err(_) => Err(format!("{text:?} is not a number")),
+    }
+}
+
+/// `score --degrade`'s value: the text as given (its results' key) and the degradation.
+pub fn parse_degrade(text: &str) -> Result<(String, Degrade), String> {
+    let number = |t: &str, what: &str| -> Result<f32, String> {
+        let x: f32 = t
+            .trim()
+            .parse()
+            .map_err(|_| format!("{what} {t:?} is not a number"))?;
+        if x.is_finite() && x >= 0.0 {
+            Ok(x)
+        } else {
+            Err(format!("{what} must be finite and not negative, got {x}"))
+        }
+    };
+    let (kind, params) = text.split_once(':').unwrap_or((text, ""));
+    let degrade = match (kind, params) {
+        ("dead", "") => Degrade::Dead,
+        ("overexpose", "") => Degrade::Overexpose,
+        ("noise", sigma) if !sigma.is_empty() => Degrade::Noise {
+            sigma: number(sigma, "noise sigma")?,
+        },
+        ("exposure", params) => {
+            let Some((offset, gain)) = params.split_once(',') else {
+                return Err(format!("expected exposure:OFFSET,GAIN, got {text:?}"));
+            };
+            Degrade::Exposure {
+                offset: number(offset, "exposure offset")?,
+                gain: number(gain, "exposure gain")?,
+            }
+        }
+        _ => {
+            return Err(format!(
+                "unknown degradation {text:?}: expected noise:SIGMA, exposure:OFFSET,GAIN, \
+                 overexpose or dead"
+            ));
+        }
+    };
+    Ok((text.to_string(), degrade))
+}
+
 fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string_pretty(&score(args)?)?);
     Ok(())
@@ -632,23 +689,30 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
     } else {
         net
     };
-    let clean = train::evaluate(&net, &meta.config, &loaded, &episodes, None, meta.seed)?;
-    let mut robustness = BTreeMap::new();
+    // Clean and each view under each degradation, in one pass.
+    let mut keys = Vec::new();
+    let mut degraded = Vec::new();
     if !args.no_robustness {
+        let kinds: Vec<(String, Degrade)> = if args.degrade.is_empty() {
+            crate::cv::DEGRADATIONS
+                .iter()
+                .map(|(name, kind)| (name.to_string(), *kind))
+                .collect()
+        } else {
+            args.degrade.clone()
+        };
         for (v, view) in meta.views.iter().enumerate() {
-            for (name, kind) in crate::cv::DEGRADATIONS {
-                let scores = train::evaluate(
-                    &net,
-                    &meta.config,
-                    &loaded,
-                    &episodes,
-                    Some((v, kind)),
-                    meta.seed,
-                )?;
-                robustness.insert(format!("{view}:{name}"), scores);
+            for (name, kind) in &kinds {
+                keys.push(format!("{view}:{name}"));
+                degraded.push((v, *kind));
             }
         }
     }
+    let study =
+        train::evaluate_study(&net, &meta.config, &loaded, &episodes, &degraded, meta.seed)?;
+    let clean = study.clean;
+    let robustness: BTreeMap<String, train::Scores> =
+        keys.into_iter().zip(study.degraded).collect();
     let heads: Vec<&str> = spec
         .state
         .iter()
@@ -889,6 +953,80 @@ mod tests {
         match parse(extra).unwrap().command {
             Command::Train(t) => t.training.config(),
             other => panic!("parsed as {other:?}"),
+        }
+    }
+
+    /// `--noise-sigma-max` reaches the training configuration and refuses sigmas training
+    /// cannot draw from.
+    #[test]
+    fn noise_sigma_max_is_passed_on_and_checked() {
+        assert_eq!(training(&[]).noise_sigma_max, None);
+        assert_eq!(
+            training(&["--noise-sigma-max", "0.6"]).noise_sigma_max,
+            Some(0.6)
+        );
+        for bad in ["0.02", "1.5", "x"] {
+            assert!(parse(&["--noise-sigma-max", bad]).is_err(), "{bad}");
+        }
+    }
+
+    /// `score --degrade` reads each kind with its parameters and refuses what it cannot use,
+    /// saying what it expected.
+    #[test]
+    fn score_degradations_parse_with_their_parameters() {
+        let score = |extra: &[&str]| {
+            let mut args = vec![
+                "mvsa-trainer",
+                "score",
+                "--domain",
+                "onion_sorting",
+                "--checkpoint",
+                "ck",
+                "--data",
+                "d",
+            ];
+            args.extend_from_slice(extra);
+            Cli::try_parse_from(args).map(|c| match c.command {
+                Command::Score(s) => s.degrade,
+                other => panic!("parsed as {other:?}"),
+            })
+        };
+        assert_eq!(score(&[]).unwrap(), Vec::new());
+        let given = score(&[
+            "--degrade",
+            "exposure:0.2,1.5",
+            "--degrade",
+            "noise:0.05",
+            "--degrade",
+            "overexpose",
+            "--degrade",
+            "dead",
+        ])
+        .unwrap();
+        let kinds: Vec<Degrade> = given.iter().map(|(_, k)| *k).collect();
+        assert_eq!(
+            kinds,
+            [
+                Degrade::Exposure {
+                    offset: 0.2,
+                    gain: 1.5
+                },
+                Degrade::Noise { sigma: 0.05 },
+                Degrade::Overexpose,
+                Degrade::Dead,
+            ]
+        );
+        assert_eq!(given[0].0, "exposure:0.2,1.5");
+        for (bad, says) in [
+            ("exposure:0.2", "OFFSET,GAIN"),
+            ("exposure:x,1", "not a number"),
+            ("noise:-0.1", "not negative"),
+            ("noise:", "unknown degradation"),
+            ("dead:1", "unknown degradation"),
+            ("blur", "unknown degradation"),
+        ] {
+            let err = score(&["--degrade", bad]).unwrap_err().to_string();
+            assert!(err.contains(says), "{bad}: {err}");
         }
     }
 

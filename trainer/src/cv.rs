@@ -300,17 +300,21 @@ fn run_fold(
     tracing::info!(variant = %variant, fold, "training");
     let (net, stats) = train::train(&s.net, data, &train_eps, &tc, progress)?;
     let valid = net.valid();
-    let clean = train::evaluate(&valid, &s.net, data, &test_eps, None, tc.seed)?;
-    let mut robustness = BTreeMap::new();
+    // Clean and (MVSA-Net, with the study) each view under each degradation, in one pass.
+    let mut keys = Vec::new();
+    let mut degraded = Vec::new();
     if cfg.robustness && *variant == Variant::Mvsa {
         for (v, view) in s.view_names.iter().enumerate() {
             for (name, kind) in DEGRADATIONS {
-                let scores =
-                    train::evaluate(&valid, &s.net, data, &test_eps, Some((v, kind)), tc.seed)?;
-                robustness.insert(format!("{view}:{name}"), scores);
+                keys.push(format!("{view}:{name}"));
+                degraded.push((v, kind));
             }
         }
     }
+    let study = train::evaluate_study(&valid, &s.net, data, &test_eps, &degraded, tc.seed)?;
+    let clean = study.clean;
+    let robustness: BTreeMap<String, train::Scores> =
+        keys.into_iter().zip(study.degraded).collect();
     tracing::info!(variant = %variant, fold, action = clean.action, "scored");
     Ok(FoldResult {
         variant: variant.to_string(),

@@ -362,6 +362,31 @@ impl StateNet {
                 None => (branch.forward(x), None),
             })
             .collect();
+        self.heads(features, extra_features, mask)
+    }
+
+    /// View n's state features `f_n` for frames `[b, C, H, W]` of that view ([`Self::forward`]'s
+    /// `features[n]`).
+    pub fn encode_view(&self, n: usize, x: Tensor<4>) -> Tensor<2> {
+        self.branches[n].forward(x)
+    }
+
+    /// [`Self::forward`] from the views' features ([`Self::encode_view`]): the classifiers and
+    /// the gating.
+    pub fn forward_features(&self, features: Vec<Tensor<2>>, mask: Tensor<2>) -> StateOut {
+        let views = features.len();
+        self.heads(features, vec![None; views], mask).0
+    }
+
+    /// The classifiers and gating of [`Self::forward_with_extras`] over the views' features and
+    /// the extras' features.
+    fn heads(
+        &self,
+        features: Vec<Tensor<2>>,
+        extra_features: Vec<Option<Tensor<2>>>,
+        mask: Tensor<2>,
+    ) -> (StateOut, Vec<Option<Vec<Tensor<2>>>>) {
+        let b = features.first().map(|f| f.dims()[0]).unwrap_or(0);
         // A classifier over `main` rows and, when `extra` is there, the extra rows in the same
         // batch: (the main rows' heads, the extra rows' heads).
         let classify = |c: &Mlp, main: Tensor<2>, extra: Option<Tensor<2>>| match extra {
@@ -619,6 +644,28 @@ impl ActionNet {
         encode(&self.encoders, frames)
     }
 
+    /// View n's per-frame encodings of frames `[b, C, H, W]` of that view ([`Self::encode`]'s
+    /// `[n]`).
+    pub fn encode_view(&self, n: usize, x: Tensor<4>) -> Tensor<4> {
+        self.encoders[n].forward(x)
+    }
+
+    /// View n's temporal head over its window of encodings (`window[k]`: position k,
+    /// `[b, c, h, w]`): `[b, action_features]`.
+    pub fn temporal(&self, n: usize, window: Vec<Tensor<4>>) -> Tensor<2> {
+        self.head.temporal[n].forward(window)
+    }
+
+    /// See [`ActionHead::fuse`].
+    pub fn fuse(
+        &self,
+        temporal: Vec<Tensor<2>>,
+        state_features: Vec<Tensor<2>>,
+        mask: Tensor<2>,
+    ) -> ActionOut {
+        self.head.fuse(temporal, state_features, mask)
+    }
+
     /// See [`ActionHead::forward`].
     pub fn head(
         &self,
@@ -649,17 +696,30 @@ impl ActionHead {
         state_features: Vec<Tensor<2>>,
         mask: Tensor<2>,
     ) -> ActionOut {
-        let mut state_features = state_features.into_iter();
-        let per_view: Vec<Tensor<2>> = self
+        let temporal = self
             .temporal
             .iter()
             .zip(windows)
-            .map(|(t, w)| {
-                let a = t.forward(w);
-                match (self.state_to_action, state_features.next()) {
-                    (true, Some(f)) => Tensor::cat(vec![a, f], 1),
-                    _ => a,
-                }
+            .map(|(t, w)| t.forward(w))
+            .collect();
+        self.fuse(temporal, state_features, mask)
+    }
+
+    /// The classifiers and gating over each view's temporal output (`temporal[n]`:
+    /// `[b, action_features]`), joined to its state features with the state -> action
+    /// connection.
+    pub fn fuse(
+        &self,
+        temporal: Vec<Tensor<2>>,
+        state_features: Vec<Tensor<2>>,
+        mask: Tensor<2>,
+    ) -> ActionOut {
+        let mut state_features = state_features.into_iter();
+        let per_view: Vec<Tensor<2>> = temporal
+            .into_iter()
+            .map(|a| match (self.state_to_action, state_features.next()) {
+                (true, Some(f)) => Tensor::cat(vec![a, f], 1),
+                _ => a,
             })
             .collect();
         let masked = || {

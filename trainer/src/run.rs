@@ -80,6 +80,45 @@ pub fn forward_runs_with_extras(
     (RunOut { state, action }, extra)
 }
 
+/// What one view contributes to the heads of a run: its state features of each sample's
+/// latest frame and its temporal head's output over each sample's window. They depend on that
+/// view's frames alone, so scoring with one view degraded recomputes that view's and reuses the
+/// others' ([`crate::train::evaluate_conditions`]).
+#[derive(Debug, Clone)]
+pub struct ViewFeatures {
+    /// `[samples, state_features]`.
+    pub state: Tensor<2>,
+    /// `[samples, action_features]`.
+    pub temporal: Tensor<2>,
+}
+
+/// View `n`'s [`ViewFeatures`] for one run of consecutive frames `[L, C, H, W]`: the samples
+/// are frames `window-1..L`, as in [`forward_run`].
+pub fn view_features(net: &MvsaNet, n: usize, frames: Tensor<4>, window: usize) -> ViewFeatures {
+    let len = frames.dims()[0];
+    let samples = (len + 1).saturating_sub(window);
+    let encodings = net.action.encode_view(n, frames.clone());
+    let positions = (0..window)
+        .map(|k| encodings.clone().narrow(0, k, samples))
+        .collect();
+    ViewFeatures {
+        state: net
+            .state
+            .encode_view(n, frames.narrow(0, window - 1, samples)),
+        temporal: net.action.temporal(n, positions),
+    }
+}
+
+/// [`forward_run`]'s outputs from every view's [`ViewFeatures`] (in view order) and the
+/// samples' `mask`: the classifiers and gatings.
+pub fn forward_from_views(net: &MvsaNet, views: Vec<ViewFeatures>, mask: Tensor<2>) -> RunOut {
+    let (features, temporal): (Vec<Tensor<2>>, Vec<Tensor<2>>) =
+        views.into_iter().map(|v| (v.state, v.temporal)).unzip();
+    let state = net.state.forward_features(features, mask.clone());
+    let action = net.action.fuse(temporal, state.features.clone(), mask);
+    RunOut { state, action }
+}
+
 /// Added to absent views' gating logits so their weight is zero in the loss; finite so the
 /// gradient stays defined.
 const ABSENT: f32 = -1.0e4;

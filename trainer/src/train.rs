@@ -14,7 +14,8 @@ use serde::{Deserialize, Serialize};
 use crate::data::Loaded;
 use crate::nets::{MvsaNet, NetConfig};
 use crate::run::{
-    RunOut, forward_run, forward_runs_with_extras, fused_nll, gate_correctness_bce, per_view_nll,
+    RunOut, ViewFeatures, forward_from_views, forward_run, forward_runs_with_extras, fused_nll,
+    gate_correctness_bce, per_view_nll, view_features,
 };
 use crate::seeding::SeededInit;
 
@@ -37,6 +38,8 @@ pub enum TrainError {
         "--gate-holdout {0} needs the correctness-trained gate (it was turned off with --correctness-gate false)"
     )]
     GateHoldoutWithoutCorrectness(f64),
+    #[error("view {view} cannot be degraded: the network has {views} views")]
+    NoSuchView { view: usize, views: usize },
 }
 
 /// Hyper-parameters of one training run.
@@ -132,6 +135,10 @@ pub struct TrainConfig {
     /// the same proportion ([`recalibrate_batch_norm`]). 0 (the default): none.
     #[serde(default, skip_serializing_if = "is_zero_count")]
     pub state_extra_samples: usize,
+    /// Experimental: the largest noise sigma of training's degradations
+    /// ([`training_degradation`]); `None` is [`TRAINING_NOISE_SIGMA_MAX`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_sigma_max: Option<f32>,
     pub seed: u64,
 }
 
@@ -148,6 +155,11 @@ impl TrainConfig {
     /// Whether a gated variant's experts learn from their own NLL at full weight (with
     /// [`Self::independent_experts`] or [`Self::correctness_gate`]) rather than through the
     /// fused loss plus `aux_weight`.
+    /// The largest noise sigma of training's degradations.
+    pub fn noise_sigma_max(&self) -> f32 {
+        self.noise_sigma_max.unwrap_or(TRAINING_NOISE_SIGMA_MAX)
+    }
+
     pub fn experts_on_own_loss(&self) -> bool {
         self.independent_experts || self.correctness_gate
     }
@@ -267,6 +279,7 @@ impl Default for TrainConfig {
             recalibrate_bn: true,
             cosine_lr: true,
             state_extra_samples: 0,
+            noise_sigma_max: None,
             seed: 0,
         }
     }
@@ -442,15 +455,19 @@ pub fn apply_degrade(
     }
 }
 
-/// A random degradation of the training family: Gaussian noise of sigma in [0.03, 0.2], or an
-/// exposure change `offset + gain x` with offset in [0.1, 0.6] and gain in [1.2, 2.8] (brighter)
-/// or offset 0 and gain in [0.2, 0.6] (darker). The robustness study's conditions (noise 0.1,
-/// overexposure 0.4 + 2x) lie inside these ranges; it tests other episodes than it trains on.
-pub fn training_degradation(rng: &mut Rng) -> Degrade {
+/// The default largest noise sigma of [`training_degradation`].
+pub const TRAINING_NOISE_SIGMA_MAX: f32 = 0.2;
+
+/// A random degradation of the training family: Gaussian noise of sigma in [0.03,
+/// `noise_sigma_max`] ([`TRAINING_NOISE_SIGMA_MAX`] by default), or an exposure change
+/// `offset + gain x` with offset in [0.1, 0.6] and gain in [1.2, 2.8] (brighter) or offset 0 and
+/// gain in [0.2, 0.6] (darker). The robustness study's conditions (noise 0.1, overexposure
+/// 0.4 + 2x) lie inside these ranges; it tests other episodes than it trains on.
+pub fn training_degradation(rng: &mut Rng, noise_sigma_max: f32) -> Degrade {
     let u = |rng: &mut Rng, lo: f64, hi: f64| (lo + (hi - lo) * rng.unit()) as f32;
     match rng.below(3) {
         0 => Degrade::Noise {
-            sigma: u(rng, 0.03, 0.2),
+            sigma: u(rng, 0.03, f64::from(noise_sigma_max)),
         },
         1 => Degrade::Exposure {
             offset: u(rng, 0.1, 0.6),
@@ -531,8 +548,10 @@ pub fn train(
             // Without augmentation the random stream is exactly what it was before it existed,
             // so results computed then are reproduced.
             let augment = tc.degrade_prob > 0.0;
-            let degrade = (augment && rng.unit() < tc.degrade_prob)
-                .then(|| (rng.below(cfg.views), training_degradation(&mut rng)));
+            let degrade = (augment && rng.unit() < tc.degrade_prob).then(|| {
+                let view = rng.below(cfg.views);
+                (view, training_degradation(&mut rng, tc.noise_sigma_max()))
+            });
             let mut noise_rng = Rng::new(if augment { rng.next_u64() } else { 0 });
             let mut drop_rng = rng.clone();
             let inputs = run_inputs(
@@ -758,6 +777,8 @@ struct ExtraStates {
     per_view: usize,
     /// Probability that one extra frame is degraded (as a training run's view is).
     degrade_prob: f64,
+    /// [`TrainConfig::noise_sigma_max`].
+    noise_sigma_max: f32,
     /// The weight of their loss: the experts' term's with gating, 1 for a single view.
     weight: f32,
     rng: Rng,
@@ -791,6 +812,7 @@ impl ExtraStates {
             } else {
                 tc.degrade_prob / cfg.views.max(1) as f64
             },
+            noise_sigma_max: tc.noise_sigma_max(),
             weight: if cfg.has_gating() {
                 LossTerms::of(cfg, tc).expert_weight
             } else {
@@ -814,6 +836,7 @@ impl ExtraStates {
             places: Self::places_of(cfg, net, data, episodes, per_view, |_| true),
             per_view,
             degrade_prob: 0.0,
+            noise_sigma_max: TRAINING_NOISE_SIGMA_MAX,
             // Recalibration computes no loss.
             weight: 0.0,
             rng: Rng::new(seed ^ 0x7265_6361_6c65_7874),
@@ -870,7 +893,7 @@ impl ExtraStates {
                 let start = values.len();
                 values.extend_from_slice(&data.episodes[e].frames[v][t * fl..(t + 1) * fl]);
                 if self.degrade_prob > 0.0 && rng.unit() < self.degrade_prob {
-                    let kind = training_degradation(rng);
+                    let kind = training_degradation(rng, self.noise_sigma_max);
                     apply_degrade(&mut values[start..], kind, channels, fl, rng);
                 }
             }
@@ -1197,7 +1220,229 @@ struct ViewTally {
     present: usize,
 }
 
-/// Scores `net` (a validation module) on every labelled sample with a full window of `episodes`.
+/// Running sums of one evaluation.
+#[derive(Debug, Clone)]
+struct Tally {
+    correct_state: Vec<usize>,
+    correct_action: usize,
+    counted: usize,
+    /// Gated variants only (empty otherwise), per view.
+    views: Vec<ViewTally>,
+}
+
+impl Tally {
+    fn new(cfg: &NetConfig) -> Self {
+        let vars = cfg.state_classes.len();
+        Self {
+            correct_state: vec![0; vars],
+            correct_action: 0,
+            counted: 0,
+            views: vec![
+                ViewTally {
+                    correct: vec![0; vars + 1],
+                    gate: vec![0.0; vars + 1],
+                    present: 0,
+                };
+                if cfg.has_gating() { cfg.views } else { 0 }
+            ],
+        }
+    }
+
+    /// Counts the `samples` samples of episode `ep` from step `first` on: the network's outputs
+    /// `out` for them and their `mask` (`[samples * views]`, 1 present).
+    fn add(
+        &mut self,
+        cfg: &NetConfig,
+        ep: &crate::data::EpisodeData,
+        (first, samples): (usize, usize),
+        out: RunOut,
+        mask: &[f32],
+    ) -> Result<(), TrainError> {
+        let views = cfg.views;
+        let present: Vec<bool> = mask.iter().map(|m| *m > 0.5).collect();
+        // Per sample: the fused label, and with gating each view's own label and weight.
+        let decide = |logits: Tensor<3>,
+                      gating: &Option<Tensor<2>>,
+                      classes: usize|
+         -> Result<Vec<Option<Decided>>, TrainError> {
+            let lv = logits.dims()[1];
+            let l = to_vec(logits)?;
+            let g = match gating {
+                Some(g) => to_vec(g.clone())?,
+                None => vec![0.0; samples * lv],
+            };
+            let shape = HeadShape {
+                batch: 1,
+                views: lv,
+                classes,
+            };
+            (0..samples)
+                .map(|s| {
+                    let row = &present[s * views..(s + 1) * views];
+                    // Without gating the single classifier sees whatever is present.
+                    let presence = if lv == views {
+                        Presence::Shared(row)
+                    } else if row.iter().any(|p| *p) {
+                        Presence::All
+                    } else {
+                        return Ok(None);
+                    };
+                    let logits = &l[s * lv * classes..(s + 1) * lv * classes];
+                    match fuse_batch(logits, &g[s * lv..(s + 1) * lv], presence, shape) {
+                        Ok(f) => Ok(f.first().map(|f| Decided {
+                            label: f.label,
+                            views: if lv == views {
+                                (0..lv)
+                                    .map(|n| {
+                                        let own = &logits[n * classes..(n + 1) * classes];
+                                        (argmax(own), f.weights.get(n).copied().unwrap_or(0.0))
+                                    })
+                                    .collect()
+                            } else {
+                                Vec::new()
+                            },
+                        })),
+                        // A sample with no view at all has no decision; it counts as wrong.
+                        Err(DecisionError::NoViewPresent) => Ok(None),
+                        Err(other) => Err(other.into()),
+                    }
+                })
+                .collect()
+        };
+        let action = decide(out.action.logits, &out.action.gating, cfg.action_classes)?;
+        let gates: Vec<Option<Tensor<2>>> = (0..out.state.logits.len())
+            .map(|k| out.state.gate(k))
+            .collect();
+        let state: Vec<Vec<Option<Decided>>> = out
+            .state
+            .logits
+            .into_iter()
+            .zip(&cfg.state_classes)
+            .zip(&gates)
+            .map(|((l, &c), g)| decide(l, g, c))
+            .collect::<Result<_, _>>()?;
+        for s in 0..samples {
+            let t = first + s;
+            let (Some(truth_state), Some(truth_action)) = (&ep.state[t], ep.action[t]) else {
+                continue;
+            };
+            self.counted += 1;
+            if action[s].as_ref().map(|d| d.label) == Some(truth_action) {
+                self.correct_action += 1;
+            }
+            for (k, (head, correct)) in state.iter().zip(&mut self.correct_state).enumerate() {
+                if head[s].as_ref().map(|d| d.label) == truth_state.get(k).copied() {
+                    *correct += 1;
+                }
+            }
+            let row = &present[s * views..(s + 1) * views];
+            for (n, tally) in self.views.iter_mut().enumerate() {
+                if !row[n] {
+                    continue;
+                }
+                tally.present += 1;
+                let heads = state
+                    .iter()
+                    .map(|h| &h[s])
+                    .zip(truth_state.iter().copied())
+                    .chain(std::iter::once((&action[s], truth_action)));
+                for (h, (decided, truth)) in heads.enumerate() {
+                    if let Some((label, weight)) = decided.as_ref().and_then(|d| d.views.get(n)) {
+                        tally.correct[h] += usize::from(*label == Some(truth));
+                        tally.gate[h] += f64::from(*weight);
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn scores(self) -> Scores {
+        let counted = self.counted;
+        let acc = |c: usize| {
+            if counted == 0 {
+                0.0
+            } else {
+                c as f64 / counted as f64
+            }
+        };
+        let views = self
+            .views
+            .into_iter()
+            .map(|t| {
+                let over = |x: f64| {
+                    if t.present == 0 {
+                        0.0
+                    } else {
+                        x / t.present as f64
+                    }
+                };
+                ViewScores {
+                    accuracy: t.correct.iter().map(|&c| over(c as f64)).collect(),
+                    gate: t.gate.iter().map(|&g| over(g)).collect(),
+                    present: t.present,
+                }
+            })
+            .collect();
+        Scores {
+            state: self.correct_state.into_iter().map(acc).collect(),
+            action: acc(self.correct_action),
+            samples: counted,
+            views,
+        }
+    }
+}
+
+/// Samples per forward pass in scoring.
+const SCORE_CHUNK: usize = 32;
+
+/// The chunks scoring cuts an episode of `len` steps into: `(first, samples)`, the samples at
+/// steps `first..first + samples`, every step with a full window behind it.
+fn score_chunks(len: usize, window: usize) -> impl Iterator<Item = (usize, usize)> {
+    let mut first = window - 1;
+    std::iter::from_fn(move || {
+        (first < len).then(|| {
+            let samples = SCORE_CHUNK.min(len - first);
+            let chunk = (first, samples);
+            first += samples;
+            chunk
+        })
+    })
+}
+
+/// Scoring's inputs for one chunk: every view's frames behind the samples, view `v` degraded by
+/// `degrade`, each frame judged by the view-health check as the fusion server judges it (unfit
+/// frames are absent views).
+fn score_inputs(
+    data: &Loaded,
+    episode: usize,
+    (first, samples): (usize, usize),
+    window: usize,
+    degrade: Option<(usize, Degrade, &mut Rng)>,
+) -> RunInputs {
+    run_inputs(
+        data,
+        episode,
+        first + 1 - window,
+        samples + window - 1,
+        window,
+        &Device::default(),
+        |_, _, present| present,
+        degrade,
+        Some(&HealthLimits::default()),
+    )
+}
+
+fn mask_tensor(inputs: &RunInputs, views: usize) -> Tensor<2> {
+    Tensor::from_data(
+        TensorData::new(inputs.mask.clone(), [inputs.samples, views]),
+        &Device::default(),
+    )
+}
+
+/// Scores `net` (a validation module) on every labelled sample with a full window of `episodes`,
+/// with view `v` degraded by `kind` when `degrade` is `Some((v, kind))`; the whole network runs
+/// on each chunk's frames.
 pub fn evaluate(
     net: &MvsaNet,
     cfg: &NetConfig,
@@ -1206,176 +1451,85 @@ pub fn evaluate(
     degrade: Option<(usize, Degrade)>,
     seed: u64,
 ) -> Result<Scores, TrainError> {
-    let device = Device::default();
     let window = cfg.arch.window;
-    let chunk = 32;
     let mut rng = Rng::new(seed);
-    // Scored as the fusion server decides: unfit frames are absent views.
-    let limits = HealthLimits::default();
-    let vars = cfg.state_classes.len();
-    let mut correct_state = vec![0usize; vars];
-    let mut correct_action = 0usize;
-    let mut counted = 0usize;
-    let gated = cfg.has_gating();
-    let mut tallies = vec![
-        ViewTally {
-            correct: vec![0; vars + 1],
-            gate: vec![0.0; vars + 1],
-            present: 0,
-        };
-        if gated { cfg.views } else { 0 }
-    ];
+    let mut tally = Tally::new(cfg);
     for &e in episodes {
         let ep = &data.episodes[e];
-        let mut first = window - 1;
-        while first < ep.len() {
-            let samples = chunk.min(ep.len() - first);
-            let start = first + 1 - window;
-            let inputs = run_inputs(
+        for chunk in score_chunks(ep.len(), window) {
+            let inputs = score_inputs(
                 data,
                 e,
-                start,
-                samples + window - 1,
+                chunk,
                 window,
-                &device,
-                |_, _, present| present,
                 degrade.map(|(v, k)| (v, k, &mut rng)),
-                Some(&limits),
             );
-            let views = cfg.views;
-            let mask_t = Tensor::from_data(
-                TensorData::new(inputs.mask.clone(), [samples, views]),
-                &device,
+            let out = forward_run(
+                net,
+                inputs.frames.clone(),
+                mask_tensor(&inputs, cfg.views),
+                window,
             );
-            let out = forward_run(net, inputs.frames, mask_t, window);
-            let present: Vec<bool> = inputs.mask.iter().map(|m| *m > 0.5).collect();
-            // Per sample: the fused label, and with gating each view's own label and weight.
-            let decide = |logits: Tensor<3>,
-                          gating: &Option<Tensor<2>>,
-                          classes: usize|
-             -> Result<Vec<Option<Decided>>, TrainError> {
-                let lv = logits.dims()[1];
-                let l = to_vec(logits)?;
-                let g = match gating {
-                    Some(g) => to_vec(g.clone())?,
-                    None => vec![0.0; samples * lv],
-                };
-                let shape = HeadShape {
-                    batch: 1,
-                    views: lv,
-                    classes,
-                };
-                (0..samples)
-                    .map(|s| {
-                        let row = &present[s * views..(s + 1) * views];
-                        // Without gating the single classifier sees whatever is present.
-                        let presence = if lv == views {
-                            Presence::Shared(row)
-                        } else if row.iter().any(|p| *p) {
-                            Presence::All
-                        } else {
-                            return Ok(None);
-                        };
-                        let logits = &l[s * lv * classes..(s + 1) * lv * classes];
-                        match fuse_batch(logits, &g[s * lv..(s + 1) * lv], presence, shape) {
-                            Ok(f) => Ok(f.first().map(|f| Decided {
-                                label: f.label,
-                                views: if lv == views {
-                                    (0..lv)
-                                        .map(|n| {
-                                            let own = &logits[n * classes..(n + 1) * classes];
-                                            (argmax(own), f.weights.get(n).copied().unwrap_or(0.0))
-                                        })
-                                        .collect()
-                                } else {
-                                    Vec::new()
-                                },
-                            })),
-                            // A sample with no view at all has no decision; it counts as wrong.
-                            Err(DecisionError::NoViewPresent) => Ok(None),
-                            Err(other) => Err(other.into()),
-                        }
-                    })
-                    .collect()
-            };
-            let action = decide(out.action.logits, &out.action.gating, cfg.action_classes)?;
-            let gates: Vec<Option<Tensor<2>>> = (0..out.state.logits.len())
-                .map(|k| out.state.gate(k))
-                .collect();
-            let state: Vec<Vec<Option<Decided>>> = out
-                .state
-                .logits
-                .into_iter()
-                .zip(&cfg.state_classes)
-                .zip(&gates)
-                .map(|((l, &c), g)| decide(l, g, c))
-                .collect::<Result<_, _>>()?;
-            for s in 0..samples {
-                let t = first + s;
-                let (Some(truth_state), Some(truth_action)) = (&ep.state[t], ep.action[t]) else {
-                    continue;
-                };
-                counted += 1;
-                if action[s].as_ref().map(|d| d.label) == Some(truth_action) {
-                    correct_action += 1;
-                }
-                for k in 0..vars {
-                    if state[k][s].as_ref().map(|d| d.label) == truth_state.get(k).copied() {
-                        correct_state[k] += 1;
-                    }
-                }
-                let row = &present[s * views..(s + 1) * views];
-                for (n, tally) in tallies.iter_mut().enumerate() {
-                    if !row[n] {
-                        continue;
-                    }
-                    tally.present += 1;
-                    let heads = state
-                        .iter()
-                        .map(|h| &h[s])
-                        .zip(truth_state.iter().copied())
-                        .chain(std::iter::once((&action[s], truth_action)));
-                    for (h, (decided, truth)) in heads.enumerate() {
-                        if let Some((label, weight)) = decided.as_ref().and_then(|d| d.views.get(n))
-                        {
-                            tally.correct[h] += usize::from(*label == Some(truth));
-                            tally.gate[h] += f64::from(*weight);
-                        }
-                    }
-                }
-            }
-            first += samples;
+            tally.add(cfg, ep, chunk, out, &inputs.mask)?;
         }
     }
-    let acc = |c: usize| {
-        if counted == 0 {
-            0.0
-        } else {
-            c as f64 / counted as f64
-        }
-    };
-    let views = tallies
-        .into_iter()
-        .map(|t| {
-            let over = |x: f64| {
-                if t.present == 0 {
-                    0.0
-                } else {
-                    x / t.present as f64
-                }
-            };
-            ViewScores {
-                accuracy: t.correct.iter().map(|&c| over(c as f64)).collect(),
-                gate: t.gate.iter().map(|&g| over(g)).collect(),
-                present: t.present,
-            }
-        })
+    Ok(tally.scores())
+}
+
+/// The robustness study's scores: clean, and under each degradation of one view.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Study {
+    pub clean: Scores,
+    /// One per `degraded` condition given to [`evaluate_study`], in its order.
+    pub degraded: Vec<Scores>,
+}
+
+/// [`evaluate`] clean and under each of `degraded` (`(view, kind)`), in one pass over the
+/// samples, with the same figures as one [`evaluate`] per condition (each condition draws from
+/// its own random stream of `seed`). Each view's [`ViewFeatures`] are computed once per chunk on
+/// the clean frames, and a condition that degrades view `v` recomputes view `v`'s alone (a
+/// view's features depend on its own frames only) before the classifiers and gatings run: the
+/// study of 3 degradations on each of 3 views then costs about 4 passes of the encoders instead
+/// of 10.
+pub fn evaluate_study(
+    net: &MvsaNet,
+    cfg: &NetConfig,
+    data: &Loaded,
+    episodes: &[usize],
+    degraded: &[(usize, Degrade)],
+    seed: u64,
+) -> Result<Study, TrainError> {
+    let window = cfg.arch.window;
+    let views = cfg.views;
+    if let Some(&(view, _)) = degraded.iter().find(|(v, _)| *v >= views) {
+        return Err(TrainError::NoSuchView { view, views });
+    }
+    let mut clean = Tally::new(cfg);
+    let mut each: Vec<(Tally, Rng)> = degraded
+        .iter()
+        .map(|_| (Tally::new(cfg), Rng::new(seed)))
         .collect();
-    Ok(Scores {
-        state: correct_state.into_iter().map(acc).collect(),
-        action: acc(correct_action),
-        samples: counted,
-        views,
+    for &e in episodes {
+        let ep = &data.episodes[e];
+        for chunk in score_chunks(ep.len(), window) {
+            let inputs = score_inputs(data, e, chunk, window, None);
+            let features: Vec<ViewFeatures> = (0..views)
+                .map(|n| view_features(net, n, inputs.frames[n].clone(), window))
+                .collect();
+            let out = forward_from_views(net, features.clone(), mask_tensor(&inputs, views));
+            clean.add(cfg, ep, chunk, out, &inputs.mask)?;
+            for (&(v, kind), (tally, rng)) in degraded.iter().zip(&mut each) {
+                let inputs = score_inputs(data, e, chunk, window, Some((v, kind, rng)));
+                let mut per_view = features.clone();
+                per_view[v] = view_features(net, v, inputs.frames[v].clone(), window);
+                let out = forward_from_views(net, per_view, mask_tensor(&inputs, views));
+                tally.add(cfg, ep, chunk, out, &inputs.mask)?;
+            }
+        }
+    }
+    Ok(Study {
+        clean: clean.scores(),
+        degraded: each.into_iter().map(|(t, _)| t.scores()).collect(),
     })
 }
 
@@ -1675,6 +1829,90 @@ mod tests {
         }
         // Without the check (training), the blown-out view stays present.
         assert!(mask(|_, _, p| p, white, None).iter().all(|m| *m == 1.0));
+    }
+
+    /// Training's noise reaches the configured sigma and no further; the default family is
+    /// drawn exactly as before the setting existed.
+    #[test]
+    fn training_noise_stays_within_its_configured_sigma() {
+        let sigmas = |max: f32| -> Vec<f32> {
+            let mut rng = Rng::new(5);
+            (0..600)
+                .filter_map(|_| match training_degradation(&mut rng, max) {
+                    Degrade::Noise { sigma } => Some(sigma),
+                    _ => None,
+                })
+                .collect()
+        };
+        let default = sigmas(TRAINING_NOISE_SIGMA_MAX);
+        assert!(default.len() > 150);
+        assert!(default.iter().all(|s| (0.03..=0.2).contains(s)));
+        let wide = sigmas(0.6);
+        assert!(wide.iter().all(|s| (0.03..=0.6).contains(s)));
+        assert!(wide.iter().filter(|s| **s > 0.4).count() > 30);
+        assert_eq!(
+            TrainConfig::default().noise_sigma_max(),
+            TRAINING_NOISE_SIGMA_MAX
+        );
+    }
+
+    /// Scoring every condition in one pass, each view's features computed once on the clean
+    /// frames and only the degraded view's again, gives exactly what scoring each condition
+    /// with the whole network gives, with gating and without.
+    #[test]
+    fn the_study_in_one_pass_scores_as_each_condition_alone() {
+        let mut data = random_episode_data(45);
+        let ep = &mut data.episodes[0];
+        for t in 0..45 {
+            ep.state[t] = (t % 7 != 3).then(|| vec![(t * 5) % CLASSES]);
+            ep.action[t] = Some((t * 3) % CLASSES);
+            ep.present[t][2] = t % 4 != 1;
+        }
+        let device = Device::default();
+        let degraded = [
+            (0, Degrade::Noise { sigma: 0.1 }),
+            (1, Degrade::Overexpose),
+            (2, Degrade::Dead),
+            (
+                1,
+                Degrade::Exposure {
+                    offset: 1.0,
+                    gain: 0.0,
+                },
+            ),
+            (0, Degrade::Noise { sigma: 0.2 }),
+        ];
+        for fusion in [Fusion::Gated, Fusion::Concat] {
+            let cfg = net_config(fusion);
+            let net = MvsaNet::new(&cfg, &device);
+            let study = evaluate_study(&net, &cfg, &data, &[0], &degraded, 11).unwrap();
+            // Steps 4..45 have a full window; 10, 17, 24, 31 and 38 are unlabelled.
+            assert_eq!(study.clean.samples, 36);
+            assert_eq!(
+                study.clean,
+                evaluate(&net, &cfg, &data, &[0], None, 11).unwrap(),
+                "{fusion:?}"
+            );
+            assert_eq!(study.degraded.len(), degraded.len());
+            for (&(v, kind), scores) in degraded.iter().zip(&study.degraded) {
+                let alone = evaluate(&net, &cfg, &data, &[0], Some((v, kind)), 11).unwrap();
+                assert_eq!(scores, &alone, "{fusion:?}: view {v} {kind:?}");
+            }
+            if fusion == Fusion::Gated {
+                // The degraded view's features were recomputed: noise moves its gate, and a
+                // blown-out or dead view is absent from every sample.
+                assert_ne!(study.degraded[0].views[0], study.clean.views[0]);
+                assert_eq!(study.degraded[2].views[2].present, 0);
+                assert_eq!(study.degraded[3].views[1].present, 0);
+            }
+        }
+        let cfg = net_config(Fusion::Gated);
+        let net = MvsaNet::new(&cfg, &device);
+        let err = evaluate_study(&net, &cfg, &data, &[0], &[(3, Degrade::Dead)], 11).unwrap_err();
+        assert!(
+            matches!(err, TrainError::NoSuchView { view: 3, views: 3 }),
+            "{err}"
+        );
     }
 
     #[test]

@@ -153,6 +153,7 @@ fn train_evaluate_export_and_load() {
         data: data_dir.clone(),
         holdout_every: 3,
         no_robustness: false,
+        degrade: Vec::new(),
         recalibrate_bn: false,
         detector: None,
         expert_class: mvsa_model::experts::DEFAULT_EXPERT_CLASS.into(),
@@ -181,6 +182,22 @@ fn train_evaluate_export_and_load() {
     let conditions = scored["robustness"].as_object().unwrap();
     assert_eq!(conditions.len(), 9, "{conditions:?}");
     assert_eq!(conditions["top:dead"]["views"][2]["present"], 0);
+    // `--degrade` scores the conditions given instead, keyed as given: the report's overexposure
+    // spelled as its exposure gives the same figures, view by view.
+    let exposure = mvsa_trainer::cli::score(&mvsa_trainer::cli::ScoreArgs {
+        degrade: vec![mvsa_trainer::cli::parse_degrade("exposure:0.4,2").unwrap()],
+        ..score_args("onion_sorting")
+    })
+    .unwrap();
+    let given = exposure["robustness"].as_object().unwrap();
+    assert_eq!(given.len(), 3, "{given:?}");
+    for view in ["front", "side", "top"] {
+        assert_eq!(
+            given[&format!("{view}:exposure:0.4,2")],
+            conditions[&format!("{view}:overexpose")],
+            "{view}"
+        );
+    }
     let err = mvsa_trainer::cli::score(&score_args("patrol"))
         .unwrap_err()
         .to_string();
