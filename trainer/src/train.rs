@@ -152,14 +152,14 @@ impl TrainConfig {
         }
     }
 
-    /// Whether a gated variant's experts learn from their own NLL at full weight (with
-    /// [`Self::independent_experts`] or [`Self::correctness_gate`]) rather than through the
-    /// fused loss plus `aux_weight`.
     /// The largest noise sigma of training's degradations.
     pub fn noise_sigma_max(&self) -> f32 {
         self.noise_sigma_max.unwrap_or(TRAINING_NOISE_SIGMA_MAX)
     }
 
+    /// Whether a gated variant's experts learn from their own NLL at full weight (with
+    /// [`Self::independent_experts`] or [`Self::correctness_gate`]) rather than through the
+    /// fused loss plus `aux_weight`.
     pub fn experts_on_own_loss(&self) -> bool {
         self.independent_experts || self.correctness_gate
     }
