@@ -690,29 +690,25 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         net
     };
     // Clean and each view under each degradation, in one pass.
-    let mut keys = Vec::new();
-    let mut degraded = Vec::new();
-    if !args.no_robustness {
-        let kinds: Vec<(String, Degrade)> = if args.degrade.is_empty() {
-            crate::cv::DEGRADATIONS
-                .iter()
-                .map(|(name, kind)| (name.to_string(), *kind))
-                .collect()
-        } else {
-            args.degrade.clone()
-        };
-        for (v, view) in meta.views.iter().enumerate() {
-            for (name, kind) in &kinds {
-                keys.push(format!("{view}:{name}"));
-                degraded.push((v, *kind));
-            }
-        }
-    }
-    let study =
-        train::evaluate_study(&net, &meta.config, &loaded, &episodes, &degraded, meta.seed)?;
-    let clean = study.clean;
-    let robustness: BTreeMap<String, train::Scores> =
-        keys.into_iter().zip(study.degraded).collect();
+    let kinds: Vec<(String, Degrade)> = if args.no_robustness {
+        Vec::new()
+    } else if args.degrade.is_empty() {
+        crate::cv::DEGRADATIONS
+            .iter()
+            .map(|(name, kind)| (name.to_string(), *kind))
+            .collect()
+    } else {
+        args.degrade.clone()
+    };
+    let (clean, robustness) = crate::cv::study(
+        &net,
+        &meta.config,
+        &loaded,
+        &episodes,
+        &meta.views,
+        &kinds,
+        meta.seed,
+    )?;
     let heads: Vec<&str> = spec
         .state
         .iter()

@@ -301,20 +301,20 @@ fn run_fold(
     let (net, stats) = train::train(&s.net, data, &train_eps, &tc, progress)?;
     let valid = net.valid();
     // Clean and (MVSA-Net, with the study) each view under each degradation, in one pass.
-    let mut keys = Vec::new();
-    let mut degraded = Vec::new();
-    if cfg.robustness && *variant == Variant::Mvsa {
-        for (v, view) in s.view_names.iter().enumerate() {
-            for (name, kind) in DEGRADATIONS {
-                keys.push(format!("{view}:{name}"));
-                degraded.push((v, kind));
-            }
-        }
-    }
-    let study = train::evaluate_study(&valid, &s.net, data, &test_eps, &degraded, tc.seed)?;
-    let clean = study.clean;
-    let robustness: BTreeMap<String, train::Scores> =
-        keys.into_iter().zip(study.degraded).collect();
+    let kinds: &[(&str, Degrade)] = if cfg.robustness && *variant == Variant::Mvsa {
+        &DEGRADATIONS
+    } else {
+        &[]
+    };
+    let (clean, robustness) = study(
+        &valid,
+        &s.net,
+        data,
+        &test_eps,
+        &s.view_names,
+        kinds,
+        tc.seed,
+    )?;
     tracing::info!(variant = %variant, fold, action = clean.action, "scored");
     Ok(FoldResult {
         variant: variant.to_string(),
@@ -330,6 +330,30 @@ fn run_fold(
         run: None,
         setup: Some(current.clone()),
     })
+}
+
+/// Scores `net` clean and with each of `views` degraded by each of `kinds` (`(name, kind)`) in
+/// one pass ([`train::evaluate_study`]): the clean scores and the degraded ones keyed
+/// `view:name`, as the fold results and `score` store them.
+pub(crate) fn study<N: AsRef<str>>(
+    net: &crate::nets::MvsaNet,
+    cfg: &crate::nets::NetConfig,
+    data: &crate::data::Loaded,
+    episodes: &[usize],
+    views: &[String],
+    kinds: &[(N, Degrade)],
+    seed: u64,
+) -> Result<(Scores, BTreeMap<String, Scores>), TrainError> {
+    let mut keys = Vec::new();
+    let mut degraded = Vec::new();
+    for (v, view) in views.iter().enumerate() {
+        for (name, kind) in kinds {
+            keys.push(format!("{view}:{}", name.as_ref()));
+            degraded.push((v, *kind));
+        }
+    }
+    let study = train::evaluate_study(net, cfg, data, episodes, &degraded, seed)?;
+    Ok((study.clean, keys.into_iter().zip(study.degraded).collect()))
 }
 
 /// Test episodes of each fold: episode `e` is in fold `e % folds`.

@@ -83,7 +83,7 @@ pub fn forward_runs_with_extras(
 /// What one view contributes to the heads of a run: its state features of each sample's
 /// latest frame and its temporal head's output over each sample's window. They depend on that
 /// view's frames alone, so scoring with one view degraded recomputes that view's and reuses the
-/// others' ([`crate::train::evaluate_conditions`]).
+/// others' ([`crate::train::evaluate_study`]).
 #[derive(Debug, Clone)]
 pub struct ViewFeatures {
     /// `[samples, state_features]`.
