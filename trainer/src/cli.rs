@@ -213,6 +213,9 @@ pub struct ScoreArgs {
     /// episodes not scored (the training episodes), as `train --recalibrate-bn` does.
     #[arg(long)]
     pub recalibrate_bn: bool,
+    /// With --recalibrate-bn: this many passes instead of the checkpoint's training's.
+    #[arg(long, requires = "recalibrate_bn", value_parser = clap::value_parser!(u16).range(1..))]
+    pub bn_passes: Option<u16>,
     /// Multi-expert domains: mask with this detector, as in training (see `train --detector`).
     #[arg(long)]
     pub detector: Option<PathBuf>,
@@ -325,14 +328,20 @@ pub struct TrainingFlags {
     #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
           action = clap::ArgAction::Set)]
     pub cosine_lr: bool,
-    /// Experimental: per step, this many more frames per view, from places where the view
-    /// delivered a frame, train that view's own state classifier alone (the experts with
-    /// gating, a single-view network's classifier). 0: none.
-    #[arg(long, default_value_t = 0)]
+    /// Per step, this many more frames per view, from places where the view delivered a
+    /// frame, train that view's own state classifier alone (the experts with gating, a
+    /// single-view network's classifier). 0: none.
+    #[arg(long, default_value_t = train::DEFAULT_STATE_EXTRA_SAMPLES)]
     pub state_extra_samples: usize,
-    /// Experimental: the largest noise sigma of training's degradations (default 0.2).
-    #[arg(long, value_parser = parse_noise_sigma_max)]
-    pub noise_sigma_max: Option<f32>,
+    /// The largest noise sigma of training's degradations (the view degraded in a fraction
+    /// --degrade-prob of the runs gets noise of sigma from 0.03 up to this).
+    #[arg(long, value_parser = parse_noise_sigma_max,
+          default_value_t = train::DEFAULT_NOISE_SIGMA_MAX)]
+    pub noise_sigma_max: f32,
+    /// Passes of the batch-norm re-estimate after training (each over 32 clean windows).
+    #[arg(long, default_value_t = train::DEFAULT_BN_PASSES as u16,
+          value_parser = clap::value_parser!(u16).range(1..))]
+    pub bn_passes: u16,
     /// Training seed (`evaluate`: fold k trains with seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -372,7 +381,8 @@ impl TrainingFlags {
             recalibrate_bn: self.recalibrate_bn,
             cosine_lr: self.cosine_lr,
             state_extra_samples: self.state_extra_samples,
-            noise_sigma_max: self.noise_sigma_max,
+            noise_sigma_max: Some(self.noise_sigma_max),
+            bn_passes: Some(usize::from(self.bn_passes)),
             seed: self.seed,
         }
     }
@@ -675,6 +685,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         args.holdout_every
     );
     let net = if args.recalibrate_bn {
+        let recalibration = recalibration_of(&meta);
         let training = loaded.select(|e| !scored(e));
         let net = net.to_device(&Device::default().autodiff()).train();
         let net = train::recalibrate_batch_norm(
@@ -683,7 +694,10 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
             &loaded,
             &training,
             meta.seed,
-            recalibration_of(&meta),
+            train::Recalibration {
+                passes: args.bn_passes.map_or(recalibration.passes, usize::from),
+                ..recalibration
+            },
         )?;
         net.valid()
     } else {
@@ -956,13 +970,37 @@ mod tests {
     /// cannot draw from.
     #[test]
     fn noise_sigma_max_is_passed_on_and_checked() {
-        assert_eq!(training(&[]).noise_sigma_max, None);
+        assert_eq!(
+            training(&[]).noise_sigma_max,
+            Some(train::DEFAULT_NOISE_SIGMA_MAX)
+        );
         assert_eq!(
             training(&["--noise-sigma-max", "0.6"]).noise_sigma_max,
             Some(0.6)
         );
         for bad in ["0.02", "1.5", "x"] {
             assert!(parse(&["--noise-sigma-max", bad]).is_err(), "{bad}");
+        }
+    }
+
+    /// `--bn-passes` reaches the training configuration and its re-estimate; 0 is refused.
+    #[test]
+    fn bn_passes_are_passed_on_and_checked() {
+        assert_eq!(training(&[]).bn_passes, Some(train::DEFAULT_BN_PASSES));
+        let tc = training(&["--bn-passes", "3"]);
+        assert_eq!(tc.bn_passes, Some(3));
+        assert_eq!(train::Recalibration::for_training(&tc).passes, 3);
+        // A configuration stored before the field existed re-estimated over 40 passes.
+        let stored = TrainConfig {
+            bn_passes: None,
+            ..tc
+        };
+        assert_eq!(
+            train::Recalibration::for_training(&stored).passes,
+            train::BN_RECALIBRATION_PASSES
+        );
+        for bad in ["0", "-1", "x"] {
+            assert!(parse(&["--bn-passes", bad]).is_err(), "{bad}");
         }
     }
 

@@ -44,6 +44,11 @@ pub enum CvError {
         stored: String,
         current: String,
     },
+    #[error(
+        "{} was scored by an earlier robustness study, without {missing}; delete it to recompute it",
+        .path.display()
+    )]
+    StudyChanged { path: PathBuf, missing: String },
 }
 
 /// What to run.
@@ -344,16 +349,29 @@ pub(crate) fn study<N: AsRef<str>>(
     kinds: &[(N, Degrade)],
     seed: u64,
 ) -> Result<(Scores, BTreeMap<String, Scores>), TrainError> {
-    let mut keys = Vec::new();
-    let mut degraded = Vec::new();
-    for (v, view) in views.iter().enumerate() {
-        for (name, kind) in kinds {
-            keys.push(format!("{view}:{}", name.as_ref()));
-            degraded.push((v, *kind));
-        }
-    }
+    let degraded: Vec<(usize, Degrade)> = (0..views.len())
+        .flat_map(|v| kinds.iter().map(move |(_, kind)| (v, *kind)))
+        .collect();
     let study = train::evaluate_study(net, cfg, data, episodes, &degraded, seed)?;
-    Ok((study.clean, keys.into_iter().zip(study.degraded).collect()))
+    Ok((
+        study.clean,
+        study_keys(views, kinds)
+            .into_iter()
+            .zip(study.degraded)
+            .collect(),
+    ))
+}
+
+/// The keys of [`study`]'s degraded scores, `view:name`, view by view.
+fn study_keys<N: AsRef<str>>(views: &[String], kinds: &[(N, Degrade)]) -> Vec<String> {
+    views
+        .iter()
+        .flat_map(|view| {
+            kinds
+                .iter()
+                .map(move |(name, _)| format!("{view}:{}", name.as_ref()))
+        })
+        .collect()
 }
 
 /// Test episodes of each fold: episode `e` is in fold `e % folds`.
@@ -363,9 +381,24 @@ pub fn folds(episodes: usize, folds: usize) -> Vec<Vec<usize>> {
         .collect()
 }
 
-pub(crate) const DEGRADATIONS: [(&str, Degrade); 3] = [
+/// The robustness study's conditions, each applied to one view at a time at test time only.
+/// `noise` and `overexpose` are the study's first two; `strong_noise` and `bad_lighting` are the
+/// severities nearest the paper's own (its Table III against Table I: noise costs its front-view
+/// SA-Net 25 points on the mean, bad lighting 3.7; here sigma 0.5 costs a front-view SA-Net 22.9
+/// and `0.2 + 1.5x` 1.9, trainer README, "Scoring in one pass; the study's severities against the
+/// paper's"). `overexpose` is much harsher: the view-health check judges most such frames unfit,
+/// so the view is mostly absent.
+pub(crate) const DEGRADATIONS: [(&str, Degrade); 5] = [
     ("noise", Degrade::Noise { sigma: 0.1 }),
+    ("strong_noise", Degrade::Noise { sigma: 0.5 }),
     ("overexpose", Degrade::Overexpose),
+    (
+        "bad_lighting",
+        Degrade::Exposure {
+            offset: 0.2,
+            gain: 1.5,
+        },
+    ),
     ("dead", Degrade::Dead),
 ];
 
@@ -427,6 +460,18 @@ pub fn run(
                             path = %path.display(),
                             "reusing a fold result that does not record its configuration"
                         ),
+                    }
+                    if cfg.robustness && *variant == Variant::Mvsa {
+                        let missing: Vec<String> = study_keys(&s.view_names, &DEGRADATIONS)
+                            .into_iter()
+                            .filter(|k| !r.robustness.contains_key(k))
+                            .collect();
+                        if !missing.is_empty() {
+                            return Err(CvError::StudyChanged {
+                                path,
+                                missing: missing.join(", "),
+                            });
+                        }
                     }
                     results.entry(variant.to_string()).or_default().push(r);
                 }
@@ -868,8 +913,13 @@ pub fn aggregate(
     let mut heads: Vec<String> = spec.state.iter().map(|s| s.name.clone()).collect();
     heads.push("action".into());
     let mut notes = vec![
-        "Robustness: one view degraded at test time only (Gaussian noise sigma 0.1 on all input \
-         channels; overexposure min(1, 0.4 + 2x) on RGB; dead = the view is absent)."
+        "Robustness: one view degraded at test time only. noise: Gaussian noise of sigma 0.1 on \
+         all input channels (inputs in [0, 1]); strong_noise: sigma 0.5 (what costs a front-view \
+         SA-Net here about what the paper's noise costs its own, 23 points on onion_loc); \
+         overexpose: min(1, 0.4 + 2x) on RGB, harsh enough that the view-health check takes most \
+         such frames away; bad_lighting: min(1, 0.2 + 1.5x) on RGB (near the paper's bad \
+         lighting, which costs its front-view SA-Net 3.7 points on the mean); dead: the view is \
+         absent."
             .to_owned(),
         if spec.n_experts() > 1 {
             "The view-health check (mvsa_model::health) is off here: the inputs are masked per \
@@ -1410,8 +1460,8 @@ pub fn markdown(report: &Report) -> String {
     };
     s.push_str(&format!(
         "Dataset: {}. Training per fold: {} Adam steps of {} runs x {} samples, lr {}, \
-         weight decay {}, view dropout {}, {expert_loss}, one view degraded (noise or exposure) \
-         in a fraction {} of the training runs, seed {} + fold.\n\n",
+         weight decay {}, view dropout {}, {expert_loss}, one view degraded (noise of sigma \
+         0.03-{}, or exposure) in a fraction {} of the training runs, seed {} + fold.\n\n",
         report.dataset,
         t.steps,
         t.runs_per_step,
@@ -1419,6 +1469,7 @@ pub fn markdown(report: &Report) -> String {
         t.learning_rate,
         t.weight_decay,
         t.view_dropout,
+        t.noise_sigma_max(),
         t.degrade_prob,
         t.seed,
     ));
@@ -1473,6 +1524,9 @@ pub fn markdown(report: &Report) -> String {
             "{} extra frames per view per step train each view's own state classifier",
             t.state_extra_samples
         ));
+    }
+    if let (true, Some(passes)) = (t.recalibrate_bn, t.bn_passes) {
+        options.push(format!("{passes} passes of the batch norm re-estimate"));
     }
     if !options.is_empty() {
         s.push_str(&format!("Training options: {}.\n\n", options.join("; ")));

@@ -132,13 +132,20 @@ pub struct TrainConfig {
     /// small part of a step's cost (the action branch encodes 60 frames per view), and a slowly
     /// learnt state variable (the patrol heading) gets more frames for little more time. They
     /// share the batch norms' batch with the runs' frames, and the recalibration draws them in
-    /// the same proportion ([`recalibrate_batch_norm`]). 0 (the default): none.
+    /// the same proportion ([`recalibrate_batch_norm`]). [`DEFAULT_STATE_EXTRA_SAMPLES`] by
+    /// default; a stored configuration without the field had none.
     #[serde(default, skip_serializing_if = "is_zero_count")]
     pub state_extra_samples: usize,
-    /// Experimental: the largest noise sigma of training's degradations
-    /// ([`training_degradation`]); `None` is [`TRAINING_NOISE_SIGMA_MAX`].
+    /// The largest noise sigma of training's degradations ([`training_degradation`]):
+    /// [`DEFAULT_NOISE_SIGMA_MAX`] by default. `None`, a stored configuration without the
+    /// field, is [`LEGACY_NOISE_SIGMA_MAX`], what every configuration written before it had.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub noise_sigma_max: Option<f32>,
+    /// Passes of the batch-norm re-estimate after training ([`Recalibration`]):
+    /// [`DEFAULT_BN_PASSES`] by default. `None`, a stored configuration without the field, is
+    /// [`BN_RECALIBRATION_PASSES`], what every configuration written before it had.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bn_passes: Option<usize>,
     pub seed: u64,
 }
 
@@ -154,7 +161,7 @@ impl TrainConfig {
 
     /// The largest noise sigma of training's degradations.
     pub fn noise_sigma_max(&self) -> f32 {
-        self.noise_sigma_max.unwrap_or(TRAINING_NOISE_SIGMA_MAX)
+        self.noise_sigma_max.unwrap_or(LEGACY_NOISE_SIGMA_MAX)
     }
 
     /// Whether a gated variant's experts learn from their own NLL at full weight (with
@@ -278,8 +285,9 @@ impl Default for TrainConfig {
             gate_holdout: 0.0,
             recalibrate_bn: true,
             cosine_lr: true,
-            state_extra_samples: 0,
-            noise_sigma_max: None,
+            state_extra_samples: DEFAULT_STATE_EXTRA_SAMPLES,
+            noise_sigma_max: Some(DEFAULT_NOISE_SIGMA_MAX),
+            bn_passes: Some(DEFAULT_BN_PASSES),
             seed: 0,
         }
     }
@@ -455,14 +463,25 @@ pub fn apply_degrade(
     }
 }
 
-/// The default largest noise sigma of [`training_degradation`].
-pub const TRAINING_NOISE_SIGMA_MAX: f32 = 0.2;
+/// The largest noise sigma of [`training_degradation`] by default. Up to
+/// [`LEGACY_NOISE_SIGMA_MAX`], the gates weighted a view with the paper's noise (about sigma
+/// 0.5 here) up instead of down, and MVSA-Net lost up to 7 points; trained up to 0.6 every drop
+/// at sigma 0.5 stayed within 3, at a cost of about 1 point clean (trainer README, "Scoring in
+/// one pass; the study's severities against the paper's").
+pub const DEFAULT_NOISE_SIGMA_MAX: f32 = 0.6;
+/// The largest noise sigma of training's degradations before [`DEFAULT_NOISE_SIGMA_MAX`]
+/// (2026-12-21): what a stored configuration without `noise_sigma_max` trained with.
+pub const LEGACY_NOISE_SIGMA_MAX: f32 = 0.2;
+/// Extra state frames per view per step by default ([`TrainConfig::state_extra_samples`]):
+/// 12 raised MVSA-Net's onion states by 5-7 points on the mean over 5 folds and kept the
+/// robustness (trainer README, "More state frames per step").
+pub const DEFAULT_STATE_EXTRA_SAMPLES: usize = 12;
 
 /// A random degradation of the training family: Gaussian noise of sigma in [0.03,
-/// `noise_sigma_max`] ([`TRAINING_NOISE_SIGMA_MAX`] by default), or an exposure change
+/// `noise_sigma_max`] ([`DEFAULT_NOISE_SIGMA_MAX`] by default), or an exposure change
 /// `offset + gain x` with offset in [0.1, 0.6] and gain in [1.2, 2.8] (brighter) or offset 0 and
-/// gain in [0.2, 0.6] (darker). The robustness study's conditions (noise 0.1, overexposure
-/// 0.4 + 2x) lie inside these ranges; it tests other episodes than it trains on.
+/// gain in [0.2, 0.6] (darker). The robustness study's conditions ([`crate::cv`]) lie inside
+/// these ranges; it tests other episodes than it trains on.
 pub fn training_degradation(rng: &mut Rng, noise_sigma_max: f32) -> Degrade {
     let u = |rng: &mut Rng, lo: f64, hi: f64| (lo + (hi - lo) * rng.unit()) as f32;
     match rng.below(3) {
@@ -666,11 +685,17 @@ fn scalar(t: &Tensor<1>) -> Result<f32, TrainError> {
         .ok_or_else(|| TrainError::Tensor("empty loss".into()))
 }
 
-/// Windows per pass of [`recalibrate_batch_norm`] in training and `score`, and its passes: the
-/// running statistics become the average over 40 batches of 32 windows, 1,280 windows from as
-/// many places of the training set.
+/// Windows per pass of [`recalibrate_batch_norm`] in training and `score`.
 pub const BN_RECALIBRATION_BATCH: usize = 32;
+/// Its passes before [`DEFAULT_BN_PASSES`] (2026-12-21): the running statistics were the
+/// average over 40 batches of 32 windows. A stored configuration without `bn_passes`, and
+/// `score` on a checkpoint without its training configuration, use it.
 pub const BN_RECALIBRATION_PASSES: usize = 40;
+/// Its passes by default: 320 windows from as many places of the training set. On one onion
+/// model the 64 figures of its robustness study (clean and 15 conditions, 4 heads) moved by
+/// 0.26 points on average and at most 1.34 from 40 passes' (20 passes: 0.16 and 0.84), and the
+/// training took 140 s less of 1,770 (trainer README, "The defaults of 2026-12-21").
+pub const DEFAULT_BN_PASSES: usize = 10;
 
 /// What the passes of [`recalibrate_batch_norm`] draw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -683,8 +708,9 @@ pub struct Recalibration {
 }
 
 impl Recalibration {
-    /// [`BN_RECALIBRATION_BATCH`] windows per pass, [`BN_RECALIBRATION_PASSES`] passes, no extra
-    /// state frames.
+    /// [`BN_RECALIBRATION_BATCH`] windows per pass, [`BN_RECALIBRATION_PASSES`] passes (what a
+    /// checkpoint without its training configuration was re-estimated with), no extra state
+    /// frames.
     pub const DEFAULT: Self = Self {
         batch: BN_RECALIBRATION_BATCH,
         passes: BN_RECALIBRATION_PASSES,
@@ -697,6 +723,7 @@ impl Recalibration {
         Self {
             extra_states: (tc.state_extra_samples * BN_RECALIBRATION_BATCH)
                 .div_ceil(tc.runs_per_step.max(1)),
+            passes: tc.bn_passes.unwrap_or(BN_RECALIBRATION_PASSES),
             ..Self::DEFAULT
         }
     }
@@ -836,7 +863,8 @@ impl ExtraStates {
             places: Self::places_of(cfg, net, data, episodes, per_view, |_| true),
             per_view,
             degrade_prob: 0.0,
-            noise_sigma_max: TRAINING_NOISE_SIGMA_MAX,
+            // Recalibration draws clean frames (`degrade_prob` 0).
+            noise_sigma_max: DEFAULT_NOISE_SIGMA_MAX,
             // Recalibration computes no loss.
             weight: 0.0,
             rng: Rng::new(seed ^ 0x7265_6361_6c65_7874),
@@ -1844,16 +1872,21 @@ mod tests {
                 })
                 .collect()
         };
-        let default = sigmas(TRAINING_NOISE_SIGMA_MAX);
-        assert!(default.len() > 150);
-        assert!(default.iter().all(|s| (0.03..=0.2).contains(s)));
-        let wide = sigmas(0.6);
+        let narrow = sigmas(LEGACY_NOISE_SIGMA_MAX);
+        assert!(narrow.len() > 150);
+        assert!(narrow.iter().all(|s| (0.03..=0.2).contains(s)));
+        let wide = sigmas(DEFAULT_NOISE_SIGMA_MAX);
         assert!(wide.iter().all(|s| (0.03..=0.6).contains(s)));
         assert!(wide.iter().filter(|s| **s > 0.4).count() > 30);
         assert_eq!(
             TrainConfig::default().noise_sigma_max(),
-            TRAINING_NOISE_SIGMA_MAX
+            DEFAULT_NOISE_SIGMA_MAX
         );
+        // A stored configuration without the field trained as every one before it did.
+        let mut stored = serde_json::to_value(TrainConfig::default()).unwrap();
+        stored.as_object_mut().unwrap().remove("noise_sigma_max");
+        let stored: TrainConfig = serde_json::from_value(stored).unwrap();
+        assert_eq!(stored.noise_sigma_max(), LEGACY_NOISE_SIGMA_MAX);
     }
 
     /// Scoring every condition in one pass, each view's features computed once on the clean

@@ -155,6 +155,7 @@ fn train_evaluate_export_and_load() {
         no_robustness: false,
         degrade: Vec::new(),
         recalibrate_bn: false,
+        bn_passes: None,
         detector: None,
         expert_class: mvsa_model::experts::DEFAULT_EXPERT_CLASS.into(),
     };
@@ -180,7 +181,7 @@ fn train_evaluate_export_and_load() {
         "test/view/side/action",
     );
     let conditions = scored["robustness"].as_object().unwrap();
-    assert_eq!(conditions.len(), 9, "{conditions:?}");
+    assert_eq!(conditions.len(), 15, "{conditions:?}");
     assert_eq!(conditions["top:dead"]["views"][2]["present"], 0);
     // `--degrade` scores the conditions given instead, keyed as given: the report's overexposure
     // spelled as its exposure gives the same figures, view by view.
@@ -369,8 +370,8 @@ fn cross_validation_writes_a_resumable_report() {
     assert_eq!(rows.len(), 2);
     assert_eq!(rows[0]["folds"], 2);
     assert_eq!(rows[0]["mean"].as_array().unwrap().len(), 4);
-    // Three views, three degradations each, for MVSA-Net only.
-    assert_eq!(report["robustness"].as_array().unwrap().len(), 9);
+    // Three views, five degradations each, for MVSA-Net only.
+    assert_eq!(report["robustness"].as_array().unwrap().len(), 15);
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| MVSA-Net without gating |"), "{md}");
     assert!(md.contains("| MVSA-Net | 89.84 ± 0.10 |"), "{md}");
@@ -420,8 +421,16 @@ fn cross_validation_writes_a_resumable_report() {
         md.contains("## The gated mixture's experts (clean)"),
         "{md}"
     );
-    // Margins over no_gating (4 heads), drops under 9 conditions (4 heads each).
-    assert_eq!(report["acceptance"].as_array().unwrap().len(), 4 + 9 * 4);
+    // Margins over no_gating (4 heads), drops under 15 conditions (4 heads each).
+    assert_eq!(report["acceptance"].as_array().unwrap().len(), 4 + 15 * 4);
+    assert!(
+        md.contains("bad_lighting: min(1, 0.2 + 1.5x) on RGB"),
+        "{md}"
+    );
+    assert!(
+        md.contains("(noise of sigma 0.03-0.6, or exposure)"),
+        "{md}"
+    );
 
     // Resuming: a stored fold result is reused as is, a missing one is recomputed.
     let kept = out.join("results/mvsa/fold0.json");
@@ -551,10 +560,25 @@ fn cross_validation_writes_a_resumable_report() {
     for path in ["results/mvsa/fold1.json", "results/no_gating/fold1.json"] {
         std::fs::remove_file(out.join(path)).unwrap();
     }
-    run(Cli::parse_from(regenerated)).unwrap();
+    run(Cli::parse_from(regenerated.clone())).unwrap();
     let stored: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&kept).unwrap()).unwrap();
     assert_eq!(stored["clean"]["action"], 0.5);
+
+    // An MVSA-Net result scored by an earlier study, without one of today's conditions, is
+    // refused too, naming what it lacks.
+    let mut r = stored;
+    r["robustness"]
+        .as_object_mut()
+        .unwrap()
+        .remove("side:bad_lighting");
+    std::fs::write(&kept, r.to_string()).unwrap();
+    let err = run(Cli::parse_from(regenerated)).unwrap_err().to_string();
+    assert!(
+        err.contains("was scored by an earlier robustness study, without side:bad_lighting")
+            && err.contains("fold0.json"),
+        "{err}"
+    );
 }
 
 #[test]
