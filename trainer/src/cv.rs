@@ -914,8 +914,9 @@ pub fn aggregate(
     heads.push("action".into());
     let mut notes = vec![
         "Robustness: one view degraded at test time only. noise: Gaussian noise of sigma 0.1 on \
-         all input channels (inputs in [0, 1]); strong_noise: sigma 0.5 (what costs a front-view \
-         SA-Net here about what the paper's noise costs its own, 23 points on onion_loc); \
+         all input channels (inputs in [0, 1]); strong_noise: sigma 0.5 (it costs a front-view \
+         SA-Net here about what the paper's noise costs its own, 23 points on the mean of the \
+         heads against 25); \
          overexpose: min(1, 0.4 + 2x) on RGB, harsh enough that the view-health check takes most \
          such frames away; bad_lighting: min(1, 0.2 + 1.5x) on RGB (near the paper's bad \
          lighting, which costs its front-view SA-Net 3.7 points on the mean); dead: the view is \

@@ -473,8 +473,8 @@ pub const DEFAULT_NOISE_SIGMA_MAX: f32 = 0.6;
 /// (2026-12-21): what a stored configuration without `noise_sigma_max` trained with.
 pub const LEGACY_NOISE_SIGMA_MAX: f32 = 0.2;
 /// Extra state frames per view per step by default ([`TrainConfig::state_extra_samples`]):
-/// 12 raised MVSA-Net's onion states by 5-7 points on the mean over 5 folds and kept the
-/// robustness (trainer README, "More state frames per step").
+/// 12 raised MVSA-Net's onion states by about 6 points on the mean over 5 folds and kept the
+/// robustness (trainer README, "Extra state frames: cost and count (session 21)").
 pub const DEFAULT_STATE_EXTRA_SAMPLES: usize = 12;
 
 /// A random degradation of the training family: Gaussian noise of sigma in [0.03,
