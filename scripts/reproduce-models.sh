@@ -96,10 +96,11 @@ for domain in $domains; do
   fi
 done
 
-# The cross-validation trains 35 (patrol 30) networks: at the trainer's defaults it takes about
-# 2.6 hours of wall time here, over the issue's 2-hour budget, so it trains on 8 runs per step
-# instead of 12 (two thirds of the cost; trainer README, "The defaults of 2026-12-18"). The
-# shipped models keep the defaults.
+# The cross-validation trains 35 (patrol 30) networks: at 12 runs per step it would take well over
+# the issue's 2-hour budget, so it trains on 8 (two thirds of the cost; trainer README, "The
+# defaults of 2026-12-18"). With the defaults of 2026-12-21 the onion report's folds sum to about
+# 1 h 52 min over 2 jobs on an AMD EPYC of 2 cores, about twice that on a 2.0 GHz Intel Xeon
+# (reports/onion_sorting/README.md). The shipped models keep the defaults.
 eval_args=(--runs-per-step 8)
 
 for domain in $domains; do
