@@ -529,6 +529,7 @@ pub fn run(
             folds_computed: 0,
             jobs: cfg.jobs,
             in_progress: true,
+            machine: Some(Machine::this()),
         });
         write_runs(&runs_path, &runs)?;
     }
@@ -680,6 +681,83 @@ pub struct RunLog {
     /// counted (a later run redoes it). Entries written before this field read as complete.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub in_progress: bool,
+    /// The machine the run ran on; `None` in entries written before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub machine: Option<Machine>,
+}
+
+/// What a run can see of the machine it runs on, so a report's times say where they were
+/// measured. It cannot see what else shared the cores.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Machine {
+    /// The CPU's model name (`/proc/cpuinfo`), or "unknown CPU".
+    pub cpu: String,
+    /// The cores the process may use.
+    pub cores: usize,
+    /// The process's nice value, when the system reports it.
+    pub nice: Option<i32>,
+}
+
+impl Machine {
+    pub fn this() -> Machine {
+        let cpu = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|text| {
+                text.lines()
+                    .find(|l| l.starts_with("model name"))
+                    .and_then(|l| l.split_once(':'))
+                    .map(|(_, name)| name.trim().to_owned())
+            })
+            .filter(|name| !name.is_empty())
+            .unwrap_or_else(|| "unknown CPU".to_owned());
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let nice = std::fs::read_to_string("/proc/self/stat")
+            .ok()
+            .and_then(|stat| nice_from_stat(&stat));
+        Machine { cpu, cores, nice }
+    }
+
+    fn describe(&self) -> String {
+        let cores = if self.cores == 1 { "core" } else { "cores" };
+        match self.nice {
+            Some(nice) => format!("{}, {} {cores}, nice {nice}", self.cpu, self.cores),
+            None => format!("{}, {} {cores}", self.cpu, self.cores),
+        }
+    }
+}
+
+/// The nice value in a `/proc/<pid>/stat` line: the 19th field, the 17th after the command
+/// name (which is in parentheses and may hold spaces).
+fn nice_from_stat(stat: &str) -> Option<i32> {
+    let (_, rest) = stat.rsplit_once(')')?;
+    rest.split_whitespace().nth(16)?.parse().ok()
+}
+
+/// The machines the runs ran on, each with the runs (numbered from 1) that ran there.
+fn machines_line(runs: &[RunLog]) -> String {
+    let mut groups: Vec<(Option<&Machine>, Vec<usize>)> = Vec::new();
+    for (k, run) in runs.iter().enumerate() {
+        match groups.iter_mut().find(|(m, _)| *m == run.machine.as_ref()) {
+            Some((_, ks)) => ks.push(k + 1),
+            None => groups.push((run.machine.as_ref(), vec![k + 1])),
+        }
+    }
+    let describe = |m: Option<&Machine>| {
+        m.map_or_else(|| "machine not recorded".to_owned(), Machine::describe)
+    };
+    match groups.as_slice() {
+        [] => "no run recorded".to_owned(),
+        [(m, _)] => describe(*m),
+        _ => groups
+            .iter()
+            .map(|(m, ks)| {
+                let ks: Vec<String> = ks.iter().map(usize::to_string).collect();
+                let runs = if ks.len() == 1 { "run" } else { "runs" };
+                format!("{} ({runs} {})", describe(*m), ks.join(", "))
+            })
+            .collect::<Vec<_>>()
+            .join("; "),
+    }
 }
 
 fn unix_now_ns() -> u64 {
@@ -1553,10 +1631,11 @@ pub fn markdown(report: &Report) -> String {
         String::new()
     };
     s.push_str(&format!(
-        "Time on this machine (2 cores, shared with other engineers' builds and jobs, nice 15): \
+        "Time (run on {}; whether other work shared the cores is not recorded): \
          {} of wall time ({:.0} s) in {} run{} of `evaluate`, which computed {} fold result{} \
          ({} fold{} at once){stopped}{unlogged}; the folds' own wall times (training + scoring) sum to {} \
          ({:.0} s).\n\n",
+        machines_line(&report.runs),
         hms(report.wall_seconds),
         report.wall_seconds,
         report.runs.len(),
@@ -1708,6 +1787,64 @@ pub fn markdown(report: &Report) -> String {
 mod tests {
     use super::*;
 
+    /// The nice value is read past the command name, which may hold spaces and parentheses.
+    #[test]
+    fn the_nice_value_is_read_from_proc_stat() {
+        let stat = "4242 (mvsa (x) y) R 1 4242 4242 0 -1 4194304 100 0 0 0 5 1 0 0 35 15 1 0";
+        assert_eq!(nice_from_stat(stat), Some(15));
+        assert_eq!(nice_from_stat("4242 (short) R 1 2"), None);
+        assert_eq!(nice_from_stat("no parentheses"), None);
+        let here = Machine::this();
+        assert!(here.cores >= 1);
+        assert!(!here.cpu.is_empty());
+    }
+
+    /// The time line names the machine of each run, and runs from before machines were
+    /// recorded as not recorded, never as this machine.
+    #[test]
+    fn the_time_line_names_each_runs_machine() {
+        let run = |machine: Option<Machine>| RunLog {
+            id: 1,
+            finished_unix_s: 1,
+            seconds: 1.0,
+            folds_computed: 1,
+            jobs: 1,
+            in_progress: false,
+            machine,
+        };
+        let amd = Machine {
+            cpu: "AMD EPYC".to_owned(),
+            cores: 2,
+            nice: Some(0),
+        };
+        let intel = Machine {
+            cpu: "Intel Xeon".to_owned(),
+            cores: 2,
+            nice: None,
+        };
+        assert_eq!(machines_line(&[]), "no run recorded");
+        assert_eq!(
+            machines_line(&[run(Some(amd.clone())), run(Some(amd.clone()))]),
+            "AMD EPYC, 2 cores, nice 0"
+        );
+        assert_eq!(
+            machines_line(&[
+                run(None),
+                run(Some(amd.clone())),
+                run(Some(intel)),
+                run(Some(amd))
+            ]),
+            "machine not recorded (run 1); AMD EPYC, 2 cores, nice 0 (runs 2, 4); \
+             Intel Xeon, 2 cores (run 3)"
+        );
+        // Old entries without the field still read.
+        let old: RunLog = serde_json::from_str(
+            r#"{"id":1,"finished_unix_s":1,"seconds":1.0,"folds_computed":1,"jobs":1}"#,
+        )
+        .unwrap();
+        assert_eq!(old.machine, None);
+    }
+
     /// A run's entry in runs.json counts each stored result as it is written and stays marked
     /// in progress until the run's end, so a run stopped midway still records its time.
     #[test]
@@ -1721,6 +1858,7 @@ mod tests {
             folds_computed: 3,
             jobs: 2,
             in_progress: false,
+            machine: None,
         };
         let this = RunLog {
             id: 8,
