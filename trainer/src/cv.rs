@@ -733,7 +733,8 @@ fn nice_from_stat(stat: &str) -> Option<i32> {
     rest.split_whitespace().nth(16)?.parse().ok()
 }
 
-/// The machines the runs ran on, each with the runs (numbered from 1) that ran there.
+/// Where the runs ran, for the report's time line: "on <machine>" when one machine ran them
+/// all, else each machine with the runs (numbered from 1) that ran there.
 fn machines_line(runs: &[RunLog]) -> String {
     let mut groups: Vec<(Option<&Machine>, Vec<usize>)> = Vec::new();
     for (k, run) in runs.iter().enumerate() {
@@ -742,21 +743,22 @@ fn machines_line(runs: &[RunLog]) -> String {
             None => groups.push((run.machine.as_ref(), vec![k + 1])),
         }
     }
-    let describe = |m: Option<&Machine>| {
-        m.map_or_else(|| "machine not recorded".to_owned(), Machine::describe)
-    };
     match groups.as_slice() {
         [] => "no run recorded".to_owned(),
-        [(m, _)] => describe(*m),
-        _ => groups
-            .iter()
-            .map(|(m, ks)| {
-                let ks: Vec<String> = ks.iter().map(usize::to_string).collect();
-                let runs = if ks.len() == 1 { "run" } else { "runs" };
-                format!("{} ({runs} {})", describe(*m), ks.join(", "))
-            })
-            .collect::<Vec<_>>()
-            .join("; "),
+        [(None, _)] => "machine not recorded".to_owned(),
+        [(Some(m), _)] => format!("on {}", m.describe()),
+        _ => {
+            let each: Vec<String> = groups
+                .iter()
+                .map(|(m, ks)| {
+                    let ks: Vec<String> = ks.iter().map(usize::to_string).collect();
+                    let runs = if ks.len() == 1 { "run" } else { "runs" };
+                    let m = m.map_or_else(|| "not recorded".to_owned(), Machine::describe);
+                    format!("{m} ({runs} {})", ks.join(", "))
+                })
+                .collect();
+            format!("machines: {}", each.join("; "))
+        }
     }
 }
 
@@ -1631,7 +1633,7 @@ pub fn markdown(report: &Report) -> String {
         String::new()
     };
     s.push_str(&format!(
-        "Time (run on {}; whether other work shared the cores is not recorded): \
+        "Time ({}; whether other work shared the cores is not recorded): \
          {} of wall time ({:.0} s) in {} run{} of `evaluate`, which computed {} fold result{} \
          ({} fold{} at once){stopped}{unlogged}; the folds' own wall times (training + scoring) sum to {} \
          ({:.0} s).\n\n",
@@ -1825,8 +1827,9 @@ mod tests {
         assert_eq!(machines_line(&[]), "no run recorded");
         assert_eq!(
             machines_line(&[run(Some(amd.clone())), run(Some(amd.clone()))]),
-            "AMD EPYC, 2 cores, nice 0"
+            "on AMD EPYC, 2 cores, nice 0"
         );
+        assert_eq!(machines_line(&[run(None)]), "machine not recorded");
         assert_eq!(
             machines_line(&[
                 run(None),
@@ -1834,7 +1837,7 @@ mod tests {
                 run(Some(intel)),
                 run(Some(amd))
             ]),
-            "machine not recorded (run 1); AMD EPYC, 2 cores, nice 0 (runs 2, 4); \
+            "machines: not recorded (run 1); AMD EPYC, 2 cores, nice 0 (runs 2, 4); \
              Intel Xeon, 2 cores (run 3)"
         );
         // Old entries without the field still read.
