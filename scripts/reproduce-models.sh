@@ -100,7 +100,8 @@ done
 # the issue's 2-hour budget, so it trains on 8 (two thirds of the cost; trainer README, "The
 # defaults of 2026-12-18"). With the defaults of 2026-12-21 the onion report's folds sum to about
 # 1 h 52 min over 2 jobs on an AMD EPYC of 2 cores, about twice that on a 2.0 GHz Intel Xeon
-# (reports/onion_sorting/README.md). The shipped models keep the defaults.
+# (reports/onion_sorting/README.md), and the patrol report's to about 1 h 20 min on the AMD
+# (reports/patrol/README.md). The shipped models keep the defaults.
 eval_args=(--runs-per-step 8)
 
 for domain in $domains; do
