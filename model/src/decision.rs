@@ -108,6 +108,51 @@ pub fn argmax(values: &[f32]) -> Option<usize> {
     best.map(|(i, _)| i)
 }
 
+/// How gating logits become view weights, before [`view_weights`]' softmax over the present
+/// views. Experimental (trainer `score --gate-rule`); every exported model and the fusion
+/// server use [`GateRule::Softmax`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GateRule {
+    /// Weights `exp(g_n)` over the present views (the softmax). With a gate trained on each
+    /// expert's correctness (`sigmoid(g_n)` = the probability that view n is right) that is a
+    /// weight proportional to the odds `p / (1 - p)`.
+    #[default]
+    Softmax,
+    /// Weights proportional to `sigmoid(g_n)`, the probability a correctness-trained gate gives
+    /// view n of being right (the paper's wording of the gate). Milder than the odds: views at
+    /// 0.9 and 0.5 weigh 0.64 / 0.36 instead of 0.9 / 0.1.
+    Probability,
+    /// Equal weights over the present views, whatever the gate says (a diagnosis: what the
+    /// gate adds to a plain average of the experts).
+    Uniform,
+}
+
+impl GateRule {
+    /// Gating logits whose softmax gives this rule's weights: `log sigmoid(g)` for
+    /// [`GateRule::Probability`], zeros for [`GateRule::Uniform`]. Non-finite inputs stay
+    /// non-finite, so the checked entry points still refuse them.
+    pub fn logits(&self, gating_logits: &[f32]) -> Vec<f32> {
+        match self {
+            GateRule::Softmax => gating_logits.to_vec(),
+            // log sigmoid(g) = -softplus(-g), computed without overflow on either side.
+            GateRule::Probability => gating_logits
+                .iter()
+                .map(|&g| {
+                    if g >= 0.0 {
+                        -(-g).exp().ln_1p()
+                    } else {
+                        g - g.exp().ln_1p()
+                    }
+                })
+                .collect(),
+            GateRule::Uniform => gating_logits
+                .iter()
+                .map(|&g| if g.is_finite() { 0.0 } else { g })
+                .collect(),
+        }
+    }
+}
+
 /// Gating weights over views: a softmax over the present views' logits, zero for absent views.
 pub fn view_weights(gating_logits: &[f32], present: &[bool]) -> Result<Vec<f32>, DecisionError> {
     if gating_logits.is_empty() {
@@ -272,6 +317,30 @@ mod tests {
 
     fn close(a: f32, b: f32) -> bool {
         (a - b).abs() < 1e-6
+    }
+
+    #[test]
+    fn gate_rules_weigh_by_odds_probability_or_equally() {
+        // sigmoid(g) = 0.9 and 0.5, the third view absent.
+        let g = [9.0f32.ln(), 0.0, 5.0];
+        let present = [true, true, false];
+        let weights = |rule: GateRule| view_weights(&rule.logits(&g), &present).unwrap();
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+        assert!(close(&weights(GateRule::Softmax), &[0.9, 0.1, 0.0]));
+        assert!(close(
+            &weights(GateRule::Probability),
+            &[0.9 / 1.4, 0.5 / 1.4, 0.0]
+        ));
+        assert!(close(&weights(GateRule::Uniform), &[0.5, 0.5, 0.0]));
+        // Large logits of either sign stay finite, and NaN is still refused.
+        let far = GateRule::Probability.logits(&[200.0, -200.0]);
+        assert!(far.iter().all(|v| v.is_finite()));
+        assert!((far[0]).abs() < 1e-6 && (far[1] + 200.0).abs() < 1e-3);
+        let nan = GateRule::Uniform.logits(&[f32::NAN, 1.0]);
+        assert!(matches!(
+            view_weights(&nan, &[true, true]),
+            Err(DecisionError::NonFinite { .. })
+        ));
     }
 
     #[test]

@@ -221,6 +221,30 @@ pub struct ScoreArgs {
     pub detector: Option<PathBuf>,
     #[arg(long, default_value = mvsa_model::experts::DEFAULT_EXPERT_CLASS, requires = "detector")]
     pub expert_class: String,
+    /// Experimental: how the gating logits weight the views. `softmax` is what exported models
+    /// and the fusion server use; `probability` weighs each view by the probability the
+    /// correctness-trained gate gives it of being right (sigmoid of its logit) instead of by
+    /// the odds; `uniform` averages the present experts equally (a diagnosis).
+    #[arg(long, value_enum, default_value_t = GateRuleArg::Softmax)]
+    pub gate_rule: GateRuleArg,
+}
+
+/// `score --gate-rule`: [`mvsa_model::decision::GateRule`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum GateRuleArg {
+    Softmax,
+    Probability,
+    Uniform,
+}
+
+impl From<GateRuleArg> for mvsa_model::decision::GateRule {
+    fn from(arg: GateRuleArg) -> Self {
+        match arg {
+            GateRuleArg::Softmax => Self::Softmax,
+            GateRuleArg::Probability => Self::Probability,
+            GateRuleArg::Uniform => Self::Uniform,
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -662,6 +686,11 @@ pub fn parse_degrade(text: &str) -> Result<(String, Degrade), String> {
 }
 
 fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
+    let checkpoint = &args.checkpoint;
+    refuse_stdout_into(&[
+        checkpoint.with_extension("json"),
+        checkpoint.with_extension("bpk"),
+    ])?;
     println!("{}", serde_json::to_string_pretty(&score(args)?)?);
     Ok(())
 }
@@ -722,6 +751,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         &meta.views,
         &kinds,
         meta.seed,
+        args.gate_rule.into(),
     )?;
     let heads: Vec<&str> = spec
         .state
@@ -739,6 +769,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         "views": meta.views,
         "heads": heads,
         "episodes": ids,
+        "gate_rule": format!("{:?}", args.gate_rule).to_lowercase(),
         "clean": clean,
         "robustness": robustness,
     }))
@@ -806,7 +837,42 @@ fn train_output(net: &NetConfig, checkpoint: Option<&Path>) -> anyhow::Result<Tr
     }
 }
 
+/// Refuses a run whose standard output is redirected into one of `files`. With
+/// `train --checkpoint P > P.json` the printed summary would mix with the checkpoint train
+/// writes there; with `score --checkpoint P > P.json` the shell has already emptied the
+/// checkpoint score is about to read. The shell opens a redirect before the process starts, so
+/// such a file exists by now.
+fn refuse_stdout_into(files: &[PathBuf]) -> anyhow::Result<()> {
+    use std::os::unix::fs::MetadataExt as _;
+    let Ok(stdout) = std::fs::metadata("/proc/self/fd/1") else {
+        return Ok(());
+    };
+    if !stdout.is_file() {
+        return Ok(());
+    }
+    for file in files {
+        if let Ok(m) = std::fs::metadata(file)
+            && (m.dev(), m.ino()) == (stdout.dev(), stdout.ino())
+        {
+            anyhow::bail!(
+                "standard output is redirected into {}, a file this command reads or writes: \
+                 redirect it to another file",
+                file.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
+    let mut written = vec![args.out.join("manifest.json")];
+    if let Some(checkpoint) = &args.checkpoint {
+        written.extend([
+            checkpoint.with_extension("json"),
+            checkpoint.with_extension("bpk"),
+        ]);
+    }
+    refuse_stdout_into(&written)?;
     let (spec, variant, setup) = train_setup(args)?;
     // Before the data is loaded, so a run that could not be kept never starts.
     let output = train_output(&setup.net, args.checkpoint.as_deref())?;

@@ -319,6 +319,7 @@ fn run_fold(
         &s.view_names,
         kinds,
         tc.seed,
+        mvsa_model::decision::GateRule::Softmax,
     )?;
     tracing::info!(variant = %variant, fold, action = clean.action, "scored");
     Ok(FoldResult {
@@ -340,6 +341,7 @@ fn run_fold(
 /// Scores `net` clean and with each of `views` degraded by each of `kinds` (`(name, kind)`) in
 /// one pass ([`train::evaluate_study`]): the clean scores and the degraded ones keyed
 /// `view:name`, as the fold results and `score` store them.
+#[allow(clippy::too_many_arguments)] // Crate-private; `run_fold` and `score` call it.
 pub(crate) fn study<N: AsRef<str>>(
     net: &crate::nets::MvsaNet,
     cfg: &crate::nets::NetConfig,
@@ -348,11 +350,12 @@ pub(crate) fn study<N: AsRef<str>>(
     views: &[String],
     kinds: &[(N, Degrade)],
     seed: u64,
+    rule: mvsa_model::decision::GateRule,
 ) -> Result<(Scores, BTreeMap<String, Scores>), TrainError> {
     let degraded: Vec<(usize, Degrade)> = (0..views.len())
         .flat_map(|v| kinds.iter().map(move |(_, kind)| (v, *kind)))
         .collect();
-    let study = train::evaluate_study(net, cfg, data, episodes, &degraded, seed)?;
+    let study = train::evaluate_study(net, cfg, data, episodes, &degraded, seed, rule)?;
     Ok((
         study.clean,
         study_keys(views, kinds)

@@ -7,7 +7,7 @@ use burn::module::Module as _;
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use mvsa_model::decision::{DecisionError, HeadShape, Presence, argmax, fuse_batch};
+use mvsa_model::decision::{DecisionError, GateRule, HeadShape, Presence, argmax, fuse_batch};
 use mvsa_model::health::{self, HealthLimits};
 use serde::{Deserialize, Serialize};
 
@@ -1256,12 +1256,15 @@ struct Tally {
     counted: usize,
     /// Gated variants only (empty otherwise), per view.
     views: Vec<ViewTally>,
+    /// How the gating logits weight the views.
+    rule: GateRule,
 }
 
 impl Tally {
-    fn new(cfg: &NetConfig) -> Self {
+    fn new(cfg: &NetConfig, rule: GateRule) -> Self {
         let vars = cfg.state_classes.len();
         Self {
+            rule,
             correct_state: vec![0; vars],
             correct_action: 0,
             counted: 0,
@@ -1296,7 +1299,7 @@ impl Tally {
             let lv = logits.dims()[1];
             let l = to_vec(logits)?;
             let g = match gating {
-                Some(g) => to_vec(g.clone())?,
+                Some(g) => self.rule.logits(&to_vec(g.clone())?),
                 None => vec![0.0; samples * lv],
             };
             let shape = HeadShape {
@@ -1481,7 +1484,7 @@ pub fn evaluate(
 ) -> Result<Scores, TrainError> {
     let window = cfg.arch.window;
     let mut rng = Rng::new(seed);
-    let mut tally = Tally::new(cfg);
+    let mut tally = Tally::new(cfg, GateRule::Softmax);
     for &e in episodes {
         let ep = &data.episodes[e];
         for chunk in score_chunks(ep.len(), window) {
@@ -1526,16 +1529,17 @@ pub fn evaluate_study(
     episodes: &[usize],
     degraded: &[(usize, Degrade)],
     seed: u64,
+    rule: GateRule,
 ) -> Result<Study, TrainError> {
     let window = cfg.arch.window;
     let views = cfg.views;
     if let Some(&(view, _)) = degraded.iter().find(|(v, _)| *v >= views) {
         return Err(TrainError::NoSuchView { view, views });
     }
-    let mut clean = Tally::new(cfg);
+    let mut clean = Tally::new(cfg, rule);
     let mut each: Vec<(Tally, Rng)> = degraded
         .iter()
-        .map(|_| (Tally::new(cfg), Rng::new(seed)))
+        .map(|_| (Tally::new(cfg, rule), Rng::new(seed)))
         .collect();
     for &e in episodes {
         let ep = &data.episodes[e];
@@ -1918,7 +1922,8 @@ mod tests {
         for fusion in [Fusion::Gated, Fusion::Concat] {
             let cfg = net_config(fusion);
             let net = MvsaNet::new(&cfg, &device);
-            let study = evaluate_study(&net, &cfg, &data, &[0], &degraded, 11).unwrap();
+            let study =
+                evaluate_study(&net, &cfg, &data, &[0], &degraded, 11, GateRule::Softmax).unwrap();
             // Steps 4..45 have a full window; 10, 17, 24, 31 and 38 are unlabelled.
             assert_eq!(study.clean.samples, 36);
             assert_eq!(
@@ -1941,7 +1946,16 @@ mod tests {
         }
         let cfg = net_config(Fusion::Gated);
         let net = MvsaNet::new(&cfg, &device);
-        let err = evaluate_study(&net, &cfg, &data, &[0], &[(3, Degrade::Dead)], 11).unwrap_err();
+        let err = evaluate_study(
+            &net,
+            &cfg,
+            &data,
+            &[0],
+            &[(3, Degrade::Dead)],
+            11,
+            GateRule::Softmax,
+        )
+        .unwrap_err();
         assert!(
             matches!(err, TrainError::NoSuchView { view: 3, views: 3 }),
             "{err}"

@@ -158,6 +158,7 @@ fn train_evaluate_export_and_load() {
         bn_passes: None,
         detector: None,
         expert_class: mvsa_model::experts::DEFAULT_EXPERT_CLASS.into(),
+        gate_rule: mvsa_trainer::cli::GateRuleArg::Softmax,
     };
     let scored = mvsa_trainer::cli::score(&score_args("onion_sorting")).unwrap();
     assert_eq!(scored["episodes"], serde_json::json!(["ep000002"]));
@@ -198,6 +199,31 @@ fn train_evaluate_export_and_load() {
             conditions[&format!("{view}:overexpose")],
             "{view}"
         );
+    }
+    // `--gate-rule uniform` weighs the present experts equally and leaves their own accuracies
+    // as they were: a third each clean, a half each beside a dead view.
+    let uniform = mvsa_trainer::cli::score(&mvsa_trainer::cli::ScoreArgs {
+        degrade: vec![mvsa_trainer::cli::parse_degrade("dead").unwrap()],
+        gate_rule: mvsa_trainer::cli::GateRuleArg::Uniform,
+        ..score_args("onion_sorting")
+    })
+    .unwrap();
+    assert_eq!(uniform["gate_rule"], "uniform");
+    for v in 0..3 {
+        let (clean, ours) = (&scored["clean"]["views"][v], &uniform["clean"]["views"][v]);
+        assert_eq!(clean["accuracy"], ours["accuracy"], "view {v}");
+        for h in 0..4 {
+            let gate = ours["gate"][h].as_f64().unwrap();
+            assert!((gate - 1.0 / 3.0).abs() < 1e-6, "view {v} head {h}: {gate}");
+            let beside = uniform["robustness"]["front:dead"]["views"][v]["gate"][h]
+                .as_f64()
+                .unwrap();
+            let expected = if v == 0 { 0.0 } else { 0.5 };
+            assert!(
+                (beside - expected).abs() < 1e-6,
+                "view {v} head {h}: {beside}"
+            );
+        }
     }
     let err = mvsa_trainer::cli::score(&score_args("patrol"))
         .unwrap_err()
@@ -879,5 +905,45 @@ fn the_view_health_check_keeps_clean_and_noisy_frames_and_drops_overexposed_ones
                 }
             }
         }
+    }
+}
+
+/// `train --checkpoint P > P.json` and `score --checkpoint P > P.json` are refused before any
+/// work, naming the file: the redirect would garble the checkpoint train writes, or has already
+/// emptied the one score reads. Stdout into another file is not refused.
+#[test]
+fn stdout_redirected_into_the_checkpoint_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = tmp.path().join("ck");
+    let json = ckpt.with_extension("json");
+    let run_with_stdout = |stdout: &std::path::Path, command: &str| {
+        let mut args = vec![command, "--domain", "onion_sorting", "--data"];
+        let missing = tmp.path().join("no-such-dataset");
+        args.push(missing.to_str().unwrap());
+        args.extend(["--checkpoint", ckpt.to_str().unwrap()]);
+        let out = tmp.path().join("model");
+        if command == "train" {
+            args.extend(["--out", out.to_str().unwrap()]);
+        }
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_mvsa-trainer"))
+            .args(&args)
+            .stdout(std::fs::File::create(stdout).unwrap())
+            .output()
+            .unwrap();
+        assert!(!output.status.success(), "{command} succeeded");
+        String::from_utf8_lossy(&output.stderr).into_owned()
+    };
+    for command in ["train", "score"] {
+        let err = run_with_stdout(&json, command);
+        assert!(
+            err.contains("standard output is redirected into") && err.contains("ck.json"),
+            "{command}: {err}"
+        );
+        // Elsewhere, the same command gets as far as the missing dataset or checkpoint.
+        let err = run_with_stdout(&tmp.path().join("elsewhere.json"), command);
+        assert!(
+            !err.contains("standard output is redirected"),
+            "{command}: {err}"
+        );
     }
 }
