@@ -493,6 +493,11 @@ pub struct TrainingInfo {
     pub view_dropout: f64,
     /// The command that produced the model.
     pub command: String,
+    /// Every training option as the trainer ran it (its configuration, defaults included), so
+    /// a model states its whole configuration after the defaults move on. Absent in manifests
+    /// written before 2026-12-22, which state the fields above and their command only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub options: Option<serde_json::Value>,
 }
 
 /// The manifest of a model directory.

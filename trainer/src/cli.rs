@@ -957,6 +957,7 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
             weight_decay: tc.weight_decay,
             view_dropout: tc.view_dropout,
             command: command_line(),
+            options: Some(serde_json::to_value(&tc)?),
         },
         metrics: metrics.clone(),
         depth_clip_m: args.training.depth_clip_m,

@@ -116,6 +116,16 @@ fn train_evaluate_export_and_load() {
     assert_eq!(m.variant, Variant::Mvsa);
     assert_eq!(m.views, vec!["front", "side", "top"]);
     assert_eq!(m.training.steps, 2);
+    // The manifest records every training option, the defaults included, as the run used them.
+    let options = m.training.options.as_ref().expect("the training options");
+    let recorded: TrainConfig = serde_json::from_value(options.clone()).unwrap();
+    assert_eq!(recorded.state_extra_samples, 6);
+    assert_eq!(recorded.samples_per_run, 4);
+    assert_eq!(recorded.bn_passes, TrainConfig::default().bn_passes);
+    assert_eq!(
+        recorded.noise_sigma_max,
+        TrainConfig::default().noise_sigma_max
+    );
     for key in [
         "test/onion_loc",
         "test/eef_loc",
