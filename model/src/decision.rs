@@ -111,7 +111,7 @@ pub fn argmax(values: &[f32]) -> Option<usize> {
 /// How gating logits become view weights, before [`view_weights`]' softmax over the present
 /// views. Experimental (trainer `score --gate-rule`); every exported model and the fusion
 /// server use [`GateRule::Softmax`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub enum GateRule {
     /// Weights `exp(g_n)` over the present views (the softmax). With a gate trained on each
     /// expert's correctness (`sigmoid(g_n)` = the probability that view n is right) that is a
@@ -125,6 +125,42 @@ pub enum GateRule {
     /// Equal weights over the present views, whatever the gate says (a diagnosis: what the
     /// gate adds to a plain average of the experts).
     Uniform,
+    /// Weights `exp(g_n / T)`: the softmax at temperature `T` (finite, > 0), between the
+    /// softmax (`T` = 1) and equal weights (`T` -> infinity).
+    Temperature(f32),
+}
+
+impl std::fmt::Display for GateRule {
+    /// `softmax`, `probability`, `uniform` or `temperature:T`, as [`str::parse`] reads them.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            GateRule::Softmax => f.write_str("softmax"),
+            GateRule::Probability => f.write_str("probability"),
+            GateRule::Uniform => f.write_str("uniform"),
+            GateRule::Temperature(t) => write!(f, "temperature:{t}"),
+        }
+    }
+}
+
+impl std::str::FromStr for GateRule {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "softmax" => Ok(GateRule::Softmax),
+            "probability" => Ok(GateRule::Probability),
+            "uniform" => Ok(GateRule::Uniform),
+            _ => match s.strip_prefix("temperature:").map(str::parse::<f32>) {
+                Some(Ok(t)) if t.is_finite() && t > 0.0 => Ok(GateRule::Temperature(t)),
+                Some(_) => Err(format!(
+                    "{s:?}: a temperature must be a finite number above 0, as in temperature:2"
+                )),
+                None => Err(format!(
+                    "{s:?}: expected softmax, probability, uniform or temperature:T"
+                )),
+            },
+        }
+    }
 }
 
 impl GateRule {
@@ -149,6 +185,7 @@ impl GateRule {
                 .iter()
                 .map(|&g| if g.is_finite() { 0.0 } else { g })
                 .collect(),
+            GateRule::Temperature(t) => gating_logits.iter().map(|&g| g / t).collect(),
         }
     }
 }
@@ -332,6 +369,32 @@ mod tests {
             &[0.9 / 1.4, 0.5 / 1.4, 0.0]
         ));
         assert!(close(&weights(GateRule::Uniform), &[0.5, 0.5, 0.0]));
+        // Temperature 2: weights proportional to the square root of the odds, 3 : 1.
+        assert!(close(
+            &weights(GateRule::Temperature(2.0)),
+            &[0.75, 0.25, 0.0]
+        ));
+        assert!(close(
+            &weights(GateRule::Temperature(1.0)),
+            &weights(GateRule::Softmax)
+        ));
+        for rule in [
+            GateRule::Softmax,
+            GateRule::Probability,
+            GateRule::Uniform,
+            GateRule::Temperature(2.5),
+        ] {
+            assert_eq!(rule.to_string().parse::<GateRule>(), Ok(rule));
+        }
+        for bad in [
+            "temperature:0",
+            "temperature:-1",
+            "temperature:inf",
+            "temperature:",
+            "odds",
+        ] {
+            assert!(bad.parse::<GateRule>().is_err(), "{bad}");
+        }
         // Large logits of either sign stay finite, and NaN is still refused.
         let far = GateRule::Probability.logits(&[200.0, -200.0]);
         assert!(far.iter().all(|v| v.is_finite()));

@@ -224,27 +224,14 @@ pub struct ScoreArgs {
     /// Experimental: how the gating logits weight the views. `softmax` is what exported models
     /// and the fusion server use; `probability` weighs each view by the probability the
     /// correctness-trained gate gives it of being right (sigmoid of its logit) instead of by
-    /// the odds; `uniform` averages the present experts equally (a diagnosis).
-    #[arg(long, value_enum, default_value_t = GateRuleArg::Softmax)]
-    pub gate_rule: GateRuleArg,
+    /// the odds; `temperature:T` is the softmax of the logits over T; `uniform` averages the
+    /// present experts equally (a diagnosis).
+    #[arg(long, default_value = "softmax", value_parser = parse_gate_rule)]
+    pub gate_rule: mvsa_model::decision::GateRule,
 }
 
-/// `score --gate-rule`: [`mvsa_model::decision::GateRule`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum GateRuleArg {
-    Softmax,
-    Probability,
-    Uniform,
-}
-
-impl From<GateRuleArg> for mvsa_model::decision::GateRule {
-    fn from(arg: GateRuleArg) -> Self {
-        match arg {
-            GateRuleArg::Softmax => Self::Softmax,
-            GateRuleArg::Probability => Self::Probability,
-            GateRuleArg::Uniform => Self::Uniform,
-        }
-    }
+fn parse_gate_rule(s: &str) -> Result<mvsa_model::decision::GateRule, String> {
+    s.parse()
 }
 
 #[derive(Debug, clap::Args)]
@@ -751,7 +738,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         &meta.views,
         &kinds,
         meta.seed,
-        args.gate_rule.into(),
+        args.gate_rule,
     )?;
     let heads: Vec<&str> = spec
         .state
@@ -769,7 +756,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         "views": meta.views,
         "heads": heads,
         "episodes": ids,
-        "gate_rule": format!("{:?}", args.gate_rule).to_lowercase(),
+        "gate_rule": args.gate_rule.to_string(),
         "clean": clean,
         "robustness": robustness,
     }))

@@ -168,7 +168,7 @@ fn train_evaluate_export_and_load() {
         bn_passes: None,
         detector: None,
         expert_class: mvsa_model::experts::DEFAULT_EXPERT_CLASS.into(),
-        gate_rule: mvsa_trainer::cli::GateRuleArg::Softmax,
+        gate_rule: mvsa_model::decision::GateRule::Softmax,
     };
     let scored = mvsa_trainer::cli::score(&score_args("onion_sorting")).unwrap();
     assert_eq!(scored["episodes"], serde_json::json!(["ep000002"]));
@@ -214,7 +214,7 @@ fn train_evaluate_export_and_load() {
     // as they were: a third each clean, a half each beside a dead view.
     let uniform = mvsa_trainer::cli::score(&mvsa_trainer::cli::ScoreArgs {
         degrade: vec![mvsa_trainer::cli::parse_degrade("dead").unwrap()],
-        gate_rule: mvsa_trainer::cli::GateRuleArg::Uniform,
+        gate_rule: mvsa_model::decision::GateRule::Uniform,
         ..score_args("onion_sorting")
     })
     .unwrap();
