@@ -45,9 +45,10 @@ mask_args() {
 }
 
 # The shipped models' training beyond the trainer's defaults. The patrol model trains 1,600
-# steps instead of 400: its heading, a cue a few pixels wide, is learnt slowly (38.0 % held out
-# at 400 steps, 62.8 % at 1,600; trainer README, "The patrol heading is in the picture, and
-# learnt slowly"). It is trained once, outside the cross-validation's budget.
+# steps instead of 400: its heading, a cue a few pixels wide, is learnt slowly (held out at the
+# defaults of 2026-12-18: 38.0 % at 400 steps, 62.8 % at 1,600; 76.2 % at 1,600 at those of
+# 2026-12-21; trainer README, "The patrol heading is in the picture, and learnt slowly"). It is
+# trained once, outside the cross-validation's budget.
 model_args() {
   case "$1" in
     patrol) echo "--steps 1600" ;;
