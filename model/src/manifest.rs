@@ -498,6 +498,11 @@ pub struct TrainingInfo {
     /// written before 2026-12-22, which state the fields above and their command only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub options: Option<serde_json::Value>,
+    /// The machine it was trained on (CPU model name, family, model and stepping, vector
+    /// extensions, cores, nice value): one command's training is reproducible on one machine
+    /// but has differed between machines. Absent in manifests written before 2026-12-22.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub machine: Option<String>,
 }
 
 /// The manifest of a model directory.

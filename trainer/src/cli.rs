@@ -945,6 +945,7 @@ fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
             view_dropout: tc.view_dropout,
             command: command_line(),
             options: Some(serde_json::to_value(&tc)?),
+            machine: Some(crate::cv::Machine::this().describe()),
         },
         metrics: metrics.clone(),
         depth_clip_m: args.training.depth_clip_m,

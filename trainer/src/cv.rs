@@ -699,6 +699,12 @@ pub struct Machine {
     pub cores: usize,
     /// The process's nice value, when the system reports it.
     pub nice: Option<i32>,
+    /// The CPU's family, model and stepping and which of the vector extensions that decide the
+    /// float kernels it has (`/proc/cpuinfo`), e.g. "family 25 model 1 stepping 1, avx2 fma":
+    /// two machines of one model name can differ here. `None` in entries written before it was
+    /// recorded (2026-12-22) or where the system does not report it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_detail: Option<String>,
 }
 
 impl Machine {
@@ -717,15 +723,65 @@ impl Machine {
         let nice = std::fs::read_to_string("/proc/self/stat")
             .ok()
             .and_then(|stat| nice_from_stat(&stat));
-        Machine { cpu, cores, nice }
+        let cpu_detail = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|text| cpu_detail_from_cpuinfo(&text));
+        Machine {
+            cpu,
+            cores,
+            nice,
+            cpu_detail,
+        }
     }
 
-    fn describe(&self) -> String {
+    /// One line: "AMD EPYC (family 25 model 1 stepping 1, avx2 fma), 2 cores, nice 0".
+    pub fn describe(&self) -> String {
         let cores = if self.cores == 1 { "core" } else { "cores" };
+        let cpu = match &self.cpu_detail {
+            Some(detail) => format!("{} ({detail})", self.cpu),
+            None => self.cpu.clone(),
+        };
         match self.nice {
-            Some(nice) => format!("{}, {} {cores}, nice {nice}", self.cpu, self.cores),
-            None => format!("{}, {} {cores}", self.cpu, self.cores),
+            Some(nice) => format!("{cpu}, {} {cores}, nice {nice}", self.cores),
+            None => format!("{cpu}, {} {cores}", self.cores),
         }
+    }
+}
+
+/// The vector extensions [`Machine::cpu_detail`] lists when the CPU has them.
+const CPU_FLAGS: [&str; 5] = ["avx2", "fma", "avx512f", "avx512_bf16", "amx_tile"];
+
+/// The first processor's family, model and stepping and its [`CPU_FLAGS`] in a
+/// `/proc/cpuinfo` text; `None` without any of them (another architecture's format).
+fn cpu_detail_from_cpuinfo(text: &str) -> Option<String> {
+    let first = text.split("\n\n").next()?;
+    let field = |name: &str| {
+        first.lines().find_map(|l| {
+            let (key, value) = l.split_once(':')?;
+            (key.trim() == name).then(|| value.trim().to_owned())
+        })
+    };
+    let ids: Vec<String> = [
+        ("family", "cpu family"),
+        ("model", "model"),
+        ("stepping", "stepping"),
+    ]
+    .iter()
+    .filter_map(|(label, key)| field(key).map(|v| format!("{label} {v}")))
+    .collect();
+    let flags: Vec<&str> = field("flags").map_or_else(Vec::new, |line| {
+        let have: Vec<&str> = line.split_whitespace().collect();
+        CPU_FLAGS
+            .iter()
+            .copied()
+            .filter(|f| have.contains(f))
+            .collect()
+    });
+    match (ids.is_empty(), flags.is_empty()) {
+        (true, true) => None,
+        (false, true) => Some(ids.join(" ")),
+        (true, false) => Some(flags.join(" ")),
+        (false, false) => Some(format!("{}, {}", ids.join(" "), flags.join(" "))),
     }
 }
 
@@ -1804,6 +1860,27 @@ mod tests {
         assert!(!here.cpu.is_empty());
     }
 
+    /// Family, model, stepping and the listed vector extensions of the first processor only.
+    #[test]
+    fn the_cpu_detail_is_read_from_the_first_processor() {
+        let info = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n\
+                    model name\t: AMD EPYC\nstepping\t: 1\nflags\t\t: fpu sse2 fma avx2 bmi2\n\n\
+                    processor\t: 1\ncpu family\t: 6\nflags\t\t: avx512f\n";
+        assert_eq!(
+            cpu_detail_from_cpuinfo(info).as_deref(),
+            Some("family 25 model 1 stepping 1, avx2 fma")
+        );
+        assert_eq!(
+            cpu_detail_from_cpuinfo("processor : 0\nBogoMIPS : 50\n"),
+            None
+        );
+        // The entries of session 25 have no detail; they still read.
+        let old: Machine =
+            serde_json::from_str(r#"{"cpu":"AMD EPYC","cores":2,"nice":0}"#).unwrap();
+        assert_eq!(old.cpu_detail, None);
+        assert_eq!(old.describe(), "AMD EPYC, 2 cores, nice 0");
+    }
+
     /// The time line names the machine of each run, and runs from before machines were
     /// recorded as not recorded, never as this machine.
     #[test]
@@ -1821,11 +1898,13 @@ mod tests {
             cpu: "AMD EPYC".to_owned(),
             cores: 2,
             nice: Some(0),
+            cpu_detail: None,
         };
         let intel = Machine {
             cpu: "Intel Xeon".to_owned(),
             cores: 2,
             nice: None,
+            cpu_detail: Some("family 6 model 85 stepping 7, avx2 fma avx512f".to_owned()),
         };
         assert_eq!(machines_line(&[]), "no run recorded");
         assert_eq!(
@@ -1841,7 +1920,7 @@ mod tests {
                 run(Some(amd))
             ]),
             "machines: not recorded (run 1); AMD EPYC, 2 cores, nice 0 (runs 2, 4); \
-             Intel Xeon, 2 cores (run 3)"
+             Intel Xeon (family 6 model 85 stepping 7, avx2 fma avx512f), 2 cores (run 3)"
         );
         // Old entries without the field still read.
         let old: RunLog = serde_json::from_str(

@@ -126,6 +126,8 @@ fn train_evaluate_export_and_load() {
         recorded.noise_sigma_max,
         TrainConfig::default().noise_sigma_max
     );
+    let machine = m.training.machine.as_deref().expect("the machine");
+    assert!(machine.contains(" core"), "{machine}");
     for key in [
         "test/onion_loc",
         "test/eef_loc",
