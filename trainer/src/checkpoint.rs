@@ -46,7 +46,8 @@ pub struct CheckpointMeta {
     pub train: Option<TrainConfig>,
 }
 
-fn paths(path: &Path) -> (PathBuf, PathBuf) {
+/// The two files of the checkpoint at `path`: `<path>.bpk` (weights) and `<path>.json`.
+pub(crate) fn paths(path: &Path) -> (PathBuf, PathBuf) {
     (path.with_extension("bpk"), path.with_extension("json"))
 }
 

@@ -673,11 +673,8 @@ pub fn parse_degrade(text: &str) -> Result<(String, Degrade), String> {
 }
 
 fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
-    let checkpoint = &args.checkpoint;
-    refuse_stdout_into(&[
-        checkpoint.with_extension("json"),
-        checkpoint.with_extension("bpk"),
-    ])?;
+    let (weights, json) = crate::checkpoint::paths(&args.checkpoint);
+    refuse_stdout_into(&[json, weights])?;
     println!("{}", serde_json::to_string_pretty(&score(args)?)?);
     Ok(())
 }
@@ -854,10 +851,8 @@ fn refuse_stdout_into(files: &[PathBuf]) -> anyhow::Result<()> {
 fn train_command(args: &TrainArgs) -> anyhow::Result<()> {
     let mut written = vec![args.out.join("manifest.json")];
     if let Some(checkpoint) = &args.checkpoint {
-        written.extend([
-            checkpoint.with_extension("json"),
-            checkpoint.with_extension("bpk"),
-        ]);
+        let (weights, json) = crate::checkpoint::paths(checkpoint);
+        written.extend([json, weights]);
     }
     refuse_stdout_into(&written)?;
     let (spec, variant, setup) = train_setup(args)?;

@@ -709,23 +709,16 @@ pub struct Machine {
 
 impl Machine {
     pub fn this() -> Machine {
-        let cpu = std::fs::read_to_string("/proc/cpuinfo")
-            .ok()
-            .and_then(|text| {
-                text.lines()
-                    .find(|l| l.starts_with("model name"))
-                    .and_then(|l| l.split_once(':'))
-                    .map(|(_, name)| name.trim().to_owned())
-            })
+        let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let first = first_processor(&cpuinfo);
+        let cpu = cpuinfo_field(first, "model name")
             .filter(|name| !name.is_empty())
             .unwrap_or_else(|| "unknown CPU".to_owned());
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let nice = std::fs::read_to_string("/proc/self/stat")
             .ok()
             .and_then(|stat| nice_from_stat(&stat));
-        let cpu_detail = std::fs::read_to_string("/proc/cpuinfo")
-            .ok()
-            .and_then(|text| cpu_detail_from_cpuinfo(&text));
+        let cpu_detail = cpu_detail_from_cpuinfo(&cpuinfo);
         Machine {
             cpu,
             cores,
@@ -754,13 +747,8 @@ const CPU_FLAGS: [&str; 5] = ["avx2", "fma", "avx512f", "avx512_bf16", "amx_tile
 /// The first processor's family, model and stepping and its [`CPU_FLAGS`] in a
 /// `/proc/cpuinfo` text; `None` without any of them (another architecture's format).
 fn cpu_detail_from_cpuinfo(text: &str) -> Option<String> {
-    let first = text.split("\n\n").next()?;
-    let field = |name: &str| {
-        first.lines().find_map(|l| {
-            let (key, value) = l.split_once(':')?;
-            (key.trim() == name).then(|| value.trim().to_owned())
-        })
-    };
+    let first = first_processor(text);
+    let field = |name: &str| cpuinfo_field(first, name);
     let ids: Vec<String> = [
         ("family", "cpu family"),
         ("model", "model"),
@@ -783,6 +771,19 @@ fn cpu_detail_from_cpuinfo(text: &str) -> Option<String> {
         (true, false) => Some(flags.join(" ")),
         (false, false) => Some(format!("{}, {}", ids.join(" "), flags.join(" "))),
     }
+}
+
+/// The first processor's block of a `/proc/cpuinfo` text (blocks are separated by a blank line).
+fn first_processor(cpuinfo: &str) -> &str {
+    cpuinfo.split("\n\n").next().unwrap_or_default()
+}
+
+/// The value of the line `name : value` in one processor's block, trimmed.
+fn cpuinfo_field(block: &str, name: &str) -> Option<String> {
+    block.lines().find_map(|l| {
+        let (key, value) = l.split_once(':')?;
+        (key.trim() == name).then(|| value.trim().to_owned())
+    })
 }
 
 /// The nice value in a `/proc/<pid>/stat` line: the 19th field, the 17th after the command
