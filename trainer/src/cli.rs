@@ -228,6 +228,11 @@ pub struct ScoreArgs {
     /// present experts equally (a diagnosis).
     #[arg(long, default_value = "softmax", value_parser = parse_gate_rule)]
     pub gate_rule: mvsa_model::decision::GateRule,
+    /// Also write every scored sample's outcome here, one JSON line per condition and sample:
+    /// `condition` (`clean` or `view:SPEC`), `episode`, `step`, the views `present` in the
+    /// decision, and the `truth` and `predicted` class of each head (null: no view at all).
+    #[arg(long, value_name = "PATH")]
+    pub samples: Option<PathBuf>,
 }
 
 fn parse_gate_rule(s: &str) -> Result<mvsa_model::decision::GateRule, String> {
@@ -674,8 +679,62 @@ pub fn parse_degrade(text: &str) -> Result<(String, Degrade), String> {
 
 fn score_command(args: &ScoreArgs) -> anyhow::Result<()> {
     let (weights, json) = crate::checkpoint::paths(&args.checkpoint);
-    refuse_stdout_into(&[json, weights])?;
+    let mut files = vec![json, weights];
+    files.extend(args.samples.clone());
+    refuse_stdout_into(&files)?;
     println!("{}", serde_json::to_string_pretty(&score(args)?)?);
+    Ok(())
+}
+
+/// Writes `score --samples`: one JSON line per condition and sample, with class names, to
+/// `path` through a temporary file beside it, so that a failed write leaves no partial file.
+fn write_samples(
+    path: &Path,
+    spec: &DomainSpec,
+    views: &[String],
+    samples: &BTreeMap<String, Vec<train::SampleOutcome>>,
+) -> anyhow::Result<()> {
+    use std::io::Write as _;
+    let classes: Vec<(&str, &[String])> = spec
+        .state
+        .iter()
+        .map(|v| (v.name.as_str(), v.classes.as_slice()))
+        .chain(std::iter::once(("action", spec.action.classes.as_slice())))
+        .collect();
+    let named = |labels: &mut dyn Iterator<Item = Option<usize>>| -> serde_json::Map<String, serde_json::Value> {
+        classes
+            .iter()
+            .zip(labels)
+            .map(|((head, names), label)| {
+                let name = label.and_then(|c| names.get(c)).map(|n| n.as_str());
+                (head.to_string(), serde_json::json!(name))
+            })
+            .collect()
+    };
+    let tmp = path.with_extension("jsonl.partial");
+    let mut out = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+    for (condition, outcomes) in samples {
+        for o in outcomes {
+            let present: Vec<&str> = views
+                .iter()
+                .zip(&o.present)
+                .filter(|(_, p)| **p)
+                .map(|(v, _)| v.as_str())
+                .collect();
+            let line = serde_json::json!({
+                "condition": condition,
+                "episode": o.episode,
+                "step": o.step,
+                "present": present,
+                "truth": named(&mut o.truth.iter().map(|&c| Some(c))),
+                "predicted": named(&mut o.predicted.iter().copied()),
+            });
+            serde_json::to_writer(&mut out, &line)?;
+            out.write_all(b"\n")?;
+        }
+    }
+    out.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+    std::fs::rename(&tmp, path)?;
     Ok(())
 }
 
@@ -727,7 +786,11 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
     } else {
         args.degrade.clone()
     };
-    let (clean, robustness) = crate::cv::study(
+    let crate::cv::StudyScores {
+        clean,
+        robustness,
+        samples,
+    } = crate::cv::study(
         &net,
         &meta.config,
         &loaded,
@@ -737,6 +800,10 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         meta.seed,
         args.gate_rule,
     )?;
+    if let Some(path) = &args.samples {
+        write_samples(path, &spec, &meta.views, &samples)
+            .with_context(|| format!("--samples {}", path.display()))?;
+    }
     let heads: Vec<&str> = spec
         .state
         .iter()

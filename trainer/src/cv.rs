@@ -311,7 +311,9 @@ fn run_fold(
     } else {
         &[]
     };
-    let (clean, robustness) = study(
+    let StudyScores {
+        clean, robustness, ..
+    } = study(
         &valid,
         &s.net,
         data,
@@ -338,9 +340,17 @@ fn run_fold(
     })
 }
 
+/// What [`study`] measured: the clean scores, the degraded ones keyed `view:name` (as the fold
+/// results and `score` store them), and every scored sample's outcome under each condition,
+/// keyed `clean` and `view:name`.
+pub(crate) struct StudyScores {
+    pub clean: Scores,
+    pub robustness: BTreeMap<String, Scores>,
+    pub samples: BTreeMap<String, Vec<train::SampleOutcome>>,
+}
+
 /// Scores `net` clean and with each of `views` degraded by each of `kinds` (`(name, kind)`) in
-/// one pass ([`train::evaluate_study`]): the clean scores and the degraded ones keyed
-/// `view:name`, as the fold results and `score` store them.
+/// one pass ([`train::evaluate_study`]).
 #[allow(clippy::too_many_arguments)] // Crate-private; `run_fold` and `score` call it.
 pub(crate) fn study<N: AsRef<str>>(
     net: &crate::nets::MvsaNet,
@@ -351,18 +361,20 @@ pub(crate) fn study<N: AsRef<str>>(
     kinds: &[(N, Degrade)],
     seed: u64,
     rule: mvsa_model::decision::GateRule,
-) -> Result<(Scores, BTreeMap<String, Scores>), TrainError> {
+) -> Result<StudyScores, TrainError> {
     let degraded: Vec<(usize, Degrade)> = (0..views.len())
         .flat_map(|v| kinds.iter().map(move |(_, kind)| (v, *kind)))
         .collect();
     let study = train::evaluate_study(net, cfg, data, episodes, &degraded, seed, rule)?;
-    Ok((
-        study.clean,
-        study_keys(views, kinds)
-            .into_iter()
-            .zip(study.degraded)
-            .collect(),
-    ))
+    let keys = study_keys(views, kinds);
+    let samples = std::iter::once(("clean".to_string(), study.clean_samples))
+        .chain(keys.iter().cloned().zip(study.degraded_samples))
+        .collect();
+    Ok(StudyScores {
+        clean: study.clean,
+        robustness: keys.into_iter().zip(study.degraded).collect(),
+        samples,
+    })
 }
 
 /// The keys of [`study`]'s degraded scores, `view:name`, view by view.

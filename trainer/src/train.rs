@@ -1248,12 +1248,30 @@ struct ViewTally {
     present: usize,
 }
 
+/// One scored sample of an evaluation: what the network decided and what was true, for an
+/// analysis of which samples a condition costs (`score --samples`). Heads are the state
+/// variables in spec order, then the action.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SampleOutcome {
+    /// The episode's id in the dataset.
+    pub episode: String,
+    /// The step the sample decides (the window's last frame).
+    pub step: usize,
+    /// Per view in spec order: present in the decision (delivered, judged fit, not dropped).
+    pub present: Vec<bool>,
+    pub truth: Vec<usize>,
+    /// `None` where the sample had no view at all (it counts as wrong).
+    pub predicted: Vec<Option<usize>>,
+}
+
 /// Running sums of one evaluation.
 #[derive(Debug, Clone)]
 struct Tally {
     correct_state: Vec<usize>,
     correct_action: usize,
     counted: usize,
+    /// Every counted sample, in the order counted.
+    outcomes: Vec<SampleOutcome>,
     /// Gated variants only (empty otherwise), per view.
     views: Vec<ViewTally>,
     /// How the gating logits weight the views.
@@ -1268,6 +1286,7 @@ impl Tally {
             correct_state: vec![0; vars],
             correct_action: 0,
             counted: 0,
+            outcomes: Vec::new(),
             views: vec![
                 ViewTally {
                     correct: vec![0; vars + 1],
@@ -1358,15 +1377,32 @@ impl Tally {
                 continue;
             };
             self.counted += 1;
-            if action[s].as_ref().map(|d| d.label) == Some(truth_action) {
+            let row = &present[s * views..(s + 1) * views];
+            let predicted: Vec<Option<usize>> = state
+                .iter()
+                .chain(std::iter::once(&action))
+                .map(|head| head[s].as_ref().map(|d| d.label))
+                .collect();
+            let truth: Vec<usize> = truth_state
+                .iter()
+                .copied()
+                .chain(std::iter::once(truth_action))
+                .collect();
+            if predicted.last().copied().flatten() == Some(truth_action) {
                 self.correct_action += 1;
             }
-            for (k, (head, correct)) in state.iter().zip(&mut self.correct_state).enumerate() {
-                if head[s].as_ref().map(|d| d.label) == truth_state.get(k).copied() {
+            for (k, correct) in self.correct_state.iter_mut().enumerate() {
+                if predicted[k].is_some() && predicted[k] == truth_state.get(k).copied() {
                     *correct += 1;
                 }
             }
-            let row = &present[s * views..(s + 1) * views];
+            self.outcomes.push(SampleOutcome {
+                episode: ep.id.clone(),
+                step: t,
+                present: row.to_vec(),
+                truth,
+                predicted,
+            });
             for (n, tally) in self.views.iter_mut().enumerate() {
                 if !row[n] {
                     continue;
@@ -1389,6 +1425,16 @@ impl Tally {
     }
 
     fn scores(self) -> Scores {
+        self.finish().0
+    }
+
+    /// The scores, and every counted sample's outcome.
+    fn finish(mut self) -> (Scores, Vec<SampleOutcome>) {
+        let outcomes = std::mem::take(&mut self.outcomes);
+        (self.scores_only(), outcomes)
+    }
+
+    fn scores_only(self) -> Scores {
         let counted = self.counted;
         let acc = |c: usize| {
             if counted == 0 {
@@ -1513,6 +1559,10 @@ pub struct Study {
     pub clean: Scores,
     /// One per `degraded` condition given to [`evaluate_study`], in its order.
     pub degraded: Vec<Scores>,
+    /// Every scored sample clean, in scoring order.
+    pub clean_samples: Vec<SampleOutcome>,
+    /// Every scored sample under each of `degraded`, in its order.
+    pub degraded_samples: Vec<Vec<SampleOutcome>>,
 }
 
 /// [`evaluate`] clean and under each of `degraded` (`(view, kind)`), in one pass over the
@@ -1559,9 +1609,13 @@ pub fn evaluate_study(
             }
         }
     }
+    let (clean, clean_samples) = clean.finish();
+    let (degraded, degraded_samples) = each.into_iter().map(|(t, _)| t.finish()).unzip();
     Ok(Study {
-        clean: clean.scores(),
-        degraded: each.into_iter().map(|(t, _)| t.scores()).collect(),
+        clean,
+        degraded,
+        clean_samples,
+        degraded_samples,
     })
 }
 

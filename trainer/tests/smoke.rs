@@ -171,6 +171,7 @@ fn train_evaluate_export_and_load() {
         detector: None,
         expert_class: mvsa_model::experts::DEFAULT_EXPERT_CLASS.into(),
         gate_rule: mvsa_model::decision::GateRule::Softmax,
+        samples: None,
     };
     let scored = mvsa_trainer::cli::score(&score_args("onion_sorting")).unwrap();
     assert_eq!(scored["episodes"], serde_json::json!(["ep000002"]));
@@ -214,12 +215,64 @@ fn train_evaluate_export_and_load() {
     }
     // `--gate-rule uniform` weighs the present experts equally and leaves their own accuracies
     // as they were: a third each clean, a half each beside a dead view.
+    let samples_path = tmp.path().join("samples.jsonl");
     let uniform = mvsa_trainer::cli::score(&mvsa_trainer::cli::ScoreArgs {
         degrade: vec![mvsa_trainer::cli::parse_degrade("dead").unwrap()],
         gate_rule: mvsa_model::decision::GateRule::Uniform,
+        samples: Some(samples_path.clone()),
         ..score_args("onion_sorting")
     })
     .unwrap();
+    // `--samples` wrote every scored sample of every condition, and its lines give back the
+    // printed accuracies; a dead view is in no sample's decision.
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&samples_path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let n = uniform["clean"]["samples"].as_u64().unwrap() as usize;
+    for condition in ["clean", "front:dead", "side:dead", "top:dead"] {
+        let of: Vec<&serde_json::Value> = lines
+            .iter()
+            .filter(|l| l["condition"] == condition)
+            .collect();
+        assert_eq!(of.len(), n, "{condition}");
+        let scores = if condition == "clean" {
+            &uniform["clean"]
+        } else {
+            &uniform["robustness"][condition]
+        };
+        for (k, head) in ["onion_loc", "eef_loc", "status", "action"]
+            .iter()
+            .enumerate()
+        {
+            let right = of
+                .iter()
+                .filter(|l| l["predicted"][head] == l["truth"][head])
+                .count();
+            let figure = if k < 3 {
+                &scores["state"][k]
+            } else {
+                &scores["action"]
+            };
+            assert!(
+                (right as f64 / n as f64 - figure.as_f64().unwrap()).abs() < 1e-12,
+                "{condition} {head}: {right} of {n} against {figure}"
+            );
+        }
+        let view = condition.strip_suffix(":dead");
+        for l in &of {
+            assert_eq!(l["episode"], "ep000002");
+            let present: Vec<&str> = l["present"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_str().unwrap())
+                .collect();
+            assert_eq!(present.len(), if view.is_some() { 2 } else { 3 }, "{l}");
+            assert!(view.is_none_or(|v| !present.contains(&v)), "{l}");
+        }
+    }
     assert_eq!(uniform["gate_rule"], "uniform");
     for v in 0..3 {
         let (clean, ours) = (&scored["clean"]["views"][v], &uniform["clean"]["views"][v]);
