@@ -230,7 +230,8 @@ pub struct ScoreArgs {
     pub gate_rule: mvsa_model::decision::GateRule,
     /// Also write every scored sample's outcome here, one JSON line per condition and sample:
     /// `condition` (`clean` or `view:SPEC`), `episode`, `step`, the views `present` in the
-    /// decision, and the `truth` and `predicted` class of each head (null: no view at all).
+    /// decision, the `truth` and `predicted` class of each head and its fused class
+    /// probabilities `probs`, in the spec's class order (null: no view at all).
     #[arg(long, value_name = "PATH")]
     pub samples: Option<PathBuf>,
 }
@@ -728,6 +729,14 @@ fn write_samples(
                 "present": present,
                 "truth": named(&mut o.truth.iter().map(|&c| Some(c))),
                 "predicted": named(&mut o.predicted.iter().copied()),
+                "probs": classes
+                    .iter()
+                    .zip(&o.probs)
+                    .map(|((head, _), p)| {
+                        let p = (!p.is_empty()).then_some(p);
+                        (head.to_string(), serde_json::json!(p))
+                    })
+                    .collect::<serde_json::Map<_, _>>(),
             });
             serde_json::to_writer(&mut out, &line)?;
             out.write_all(b"\n")?;

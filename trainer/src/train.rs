@@ -1251,7 +1251,7 @@ struct ViewTally {
 /// One scored sample of an evaluation: what the network decided and what was true, for an
 /// analysis of which samples a condition costs (`score --samples`). Heads are the state
 /// variables in spec order, then the action.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SampleOutcome {
     /// The episode's id in the dataset.
     pub episode: String,
@@ -1262,6 +1262,8 @@ pub struct SampleOutcome {
     pub truth: Vec<usize>,
     /// `None` where the sample had no view at all (it counts as wrong).
     pub predicted: Vec<Option<usize>>,
+    /// The fused class probabilities of each head (empty where it had no view at all).
+    pub probs: Vec<Vec<f32>>,
 }
 
 /// Running sums of one evaluation.
@@ -1341,6 +1343,7 @@ impl Tally {
                     match fuse_batch(logits, &g[s * lv..(s + 1) * lv], presence, shape) {
                         Ok(f) => Ok(f.first().map(|f| Decided {
                             label: f.label,
+                            probs: f.probs.clone(),
                             views: if lv == views {
                                 (0..lv)
                                     .map(|n| {
@@ -1383,6 +1386,11 @@ impl Tally {
                 .chain(std::iter::once(&action))
                 .map(|head| head[s].as_ref().map(|d| d.label))
                 .collect();
+            let probs: Vec<Vec<f32>> = state
+                .iter()
+                .chain(std::iter::once(&action))
+                .map(|head| head[s].as_ref().map_or_else(Vec::new, |d| d.probs.clone()))
+                .collect();
             let truth: Vec<usize> = truth_state
                 .iter()
                 .copied()
@@ -1402,6 +1410,7 @@ impl Tally {
                 present: row.to_vec(),
                 truth,
                 predicted,
+                probs,
             });
             for (n, tally) in self.views.iter_mut().enumerate() {
                 if !row[n] {
@@ -1622,6 +1631,8 @@ pub fn evaluate_study(
 /// One head's decision on one sample.
 struct Decided {
     label: usize,
+    /// The fused class probabilities.
+    probs: Vec<f32>,
     /// Gated heads: each view's own argmax and its gating weight (absent views weigh 0).
     views: Vec<(Option<usize>, f32)>,
 }

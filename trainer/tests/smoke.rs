@@ -250,6 +250,22 @@ fn train_evaluate_export_and_load() {
                 .iter()
                 .filter(|l| l["predicted"][head] == l["truth"][head])
                 .count();
+            // The fused probabilities sum to 1 and their argmax is the prediction.
+            for l in &of {
+                let p: Vec<f64> = l["probs"][head]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect();
+                assert!((p.iter().sum::<f64>() - 1.0).abs() < 1e-4, "{l}");
+                let best = (0..p.len()).fold(0, |b, i| if p[i] > p[b] { i } else { b });
+                let classes = match *head {
+                    "action" => &spec.action.classes,
+                    _ => &spec.state[k].classes,
+                };
+                assert_eq!(l["predicted"][head], classes[best].as_str(), "{l}");
+            }
             let figure = if k < 3 {
                 &scores["state"][k]
             } else {

@@ -128,4 +128,113 @@ def main():
         print(f'| {w} | {n} | ' + ' | '.join(cells) + ' |')
 
 
+def smoothed(paths):
+    """A crude test of carrying evidence over time: each sample's status becomes the most frequent
+    fused status label of the last k steps (ties to the latest), per fold and condition."""
+    rows = defaultdict(list)
+    for p in paths:
+        for line in (gzip.open(p, 'rt') if p.endswith('.gz') else open(p)):
+            s = json.loads(line)
+            rows[(p, s['condition'])].append(s)
+    conditions = ['clean', 'front:dead', 'front:overexpose']
+    print('\n**status with the mode of the last k fused labels** (accuracy; drops against clean):\n')
+    print('| k (steps) | ' + ' | '.join(conditions) + ' | drop, front dead | drop, front overexposed |')
+    print('| --- | ' + ' | '.join('---' for _ in conditions) + ' | --- | --- |')
+    for k in (1, 5, 9, 15, 25):
+        acc = {}
+        for c in conditions:
+            right = n = 0
+            for p in paths:
+                ss = sorted(rows[(p, c)], key=lambda s: s['step'])
+                for i, s in enumerate(ss):
+                    past = [x['predicted']['status'] for x in ss[max(0, i - k + 1):i + 1]
+                            if x['step'] > s['step'] - k]
+                    count = {q: past.count(q) for q in past}
+                    best = max(count.values())
+                    label = next(q for q in reversed(past) if count[q] == best)
+                    right += label == s['truth']['status']
+                    n += 1
+            acc[c] = 100 * right / n
+        print(f'| {k} | ' + ' | '.join(f'{acc[c]:.2f}' for c in conditions)
+              + f' | {acc["front:dead"] - acc["clean"]:+.2f} | {acc["front:overexpose"] - acc["clean"]:+.2f} |')
+
+
+def filtered(dataset, paths):
+    """Carrying the evidence rather than the labels: a forward filter over each episode's steps,
+    per head, the fused probabilities of each step taken as its evidence, with a sticky
+    transition (stay with probability 1 - eps, else move to any other class equally), or with
+    the transitions counted in the labels of the other episodes (the fold's training episodes;
+    add-one smoothing). Needs `probs` in the samples (`score --samples` since session 27)."""
+    import tomllib
+    spec = tomllib.load(open(os.path.join(dataset, 'dataset.toml'), 'rb'))['spec']
+    classes = {v['name']: v['classes'] for v in spec['state']}
+    classes['action'] = spec['action']['classes']
+    heads = list(classes)
+    labels = {}
+    for ep in sorted(os.listdir(os.path.join(dataset, 'episodes'))):
+        labels[ep] = []
+        for line in open(os.path.join(dataset, 'episodes', ep, 'labels.jsonl')):
+            e = json.loads(line)['experts'][0]
+            labels[ep].append({**e['state'], 'action': e['action']})
+
+    def learned(test):
+        """Per head, the transition matrix counted in every episode but `test`."""
+        out = {}
+        for h in heads:
+            index = {c: i for i, c in enumerate(classes[h])}
+            t = [[1.0] * len(index) for _ in index]
+            for ep, seq in labels.items():
+                if ep != test:
+                    for a, b in zip(seq, seq[1:]):
+                        t[index[a[h]]][index[b[h]]] += 1
+            out[h] = [[x / sum(r) for x in r] for r in t]
+        return out
+
+    rows = defaultdict(list)
+    for p in paths:
+        for line in (gzip.open(p, 'rt') if p.endswith('.gz') else open(p)):
+            s = json.loads(line)
+            if 'probs' not in s:
+                return
+            rows[(p, s['condition'])].append(s)
+    conditions = ['clean', 'front:dead', 'front:overexpose', 'side:dead', 'top:dead']
+    print('\n**Through a forward filter over the fused probabilities**: accuracy clean, then the'
+          ' drop under each condition (onion_loc / eef_loc / status / action):\n')
+    print('| eps | clean | ' + ' | '.join(conditions[1:]) + ' |')
+    print('| --- | --- | ' + ' | '.join('---' for _ in conditions[1:]) + ' |')
+    for eps in (None, 0.3, 0.1, 0.03, 0.01, 'learned'):
+        acc = {}
+        for c in conditions:
+            right, n = defaultdict(int), 0
+            for p in paths:
+                belief, last, t = {}, None, None
+                for s in sorted(rows[(p, c)], key=lambda s: s['step']):
+                    n += 1
+                    if eps == 'learned' and t is None:
+                        t = learned(s['episode'])
+                    for h in heads:
+                        k = len(classes[h])
+                        evidence = s['probs'][h] or [1 / k] * k
+                        b = belief.get(h)
+                        if eps is None or b is None or s['step'] != last + 1:
+                            prior = [1 / k] * k
+                        elif eps == 'learned':
+                            prior = [sum(b[i] * t[h][i][j] for i in range(k)) for j in range(k)]
+                        else:
+                            prior = [(1 - eps) * x + eps * (1 - x) / (k - 1) for x in b]
+                        post = [a * e for a, e in zip(prior, evidence)]
+                        z = sum(post) or 1.0
+                        belief[h] = [x / z for x in post]
+                        label = max(range(k), key=lambda i: belief[h][i])
+                        right[h] += classes[h][label] == s['truth'][h]
+                    last = s['step']
+            acc[c] = [100 * right[h] / n for h in heads]
+        cells = [' / '.join(f'{x:.2f}' for x in acc['clean'])]
+        for c in conditions[1:]:
+            cells.append(' / '.join(f'{a - b:+.2f}' for a, b in zip(acc[c], acc['clean'])))
+        name = {None: 'none', 'learned': 'learned'}.get(eps) or f'{eps:g}'
+        print(f'| {name} | ' + ' | '.join(cells) + ' |')
+
 main()
+smoothed(sys.argv[2:])
+filtered(sys.argv[1], sys.argv[2:])
