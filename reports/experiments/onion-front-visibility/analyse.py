@@ -13,6 +13,13 @@ from collections import defaultdict
 VIEWS = ['front', 'side', 'top']
 
 
+def samples(path):
+    """The samples of one `score --samples` file (or its .gz)."""
+    with (gzip.open(path, 'rt') if path.endswith('.gz') else open(path)) as f:
+        for line in f:
+            yield json.loads(line)
+
+
 def flags(dataset):
     """(episode, step) -> {flag: set of cameras where it holds}."""
     out = {}
@@ -50,8 +57,7 @@ def main():
     wrong = defaultdict(int)
     by_key = {}
     for p in paths:
-        for line in (gzip.open(p, 'rt') if p.endswith('.gz') else open(p)):
-            s = json.loads(line)
+        for s in samples(p):
             seen = f[(s['episode'], s['step'])]
             c = s['condition']
             key = (p, s['episode'], s['step'])
@@ -133,8 +139,7 @@ def smoothed(paths):
     fused status label of the last k steps (ties to the latest), per fold and condition."""
     rows = defaultdict(list)
     for p in paths:
-        for line in (gzip.open(p, 'rt') if p.endswith('.gz') else open(p)):
-            s = json.loads(line)
+        for s in samples(p):
             rows[(p, s['condition'])].append(s)
     conditions = ['clean', 'front:dead', 'front:overexpose']
     print('\n**status with the mode of the last k fused labels** (accuracy; drops against clean):\n')
@@ -192,8 +197,7 @@ def filtered(dataset, paths):
 
     rows = defaultdict(list)
     for p in paths:
-        for line in (gzip.open(p, 'rt') if p.endswith('.gz') else open(p)):
-            s = json.loads(line)
+        for s in samples(p):
             if 'probs' not in s:
                 return
             rows[(p, s['condition'])].append(s)
