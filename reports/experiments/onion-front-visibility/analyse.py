@@ -169,7 +169,8 @@ def filtered(dataset, paths):
     per head, the fused probabilities of each step taken as its evidence, with a sticky
     transition (stay with probability 1 - eps, else move to any other class equally), or with
     the transitions counted in the labels of the other episodes (the fold's training episodes;
-    add-one smoothing). Needs `probs` in the samples (`score --samples` since session 27)."""
+    add-one smoothing), and in `hybrid` the probabilities divided by those episodes' class
+    frequencies (a scaled likelihood, as hybrid network-HMM recognisers use). Needs `probs` in the samples (`score --samples` since session 27)."""
     import tomllib
     spec = tomllib.load(open(os.path.join(dataset, 'dataset.toml'), 'rb'))['spec']
     classes = {v['name']: v['classes'] for v in spec['state']}
@@ -183,16 +184,20 @@ def filtered(dataset, paths):
             labels[ep].append({**e['state'], 'action': e['action']})
 
     def learned(test):
-        """Per head, the transition matrix counted in every episode but `test`."""
+        """Per head, the transition matrix and the class frequencies counted in every episode
+        but `test` (add-one smoothing)."""
         out = {}
         for h in heads:
             index = {c: i for i, c in enumerate(classes[h])}
             t = [[1.0] * len(index) for _ in index]
+            freq = [1.0] * len(index)
             for ep, seq in labels.items():
                 if ep != test:
+                    for a in seq:
+                        freq[index[a[h]]] += 1
                     for a, b in zip(seq, seq[1:]):
                         t[index[a[h]]][index[b[h]]] += 1
-            out[h] = [[x / sum(r) for x in r] for r in t]
+            out[h] = ([[x / sum(r) for x in r] for r in t], [x / sum(freq) for x in freq])
         return out
 
     rows = defaultdict(list)
@@ -201,12 +206,13 @@ def filtered(dataset, paths):
             if 'probs' not in s:
                 return
             rows[(p, s['condition'])].append(s)
-    conditions = ['clean', 'front:dead', 'front:overexpose', 'side:dead', 'top:dead']
+    shown = ['clean', 'front:dead', 'front:overexpose', 'side:dead', 'top:dead']
+    conditions = shown + sorted({c for _, c in rows} - set(shown))
     print('\n**Through a forward filter over the fused probabilities**: accuracy clean, then the'
           ' drop under each condition (onion_loc / eef_loc / status / action):\n')
-    print('| eps | clean | ' + ' | '.join(conditions[1:]) + ' |')
-    print('| --- | --- | ' + ' | '.join('---' for _ in conditions[1:]) + ' |')
-    for eps in (None, 0.3, 0.1, 0.03, 0.01, 'learned'):
+    print('| eps | clean | ' + ' | '.join(shown[1:]) + ' | checks over, of all conditions in the files |')
+    print('| --- | --- | ' + ' | '.join('---' for _ in shown[1:]) + ' | --- |')
+    for eps in (None, 0.3, 0.1, 0.03, 0.01, 'learned', 'hybrid'):
         acc = {}
         for c in conditions:
             right, n = defaultdict(int), 0
@@ -214,16 +220,19 @@ def filtered(dataset, paths):
                 belief, last, t = {}, None, None
                 for s in sorted(rows[(p, c)], key=lambda s: s['step']):
                     n += 1
-                    if eps == 'learned' and t is None:
+                    if eps in ('learned', 'hybrid') and t is None:
                         t = learned(s['episode'])
                     for h in heads:
                         k = len(classes[h])
                         evidence = s['probs'][h] or [1 / k] * k
+                        if eps == 'hybrid':
+                            # The posterior over the class frequency: a scaled likelihood.
+                            evidence = [max(e, 1e-6) / f for e, f in zip(evidence, t[h][1])]
                         b = belief.get(h)
                         if eps is None or b is None or s['step'] != last + 1:
-                            prior = [1 / k] * k
-                        elif eps == 'learned':
-                            prior = [sum(b[i] * t[h][i][j] for i in range(k)) for j in range(k)]
+                            prior = t[h][1] if eps == 'hybrid' else [1 / k] * k
+                        elif eps in ('learned', 'hybrid'):
+                            prior = [sum(b[i] * t[h][0][i][j] for i in range(k)) for j in range(k)]
                         else:
                             prior = [(1 - eps) * x + eps * (1 - x) / (k - 1) for x in b]
                         post = [a * e for a, e in zip(prior, evidence)]
@@ -234,9 +243,12 @@ def filtered(dataset, paths):
                     last = s['step']
             acc[c] = [100 * right[h] / n for h in heads]
         cells = [' / '.join(f'{x:.2f}' for x in acc['clean'])]
-        for c in conditions[1:]:
+        for c in shown[1:]:
             cells.append(' / '.join(f'{a - b:+.2f}' for a, b in zip(acc[c], acc['clean'])))
-        name = {None: 'none', 'learned': 'learned'}.get(eps) or f'{eps:g}'
+        over = sum(a - b < -(5 if c.endswith(':dead') else 3)
+                   for c in conditions[1:] for a, b in zip(acc[c], acc['clean']))
+        cells.append(f'{over} of {4 * (len(conditions) - 1)}')
+        name = {None: 'none', 'learned': 'learned', 'hybrid': 'hybrid'}.get(eps) or f'{eps:g}'
         print(f'| {name} | ' + ' | '.join(cells) + ' |')
 
 main()
