@@ -702,16 +702,6 @@ fn write_samples(
         .map(|v| (v.name.as_str(), v.classes.as_slice()))
         .chain(std::iter::once(("action", spec.action.classes.as_slice())))
         .collect();
-    let named = |labels: &mut dyn Iterator<Item = Option<usize>>| -> serde_json::Map<String, serde_json::Value> {
-        classes
-            .iter()
-            .zip(labels)
-            .map(|((head, names), label)| {
-                let name = label.and_then(|c| names.get(c)).map(|n| n.as_str());
-                (head.to_string(), serde_json::json!(name))
-            })
-            .collect()
-    };
     let tmp = path.with_extension("jsonl.partial");
     let mut out = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
     for (condition, outcomes) in samples {
@@ -722,21 +712,28 @@ fn write_samples(
                 .filter(|(_, p)| **p)
                 .map(|(v, _)| v.as_str())
                 .collect();
+            // Per head: its true and predicted class names and its probabilities.
+            let mut truth = serde_json::Map::new();
+            let mut predicted = serde_json::Map::new();
+            let mut probs = serde_json::Map::new();
+            for (h, (head, names)) in classes.iter().enumerate() {
+                let name = |c: Option<usize>| serde_json::json!(c.and_then(|c| names.get(c)));
+                let p = o.probs.get(h).filter(|p| !p.is_empty());
+                truth.insert(head.to_string(), name(o.truth.get(h).copied()));
+                predicted.insert(
+                    head.to_string(),
+                    name(o.predicted.get(h).copied().flatten()),
+                );
+                probs.insert(head.to_string(), serde_json::json!(p));
+            }
             let line = serde_json::json!({
                 "condition": condition,
                 "episode": o.episode,
                 "step": o.step,
                 "present": present,
-                "truth": named(&mut o.truth.iter().map(|&c| Some(c))),
-                "predicted": named(&mut o.predicted.iter().copied()),
-                "probs": classes
-                    .iter()
-                    .zip(&o.probs)
-                    .map(|((head, _), p)| {
-                        let p = (!p.is_empty()).then_some(p);
-                        (head.to_string(), serde_json::json!(p))
-                    })
-                    .collect::<serde_json::Map<_, _>>(),
+                "truth": truth,
+                "predicted": predicted,
+                "probs": probs,
             });
             serde_json::to_writer(&mut out, &line)?;
             out.write_all(b"\n")?;

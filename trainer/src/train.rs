@@ -1381,16 +1381,14 @@ impl Tally {
             };
             self.counted += 1;
             let row = &present[s * views..(s + 1) * views];
-            let predicted: Vec<Option<usize>> = state
+            let (predicted, probs): (Vec<Option<usize>>, Vec<Vec<f32>>) = state
                 .iter()
                 .chain(std::iter::once(&action))
-                .map(|head| head[s].as_ref().map(|d| d.label))
-                .collect();
-            let probs: Vec<Vec<f32>> = state
-                .iter()
-                .chain(std::iter::once(&action))
-                .map(|head| head[s].as_ref().map_or_else(Vec::new, |d| d.probs.clone()))
-                .collect();
+                .map(|head| match &head[s] {
+                    Some(d) => (Some(d.label), d.probs.clone()),
+                    None => (None, Vec::new()),
+                })
+                .unzip();
             let truth: Vec<usize> = truth_state
                 .iter()
                 .copied()
@@ -1399,10 +1397,13 @@ impl Tally {
             if predicted.last().copied().flatten() == Some(truth_action) {
                 self.correct_action += 1;
             }
-            for (k, correct) in self.correct_state.iter_mut().enumerate() {
-                if predicted[k].is_some() && predicted[k] == truth_state.get(k).copied() {
-                    *correct += 1;
-                }
+            for ((correct, p), t) in self
+                .correct_state
+                .iter_mut()
+                .zip(&predicted)
+                .zip(truth_state)
+            {
+                *correct += usize::from(*p == Some(*t));
             }
             self.outcomes.push(SampleOutcome {
                 episode: ep.id.clone(),
@@ -1438,12 +1439,7 @@ impl Tally {
     }
 
     /// The scores, and every counted sample's outcome.
-    fn finish(mut self) -> (Scores, Vec<SampleOutcome>) {
-        let outcomes = std::mem::take(&mut self.outcomes);
-        (self.scores_only(), outcomes)
-    }
-
-    fn scores_only(self) -> Scores {
+    fn finish(self) -> (Scores, Vec<SampleOutcome>) {
         let counted = self.counted;
         let acc = |c: usize| {
             if counted == 0 {
@@ -1470,12 +1466,13 @@ impl Tally {
                 }
             })
             .collect();
-        Scores {
+        let scores = Scores {
             state: self.correct_state.into_iter().map(acc).collect(),
             action: acc(self.correct_action),
             samples: counted,
             views,
-        }
+        };
+        (scores, self.outcomes)
     }
 }
 

@@ -20,19 +20,33 @@ def samples(path):
             yield json.loads(line)
 
 
-def flags(dataset):
-    """(episode, step) -> {flag: set of cameras where it holds}."""
-    out = {}
+def labels(dataset):
+    """(episode, record) for every step of DATASET's labels.jsonl files, in order."""
     root = os.path.join(dataset, 'episodes')
     for ep in sorted(os.listdir(root)):
         for line in open(os.path.join(root, ep, 'labels.jsonl')):
-            d = json.loads(line)
-            seen = defaultdict(set)
-            for cam, c in d['cameras'].items():
-                for k, v in c.get('flags', {}).items():
-                    if v:
-                        seen[k].add(cam)
-            out[(ep, d['step'])] = seen
+            yield ep, json.loads(line)
+
+
+def by_condition(paths):
+    """(file, condition) -> its samples in step order."""
+    rows = defaultdict(list)
+    for p in paths:
+        for s in samples(p):
+            rows[(p, s['condition'])].append(s)
+    return {k: sorted(v, key=lambda s: s['step']) for k, v in rows.items()}
+
+
+def flags(dataset):
+    """(episode, step) -> {flag: set of cameras where it holds}."""
+    out = {}
+    for ep, d in labels(dataset):
+        seen = defaultdict(set)
+        for cam, c in d['cameras'].items():
+            for k, v in c.get('flags', {}).items():
+                if v:
+                    seen[k].add(cam)
+        out[(ep, d['step'])] = seen
     return out
 
 
@@ -134,13 +148,9 @@ def main():
         print(f'| {w} | {n} | ' + ' | '.join(cells) + ' |')
 
 
-def smoothed(paths):
+def smoothed(paths, rows):
     """A crude test of carrying evidence over time: each sample's status becomes the most frequent
     fused status label of the last k steps (ties to the latest), per fold and condition."""
-    rows = defaultdict(list)
-    for p in paths:
-        for s in samples(p):
-            rows[(p, s['condition'])].append(s)
     conditions = ['clean', 'front:dead', 'front:overexpose']
     print('\n**status with the mode of the last k fused labels** (accuracy; drops against clean):\n')
     print('| k (steps) | ' + ' | '.join(conditions) + ' | drop, front dead | drop, front overexposed |')
@@ -150,7 +160,7 @@ def smoothed(paths):
         for c in conditions:
             right = n = 0
             for p in paths:
-                ss = sorted(rows[(p, c)], key=lambda s: s['step'])
+                ss = rows[(p, c)]
                 for i, s in enumerate(ss):
                     past = [x['predicted']['status'] for x in ss[max(0, i - k + 1):i + 1]
                             if x['step'] > s['step'] - k]
@@ -164,7 +174,7 @@ def smoothed(paths):
               + f' | {acc["front:dead"] - acc["clean"]:+.2f} | {acc["front:overexpose"] - acc["clean"]:+.2f} |')
 
 
-def filtered(dataset, paths):
+def filtered(dataset, paths, rows):
     """Carrying the evidence rather than the labels: a forward filter over each episode's steps,
     per head, the fused probabilities of each step taken as its evidence, with a sticky
     transition (stay with probability 1 - eps, else move to any other class equally), or with
@@ -176,12 +186,10 @@ def filtered(dataset, paths):
     classes = {v['name']: v['classes'] for v in spec['state']}
     classes['action'] = spec['action']['classes']
     heads = list(classes)
-    labels = {}
-    for ep in sorted(os.listdir(os.path.join(dataset, 'episodes'))):
-        labels[ep] = []
-        for line in open(os.path.join(dataset, 'episodes', ep, 'labels.jsonl')):
-            e = json.loads(line)['experts'][0]
-            labels[ep].append({**e['state'], 'action': e['action']})
+    truth = defaultdict(list)
+    for ep, d in labels(dataset):
+        e = d['experts'][0]
+        truth[ep].append({**e['state'], 'action': e['action']})
 
     def learned(test):
         """Per head, the transition matrix and the class frequencies counted in every episode
@@ -191,7 +199,7 @@ def filtered(dataset, paths):
             index = {c: i for i, c in enumerate(classes[h])}
             t = [[1.0] * len(index) for _ in index]
             freq = [1.0] * len(index)
-            for ep, seq in labels.items():
+            for ep, seq in truth.items():
                 if ep != test:
                     for a in seq:
                         freq[index[a[h]]] += 1
@@ -200,12 +208,8 @@ def filtered(dataset, paths):
             out[h] = ([[x / sum(r) for x in r] for r in t], [x / sum(freq) for x in freq])
         return out
 
-    rows = defaultdict(list)
-    for p in paths:
-        for s in samples(p):
-            if 'probs' not in s:
-                return
-            rows[(p, s['condition'])].append(s)
+    if any('probs' not in s for ss in rows.values() for s in ss):
+        return
     shown = ['clean', 'front:dead', 'front:overexpose', 'side:dead', 'top:dead']
     conditions = shown + sorted({c for _, c in rows} - set(shown))
     print('\n**Through a forward filter over the fused probabilities**: accuracy clean, then the'
@@ -218,7 +222,7 @@ def filtered(dataset, paths):
             right, n = defaultdict(int), 0
             for p in paths:
                 belief, last, t = {}, None, None
-                for s in sorted(rows[(p, c)], key=lambda s: s['step']):
+                for s in rows[(p, c)]:
                     n += 1
                     if eps in ('learned', 'hybrid') and t is None:
                         t = learned(s['episode'])
@@ -252,5 +256,6 @@ def filtered(dataset, paths):
         print(f'| {name} | ' + ' | '.join(cells) + ' |')
 
 main()
-smoothed(sys.argv[2:])
-filtered(sys.argv[1], sys.argv[2:])
+rows = by_condition(sys.argv[2:])
+smoothed(sys.argv[2:], rows)
+filtered(sys.argv[1], sys.argv[2:], rows)
