@@ -1,7 +1,8 @@
 """The report's 76 checks with each head's decision carried over time by a forward filter whose
 evidence temperature is chosen on other folds (README here).
 
-python3 analyse.py DATASET SAMPLES_DIR
+python3 analyse.py DATASET SAMPLES_DIR [ACCURACIES_OUT]   # from the samples
+python3 analyse.py ACCURACIES                            # from the committed accuracies.json
 
 SAMPLES_DIR holds one directory per variant (mvsa, single_view_front, single_view_side,
 single_view_top, no_gating), each with fold0..fold4 `mvsa-trainer score --samples` files
@@ -40,8 +41,9 @@ def samples_file(root, variant, k):
     raise SystemExit(f'no samples of {variant} fold {k} under {root}')
 
 
-def main():
-    dataset, root = sys.argv[1], sys.argv[2]
+def accuracies(dataset, root):
+    """(right, samples): right[variant][fold][condition][head][T], the samples head h decided
+    right, T a GRID value or None (no filter); samples[variant][fold], each condition's count."""
     spec = tomllib.load(open(os.path.join(dataset, 'dataset.toml'), 'rb'))['spec']
     classes = {v['name']: v['classes'] for v in spec['state']}
     classes['action'] = spec['action']['classes']
@@ -73,7 +75,7 @@ def main():
         return out
 
     def accuracy(rows, h, T, model):
-        """Percent right of head h over rows (one episode's samples in step order)."""
+        """How many of rows (one episode's samples in step order) head h decides right."""
         k = len(classes[h])
         trans, freq = model[h]
         right, belief, last = 0, None, None
@@ -95,12 +97,11 @@ def main():
                 label = max(range(k), key=lambda i: belief[i])
             last = s['step']
             right += classes[h][label] == s['truth'][h]
-        return 100 * right / len(rows)
+        return right
 
-    # acc[variant][fold][condition][head][T]
-    acc = {}
+    acc, samples = {}, {}
     for v in VARIANTS:
-        acc[v] = {}
+        acc[v], samples[v] = {}, {}
         for k in FOLDS:
             rows = defaultdict(list)
             for s in read(samples_file(root, v, k)):
@@ -109,11 +110,38 @@ def main():
             assert len(episodes) == 1, (v, k, episodes)
             model = counted(episodes.pop())
             conds = list(rows) if v == 'mvsa' else ['clean']
+            samples[v][k] = len(rows['clean'])
+            assert all(len(rows[c]) == samples[v][k] for c in conds), (v, k)
             acc[v][k] = {
                 c: {h: {T: accuracy(sorted(rows[c], key=lambda s: s['step']), h, T, model)
                         for T in [None] + GRID} for h in heads}
                 for c in conds
             }
+    return acc, samples
+
+
+def main():
+    if len(sys.argv) == 2:
+        # JSON keys are strings: back to folds as ints and T as floats (None for 'none').
+        raw = json.load(open(sys.argv[1]))
+        right = {v: {int(k): {c: {h: {None if t == 'none' else float(t): a for t, a in ts.items()}
+                                  for h, ts in hs.items()} for c, hs in cs.items()}
+                     for k, cs in fs.items()} for v, fs in raw['right'].items()}
+        samples = {v: {int(k): n for k, n in ns.items()} for v, ns in raw['samples'].items()}
+    else:
+        right, samples = accuracies(sys.argv[1], sys.argv[2])
+        if len(sys.argv) > 3:
+            with open(sys.argv[3], 'w') as f:
+                json.dump({'samples': samples, 'right': {
+                    v: {k: {c: {h: {('none' if t is None else f'{t:g}'): a for t, a in ts.items()}
+                                for h, ts in hs.items()} for c, hs in cs.items()}
+                        for k, cs in fs.items()} for v, fs in right.items()}}, f)
+    # Percent right; selection sums the counts (integers, so ties are exact and go to the first
+    # T of GRID, the largest).
+    acc = {v: {k: {c: {h: {t: 100 * a / samples[v][k] for t, a in ts.items()}
+                       for h, ts in hs.items()} for c, hs in cs.items()}
+               for k, cs in fs.items()} for v, fs in right.items()}
+    heads = list(acc['mvsa'][0]['clean'])
     conditions = sorted(acc['mvsa'][0], key=lambda c: (c != 'clean', c))
 
     def chosen(v, k, h, criterion):
@@ -121,7 +149,7 @@ def main():
         conds = conditions if (v == 'mvsa' and criterion == 'mean') else ['clean']
 
         def score(T):
-            return sum(acc[v][j][c][h][T] for j in others for c in conds)
+            return sum(right[v][j][c][h][T] for j in others for c in conds)
         return max(GRID, key=score)
 
     def mean(v, c, h, rule):
