@@ -112,35 +112,39 @@ def accuracies(dataset, root):
             conds = list(rows) if v == 'mvsa' else ['clean']
             samples[v][k] = len(rows['clean'])
             assert all(len(rows[c]) == samples[v][k] for c in conds), (v, k)
-            acc[v][k] = {
-                c: {h: {T: accuracy(sorted(rows[c], key=lambda s: s['step']), h, T, model)
-                        for T in [None] + GRID} for h in heads}
-                for c in conds
-            }
+            acc[v][k] = {}
+            for c in conds:
+                ordered = sorted(rows[c], key=lambda s: s['step'])
+                acc[v][k][c] = {h: {T: accuracy(ordered, h, T, model) for T in [None] + GRID}
+                                for h in heads}
     return acc, samples
+
+
+def walk(tree, fold, leaf):
+    """tree[variant][fold][condition][head] = {T: value}, with each fold key through `fold` and
+    each {T: value} map through `leaf(variant, fold, map)`."""
+    return {v: {fold(k): {c: {h: leaf(v, fold(k), ts) for h, ts in hs.items()}
+                          for c, hs in cs.items()}
+                for k, cs in fs.items()}
+            for v, fs in tree.items()}
 
 
 def main():
     if len(sys.argv) == 2:
         # JSON keys are strings: back to folds as ints and T as floats (None for 'none').
         raw = json.load(open(sys.argv[1]))
-        right = {v: {int(k): {c: {h: {None if t == 'none' else float(t): a for t, a in ts.items()}
-                                  for h, ts in hs.items()} for c, hs in cs.items()}
-                     for k, cs in fs.items()} for v, fs in raw['right'].items()}
+        right = walk(raw['right'], int, lambda v, k, ts: {
+            None if t == 'none' else float(t): a for t, a in ts.items()})
         samples = {v: {int(k): n for k, n in ns.items()} for v, ns in raw['samples'].items()}
     else:
         right, samples = accuracies(sys.argv[1], sys.argv[2])
         if len(sys.argv) > 3:
             with open(sys.argv[3], 'w') as f:
-                json.dump({'samples': samples, 'right': {
-                    v: {k: {c: {h: {('none' if t is None else f'{t:g}'): a for t, a in ts.items()}
-                                for h, ts in hs.items()} for c, hs in cs.items()}
-                        for k, cs in fs.items()} for v, fs in right.items()}}, f)
+                json.dump({'samples': samples, 'right': walk(right, int, lambda v, k, ts: {
+                    'none' if t is None else f'{t:g}': a for t, a in ts.items()})}, f)
     # Percent right; selection sums the counts (integers, so ties are exact and go to the first
     # T of GRID, the largest).
-    acc = {v: {k: {c: {h: {t: 100 * a / samples[v][k] for t, a in ts.items()}
-                       for h, ts in hs.items()} for c, hs in cs.items()}
-               for k, cs in fs.items()} for v, fs in right.items()}
+    acc = walk(right, int, lambda v, k, ts: {t: 100 * a / samples[v][k] for t, a in ts.items()})
     heads = list(acc['mvsa'][0]['clean'])
     conditions = sorted(acc['mvsa'][0], key=lambda c: (c != 'clean', c))
 
