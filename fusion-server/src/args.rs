@@ -81,8 +81,8 @@ pub struct Args {
     #[arg(long)]
     pub tracking: Option<PathBuf>,
     /// A frame with more than this fraction of its pixels clipped to white is treated as an
-    /// absent view and counted (`mvsa_frames_unfit_total`); 1 turns the test off. The trainer
-    /// scores with the default.
+    /// absent view and counted (`mvsa_frames_unfit_total`); 1 turns the test off. The trainer's
+    /// `evaluate` scores with the default, its `score` with its flag of the same name.
     #[arg(long, default_value_t = HealthLimits::default().max_saturated_fraction)]
     pub max_saturated_fraction: f32,
     /// A frame whose RGB standard deviation (0..1 units) is below this is flat (a lens cap, a

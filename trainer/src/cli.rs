@@ -8,6 +8,7 @@ use burn::module::Module;
 use burn::tensor::Device;
 use clap::{Parser, Subcommand};
 use mvsa_domain::{Dataset, DomainSpec};
+use mvsa_model::health::HealthLimits;
 use mvsa_model::manifest::{TrainingInfo, Variant};
 
 use crate::data;
@@ -228,6 +229,18 @@ pub struct ScoreArgs {
     /// present experts equally (a diagnosis).
     #[arg(long, default_value = "softmax", value_parser = parse_gate_rule)]
     pub gate_rule: mvsa_model::decision::GateRule,
+    /// The view-health check's saturation test, as the fusion server's flag of the same name: a
+    /// frame with more than this fraction of its pixels clipped to white is an absent view; 1
+    /// turns the test off.
+    #[arg(long, default_value_t = HealthLimits::default().max_saturated_fraction,
+          value_parser = parse_unit_fraction)]
+    pub max_saturated_fraction: f32,
+    /// The view-health check's flatness test, as the fusion server's flag of the same name: a
+    /// frame whose RGB standard deviation (0..1 units) is below this is an absent view; 0 turns
+    /// the test off.
+    #[arg(long, default_value_t = HealthLimits::default().min_rgb_std,
+          value_parser = parse_unit_fraction)]
+    pub min_rgb_std: f32,
     /// Also write every scored sample's outcome here, one JSON line per condition and sample:
     /// `condition` (`clean` or `view:SPEC`), `episode`, `step`, the views `present` in the
     /// decision, the `truth` and `predicted` class of each head and its fused class
@@ -238,6 +251,14 @@ pub struct ScoreArgs {
 
 fn parse_gate_rule(s: &str) -> Result<mvsa_model::decision::GateRule, String> {
     s.parse()
+}
+
+fn parse_unit_fraction(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("{v} is not in 0..=1")),
+        Err(e) => Err(format!("{s:?} is not a number: {e}")),
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -804,7 +825,13 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         &meta.views,
         &kinds,
         meta.seed,
-        args.gate_rule,
+        &train::Scoring {
+            rule: args.gate_rule,
+            health: HealthLimits {
+                max_saturated_fraction: args.max_saturated_fraction,
+                min_rgb_std: args.min_rgb_std,
+            },
+        },
     )?;
     if let Some(path) = &args.samples {
         write_samples(path, &spec, &meta.views, &samples)
@@ -827,6 +854,10 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         "heads": heads,
         "episodes": ids,
         "gate_rule": args.gate_rule.to_string(),
+        "health": {
+            "max_saturated_fraction": args.max_saturated_fraction,
+            "min_rgb_std": args.min_rgb_std,
+        },
         "clean": clean,
         "robustness": robustness,
     }))
@@ -1124,6 +1155,47 @@ mod tests {
         );
         for bad in ["0", "-1", "x"] {
             assert!(parse(&["--bn-passes", bad]).is_err(), "{bad}");
+        }
+    }
+
+    /// `score`'s view-health limits default to the fusion server's and refuse a value outside
+    /// 0..=1.
+    #[test]
+    fn score_health_limits_default_to_the_servers_and_are_checked() {
+        let score = |extra: &[&str]| {
+            let mut args = vec![
+                "mvsa-trainer",
+                "score",
+                "--domain",
+                "onion_sorting",
+                "--checkpoint",
+                "ck",
+                "--data",
+                "d",
+            ];
+            args.extend_from_slice(extra);
+            Cli::try_parse_from(args).map(|c| match c.command {
+                Command::Score(s) => (s.max_saturated_fraction, s.min_rgb_std),
+                other => panic!("parsed as {other:?}"),
+            })
+        };
+        let d = HealthLimits::default();
+        assert_eq!(
+            score(&[]).unwrap(),
+            (d.max_saturated_fraction, d.min_rgb_std)
+        );
+        assert_eq!(
+            score(&["--max-saturated-fraction", "1", "--min-rgb-std", "0"]).unwrap(),
+            (1.0, 0.0)
+        );
+        for (bad, says) in [
+            ("--max-saturated-fraction=1.5", "1.5 is not in 0..=1"),
+            ("--max-saturated-fraction=x", "not a number"),
+            ("--min-rgb-std=-0.1", "-0.1 is not in 0..=1"),
+        ] {
+            let err = score(&[bad]).unwrap_err().to_string();
+            let flag = bad.split('=').next().unwrap();
+            assert!(err.contains(flag) && err.contains(says), "{bad}: {err}");
         }
     }
 

@@ -321,7 +321,7 @@ fn run_fold(
         &s.view_names,
         kinds,
         tc.seed,
-        mvsa_model::decision::GateRule::Softmax,
+        &train::Scoring::default(),
     )?;
     tracing::info!(variant = %variant, fold, action = clean.action, "scored");
     Ok(FoldResult {
@@ -360,12 +360,12 @@ pub(crate) fn study<N: AsRef<str>>(
     views: &[String],
     kinds: &[(N, Degrade)],
     seed: u64,
-    rule: mvsa_model::decision::GateRule,
+    scoring: &train::Scoring,
 ) -> Result<StudyScores, TrainError> {
     let degraded: Vec<(usize, Degrade)> = (0..views.len())
         .flat_map(|v| kinds.iter().map(move |(_, kind)| (v, *kind)))
         .collect();
-    let study = train::evaluate_study(net, cfg, data, episodes, &degraded, seed, rule)?;
+    let study = train::evaluate_study(net, cfg, data, episodes, &degraded, seed, scoring)?;
     let keys = study_keys(views, kinds);
     let samples = std::iter::once(("clean".to_string(), study.clean_samples))
         .chain(keys.iter().cloned().zip(study.degraded_samples))

@@ -1493,15 +1493,25 @@ fn score_chunks(len: usize, window: usize) -> impl Iterator<Item = (usize, usize
     })
 }
 
+/// How scoring turns the networks' outputs into decisions: the gate rule, and the view-health
+/// limits by which a frame counts as an absent view. The default is what exported models and
+/// the fusion server use (softmax, [`HealthLimits::default`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Scoring {
+    pub rule: GateRule,
+    pub health: HealthLimits,
+}
+
 /// Scoring's inputs for one chunk: every view's frames behind the samples, view `v` degraded by
-/// `degrade`, each frame judged by the view-health check as the fusion server judges it (unfit
-/// frames are absent views).
+/// `degrade`, each frame judged by the view-health check by `health` as the fusion server judges
+/// it (unfit frames are absent views).
 fn score_inputs(
     data: &Loaded,
     episode: usize,
     (first, samples): (usize, usize),
     window: usize,
     degrade: Option<(usize, Degrade, &mut Rng)>,
+    health: &HealthLimits,
 ) -> RunInputs {
     run_inputs(
         data,
@@ -1512,7 +1522,7 @@ fn score_inputs(
         &Device::default(),
         |_, _, present| present,
         degrade,
-        Some(&HealthLimits::default()),
+        Some(health),
     )
 }
 
@@ -1536,7 +1546,8 @@ pub fn evaluate(
 ) -> Result<Scores, TrainError> {
     let window = cfg.arch.window;
     let mut rng = Rng::new(seed);
-    let mut tally = Tally::new(cfg, GateRule::Softmax);
+    let scoring = Scoring::default();
+    let mut tally = Tally::new(cfg, scoring.rule);
     for &e in episodes {
         let ep = &data.episodes[e];
         for chunk in score_chunks(ep.len(), window) {
@@ -1546,6 +1557,7 @@ pub fn evaluate(
                 chunk,
                 window,
                 degrade.map(|(v, k)| (v, k, &mut rng)),
+                &scoring.health,
             );
             let out = forward_run(
                 net,
@@ -1585,29 +1597,36 @@ pub fn evaluate_study(
     episodes: &[usize],
     degraded: &[(usize, Degrade)],
     seed: u64,
-    rule: GateRule,
+    scoring: &Scoring,
 ) -> Result<Study, TrainError> {
     let window = cfg.arch.window;
     let views = cfg.views;
     if let Some(&(view, _)) = degraded.iter().find(|(v, _)| *v >= views) {
         return Err(TrainError::NoSuchView { view, views });
     }
-    let mut clean = Tally::new(cfg, rule);
+    let mut clean = Tally::new(cfg, scoring.rule);
     let mut each: Vec<(Tally, Rng)> = degraded
         .iter()
-        .map(|_| (Tally::new(cfg, rule), Rng::new(seed)))
+        .map(|_| (Tally::new(cfg, scoring.rule), Rng::new(seed)))
         .collect();
     for &e in episodes {
         let ep = &data.episodes[e];
         for chunk in score_chunks(ep.len(), window) {
-            let inputs = score_inputs(data, e, chunk, window, None);
+            let inputs = score_inputs(data, e, chunk, window, None, &scoring.health);
             let features: Vec<ViewFeatures> = (0..views)
                 .map(|n| view_features(net, n, inputs.frames[n].clone(), window))
                 .collect();
             let out = forward_from_views(net, features.clone(), mask_tensor(&inputs, views));
             clean.add(cfg, ep, chunk, out, &inputs.mask)?;
             for (&(v, kind), (tally, rng)) in degraded.iter().zip(&mut each) {
-                let inputs = score_inputs(data, e, chunk, window, Some((v, kind, rng)));
+                let inputs = score_inputs(
+                    data,
+                    e,
+                    chunk,
+                    window,
+                    Some((v, kind, rng)),
+                    &scoring.health,
+                );
                 let mut per_view = features.clone();
                 per_view[v] = view_features(net, v, inputs.frames[v].clone(), window);
                 let out = forward_from_views(net, per_view, mask_tensor(&inputs, views));
@@ -1984,8 +2003,8 @@ mod tests {
         for fusion in [Fusion::Gated, Fusion::Concat] {
             let cfg = net_config(fusion);
             let net = MvsaNet::new(&cfg, &device);
-            let study =
-                evaluate_study(&net, &cfg, &data, &[0], &degraded, 11, GateRule::Softmax).unwrap();
+            let study = evaluate_study(&net, &cfg, &data, &[0], &degraded, 11, &Scoring::default())
+                .unwrap();
             // Steps 4..45 have a full window; 10, 17, 24, 31 and 38 are unlabelled.
             assert_eq!(study.clean.samples, 36);
             assert_eq!(
@@ -2008,6 +2027,39 @@ mod tests {
         }
         let cfg = net_config(Fusion::Gated);
         let net = MvsaNet::new(&cfg, &device);
+        // Scoring's health limits are the caller's. A view lifted to 0.9 + 0.5 x is mostly
+        // clipped (x >= 0.16 on all of R, G and B), and on this data's brighter steps clipped
+        // everywhere, so flat too: absent in most samples at the default limits, present in
+        // more with the saturation test off, and in every one with both tests off.
+        let lifted = [(
+            1,
+            Degrade::Exposure {
+                offset: 0.9,
+                gain: 0.5,
+            },
+        )];
+        let with = |max_saturated_fraction, min_rgb_std| Scoring {
+            health: HealthLimits {
+                max_saturated_fraction,
+                min_rgb_std,
+            },
+            ..Scoring::default()
+        };
+        let defaults = HealthLimits::default();
+        let present = |scoring: &Scoring| {
+            let study = evaluate_study(&net, &cfg, &data, &[0], &lifted, 11, scoring).unwrap();
+            (
+                study.clean.views[1].present,
+                study.degraded[0].views[1].present,
+            )
+        };
+        let (clean, judged) = present(&Scoring::default());
+        let (_, saturation_off) = present(&with(1.0, defaults.min_rgb_std));
+        let (_, both_off) = present(&with(1.0, 0.0));
+        assert!(judged < clean / 2, "{judged} of {clean}");
+        assert!(saturation_off > judged, "{saturation_off} vs {judged}");
+        assert!(saturation_off < clean, "{saturation_off} of {clean}");
+        assert_eq!(both_off, clean);
         let err = evaluate_study(
             &net,
             &cfg,
@@ -2015,7 +2067,7 @@ mod tests {
             &[0],
             &[(3, Degrade::Dead)],
             11,
-            GateRule::Softmax,
+            &Scoring::default(),
         )
         .unwrap_err();
         assert!(

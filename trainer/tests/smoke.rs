@@ -171,6 +171,8 @@ fn train_evaluate_export_and_load() {
         detector: None,
         expert_class: mvsa_model::experts::DEFAULT_EXPERT_CLASS.into(),
         gate_rule: mvsa_model::decision::GateRule::Softmax,
+        max_saturated_fraction: mvsa_model::health::HealthLimits::default().max_saturated_fraction,
+        min_rgb_std: mvsa_model::health::HealthLimits::default().min_rgb_std,
         samples: None,
     };
     let scored = mvsa_trainer::cli::score(&score_args("onion_sorting")).unwrap();
@@ -213,6 +215,41 @@ fn train_evaluate_export_and_load() {
             "{view}"
         );
     }
+    // With the saturation test off (`--max-saturated-fraction 1`) the health check takes an
+    // overexposed view away only where it is flat too (blown out everywhere), and with the
+    // flatness test off as well (`--min-rgb-std 0`) never; the limits scored with are printed.
+    let overexposed = |max_saturated_fraction: f32, min_rgb_std: f32| {
+        mvsa_trainer::cli::score(&mvsa_trainer::cli::ScoreArgs {
+            degrade: vec![mvsa_trainer::cli::parse_degrade("overexpose").unwrap()],
+            max_saturated_fraction,
+            min_rgb_std,
+            ..score_args("onion_sorting")
+        })
+        .unwrap()
+    };
+    let saturation_off = overexposed(1.0, mvsa_model::health::HealthLimits::default().min_rgb_std);
+    let both_off = overexposed(1.0, 0.0);
+    assert_eq!(saturation_off["health"]["max_saturated_fraction"], 1.0);
+    assert_eq!(both_off["health"]["min_rgb_std"], 0.0);
+    assert_eq!(exposure["health"]["max_saturated_fraction"], 0.5);
+    let present = |scored: &serde_json::Value, key: &str, v: usize| {
+        scored["robustness"][key]["views"][v]["present"]
+            .as_u64()
+            .unwrap()
+    };
+    let (mut judged, mut kept) = (0, 0);
+    for (v, view) in ["front", "side", "top"].iter().enumerate() {
+        let key = format!("{view}:overexpose");
+        let clean = scored["clean"]["views"][v]["present"].as_u64().unwrap();
+        assert_eq!(present(&both_off, &key, v), clean, "{view}");
+        assert!(
+            present(&saturation_off, &key, v) >= present(&scored, &key, v),
+            "{view}"
+        );
+        judged += present(&scored, &key, v);
+        kept += present(&saturation_off, &key, v);
+    }
+    assert!(kept > judged, "{kept} vs {judged}");
     // `--gate-rule uniform` weighs the present experts equally and leaves their own accuracies
     // as they were: a third each clean, a half each beside a dead view.
     let samples_path = tmp.path().join("samples.jsonl");
