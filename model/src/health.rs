@@ -26,7 +26,7 @@ use crate::manifest::{Channel, Preprocessing};
 pub const SATURATED_LEVEL: f32 = 250.0 / 255.0;
 
 /// When a frame is unhealthy.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct HealthLimits {
     /// A frame with more than this fraction of its pixels clipped on all of R, G and B is
     /// saturated. 1 turns the test off.

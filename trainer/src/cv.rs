@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use mvsa_domain::{Dataset, DomainSpec};
+use mvsa_model::health::HealthLimits;
 use mvsa_model::manifest::Variant;
 use serde::{Deserialize, Serialize};
 
@@ -106,7 +107,19 @@ pub struct FoldSetup {
     /// recorded (those are reused with a warning).
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub dataset: String,
+    /// The view-health limits scoring judged each frame by ([`train::Scoring`]); `None` for
+    /// multi-expert domains, whose masked inputs are not judged. Absent in results written
+    /// before it was recorded (2026-12-22), which were scored at [`HEALTH_BEFORE_RECORDED`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub health: Option<HealthLimits>,
 }
+
+/// The view-health limits of every fold result written before [`FoldSetup::health`] was
+/// recorded: the defaults from the check's introduction (session 16) to 2026-12-22.
+pub const HEALTH_BEFORE_RECORDED: HealthLimits = HealthLimits {
+    max_saturated_fraction: 0.5,
+    min_rgb_std: 0.5 / 255.0,
+};
 
 /// What a dataset is, independent of where it lies: its generator and its size.
 pub fn dataset_identity(dataset: &Dataset) -> String {
@@ -127,24 +140,33 @@ pub fn dataset_identity(dataset: &Dataset) -> String {
 
 impl FoldSetup {
     /// Equal, except that a stored setup without a dataset matches any (results from before
-    /// it was recorded).
+    /// it was recorded), and one without health limits was scored at
+    /// [`HEALTH_BEFORE_RECORDED`] (single-expert domains; multi-expert ones are not judged).
     fn matches(&self, current: &FoldSetup) -> bool {
         self.train == current.train
             && self.depth_clip_m == current.depth_clip_m
             && self.masking == current.masking
             && (self.dataset.is_empty() || self.dataset == current.dataset)
+            && self.scored_health() == current.health
+    }
+
+    fn scored_health(&self) -> Option<HealthLimits> {
+        self.health
+            .or_else(|| self.masking.is_empty().then_some(HEALTH_BEFORE_RECORDED))
     }
 
     fn of(spec: &DomainSpec, cfg: &CvConfig, dataset: &Dataset) -> Self {
+        let masked = spec.n_experts() > 1;
         Self {
             dataset: dataset_identity(dataset),
             train: cfg.train.clone(),
             depth_clip_m: cfg.depth_clip_m,
-            masking: if spec.n_experts() > 1 {
+            masking: if masked {
                 cfg.masking.describe()
             } else {
                 String::new()
             },
+            health: (!masked).then_some(train::Scoring::default().health),
         }
     }
 }
@@ -1860,6 +1882,44 @@ pub fn markdown(report: &Report) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A stored fold result scored at other view-health limits than this run's is stale; one
+    /// written before the limits were recorded was scored at [`HEALTH_BEFORE_RECORDED`]; a
+    /// multi-expert domain's (not judged) records none.
+    #[test]
+    fn a_fold_result_scored_at_other_health_limits_is_stale() {
+        let current = FoldSetup {
+            train: TrainConfig::default(),
+            depth_clip_m: 4.0,
+            masking: String::new(),
+            dataset: "d".into(),
+            health: Some(HealthLimits {
+                max_saturated_fraction: 0.9,
+                ..HEALTH_BEFORE_RECORDED
+            }),
+        };
+        assert!(current.matches(&current));
+        let other = FoldSetup {
+            health: Some(HEALTH_BEFORE_RECORDED),
+            ..current.clone()
+        };
+        assert!(!other.matches(&current) && !current.matches(&other));
+        let text = serde_json::to_string(&other).unwrap();
+        assert!(text.contains("\"max_saturated_fraction\":0.5"), "{text}");
+        let mut value: serde_json::Value = serde_json::from_str(&text).unwrap();
+        value.as_object_mut().unwrap().remove("health");
+        let before: FoldSetup = serde_json::from_value(value).unwrap();
+        assert_eq!(before.health, None);
+        assert!(before.matches(&other));
+        assert!(!before.matches(&current));
+        let masked = FoldSetup {
+            masking: "the detector d".into(),
+            health: None,
+            ..current.clone()
+        };
+        assert!(masked.matches(&masked));
+        assert!(!serde_json::to_string(&masked).unwrap().contains("health"));
+    }
 
     /// The nice value is read past the command name, which may hold spaces and parentheses.
     #[test]

@@ -675,6 +675,31 @@ fn cross_validation_writes_a_resumable_report() {
     );
     assert!(err.contains("fold0.json"), "{err}");
 
+    // So does a result scored at other view-health limits than this run's (the defaults),
+    // and one written before the limits were recorded is read as scored at those of then.
+    let original = std::fs::read_to_string(&kept).unwrap();
+    let mut r: serde_json::Value = serde_json::from_str(&original).unwrap();
+    let limits = &mut r["setup"]["health"];
+    assert_eq!(
+        limits["max_saturated_fraction"],
+        mvsa_model::health::HealthLimits::default().max_saturated_fraction
+    );
+    limits["max_saturated_fraction"] = serde_json::json!(0.25);
+    std::fs::write(&kept, r.to_string()).unwrap();
+    let err = run(Cli::parse_from(args)).unwrap_err().to_string();
+    assert!(
+        err.contains("was computed with another configuration")
+            && err.contains("\"max_saturated_fraction\":0.25"),
+        "{err}"
+    );
+    r["setup"].as_object_mut().unwrap().remove("health");
+    std::fs::write(&kept, r.to_string()).unwrap();
+    let before = run(Cli::parse_from(args));
+    let scored_then =
+        mvsa_model::health::HealthLimits::default() == mvsa_trainer::cv::HEALTH_BEFORE_RECORDED;
+    assert_eq!(before.is_ok(), scored_then, "{before:?}");
+    std::fs::write(&kept, &original).unwrap();
+
     // So does a regenerated dataset, whose episodes keep their names (here one episode more).
     let data3 = tmp.path().join("data3");
     tiny_dataset(&data3, 3);
