@@ -1,6 +1,6 @@
 //! The view-health check: is a view's preprocessed frame worth giving to the networks at all?
 //!
-//! A camera that is blown out (most of the picture clipped to white) or that delivers a
+//! A camera that is blown out (nearly all the picture clipped to white) or that delivers a
 //! constant picture (a lens cap, a black or frozen grey sensor) carries next to nothing about
 //! the scene, yet the gating network can still give it weight. Measured on the onion-sorting
 //! cross-validation before this check existed: an overexposed front view cost MVSA-Net 5.5 /
@@ -37,11 +37,14 @@ pub struct HealthLimits {
 }
 
 impl Default for HealthLimits {
-    /// Half the picture clipped; a standard deviation of half a grey level. Clean simulated
-    /// frames are far from both (the trainer README has the measured distributions).
+    /// Nine tenths of the picture clipped; a standard deviation of half a grey level. Clean
+    /// simulated frames are far from both (the trainer README has the measured distributions).
+    /// The saturation limit was 0.5 until 2026-12-22; 0.9 was chosen on onion-sorting episodes
+    /// that no cross-validation fold trained or was tested on: today's networks decide better
+    /// with a mostly clipped frame than without it (`reports/experiments/onion-saturation-limit`).
     fn default() -> Self {
         Self {
-            max_saturated_fraction: 0.5,
+            max_saturated_fraction: 0.9,
             min_rgb_std: 0.5 / 255.0,
         }
     }
@@ -166,22 +169,29 @@ mod tests {
     }
 
     #[test]
-    fn a_frame_mostly_clipped_to_white_is_saturated_and_half_clipped_is_not() {
+    fn a_frame_clipped_past_the_limit_is_saturated_and_one_at_it_is_not() {
         let p = pre(false);
-        let limits = HealthLimits::default();
-        let mut frame = textured(&p);
-        whiten(&mut frame, &p, 10); // 10 of 20 pixels: exactly the limit, not above it
-        assert_eq!(assess(&frame, &p, &limits), None);
-        whiten(&mut frame, &p, 11);
-        let got = assess(&frame, &p, &limits);
-        assert_eq!(
-            got,
-            Some(Unhealthy::Saturated {
-                fraction: 11.0 / 20.0,
-                limit: 0.5
-            })
-        );
-        assert_eq!(got.map(|u| u.cause()), Some("saturated"));
+        for limit in [HealthLimits::default().max_saturated_fraction, 0.5] {
+            let limits = HealthLimits {
+                max_saturated_fraction: limit,
+                ..HealthLimits::default()
+            };
+            // Of 20 pixels, exactly the limit's share: not above it.
+            let at = (limit * 20.0).round() as usize;
+            let mut frame = textured(&p);
+            whiten(&mut frame, &p, at);
+            assert_eq!(assess(&frame, &p, &limits), None, "limit {limit}");
+            whiten(&mut frame, &p, at + 1);
+            let got = assess(&frame, &p, &limits);
+            assert_eq!(
+                got,
+                Some(Unhealthy::Saturated {
+                    fraction: (at + 1) as f32 / 20.0,
+                    limit
+                })
+            );
+            assert_eq!(got.map(|u| u.cause()), Some("saturated"));
+        }
     }
 
     #[test]

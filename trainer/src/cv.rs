@@ -423,8 +423,8 @@ pub fn folds(episodes: usize, folds: usize) -> Vec<Vec<usize>> {
 /// severities nearest the paper's own (its Table III against Table I: noise costs its front-view
 /// SA-Net 25 points on the mean, bad lighting 3.7; here sigma 0.5 costs a front-view SA-Net 22.9
 /// and `0.2 + 1.5x` 1.9, trainer README, "Scoring in one pass; the study's severities against the
-/// paper's"). `overexpose` is much harsher: the view-health check judges most such frames unfit,
-/// so the view is mostly absent.
+/// paper's"). `overexpose` is much harsher: it clips most of a view's pixels to white (the front
+/// view's about two thirds, under the view-health check's limit since 2026-12-22).
 pub(crate) const DEGRADATIONS: [(&str, Degrade); 5] = [
     ("noise", Degrade::Noise { sigma: 0.1 }),
     ("strong_noise", Degrade::Noise { sigma: 0.5 }),
@@ -1091,8 +1091,8 @@ pub fn aggregate(
          all input channels (inputs in [0, 1]); strong_noise: sigma 0.5 (it costs a front-view \
          SA-Net here about what the paper's noise costs its own, 23 points on the mean of the \
          heads against 25); \
-         overexpose: min(1, 0.4 + 2x) on RGB, harsh enough that the view-health check takes most \
-         such frames away; bad_lighting: min(1, 0.2 + 1.5x) on RGB (near the paper's bad \
+         overexpose: min(1, 0.4 + 2x) on RGB, which clips most of a view's pixels to white; \
+         bad_lighting: min(1, 0.2 + 1.5x) on RGB (near the paper's bad \
          lighting, which costs its front-view SA-Net 3.7 points on the mean); dead: the view is \
          absent."
             .to_owned(),
@@ -1101,10 +1101,15 @@ pub fn aggregate(
              expert, so a view's frame is not judged."
                 .to_owned()
         } else {
-            "A frame the view-health check (mvsa_model::health) judges unfit, more than half its \
-             pixels clipped to white on R, G and B or its RGB flat, is an absent view in scoring \
-             (after the degradation), as in the fusion server; training keeps its degraded frames."
-                .to_owned()
+            let limits = train::Scoring::default().health;
+            format!(
+                "A frame the view-health check (mvsa_model::health) judges unfit, more than {:.0} % \
+                 of its pixels clipped to white on R, G and B or its RGB flat (standard deviation \
+                 under {:.5}), is an absent view in scoring (after the degradation), as in the \
+                 fusion server; training keeps its degraded frames.",
+                100.0 * limits.max_saturated_fraction,
+                limits.min_rgb_std
+            )
         },
         "Not implemented: the paper's two-stream VGG-Net action baseline (Tables I and II). It \
          needs optical-flow input and a VGG-16 per stream; neither a flow pipeline nor a VGG-sized \

@@ -215,9 +215,10 @@ fn train_evaluate_export_and_load() {
             "{view}"
         );
     }
-    // With the saturation test off (`--max-saturated-fraction 1`) the health check takes an
-    // overexposed view away only where it is flat too (blown out everywhere), and with the
-    // flatness test off as well (`--min-rgb-std 0`) never; the limits scored with are printed.
+    // Scored at half (`--max-saturated-fraction 0.5`) the health check takes overexposed views
+    // away; with the saturation test off (1) only where they are flat too (blown out
+    // everywhere), and with the flatness test off as well (`--min-rgb-std 0`) never; the limits
+    // scored with are printed, the defaults when none is given.
     let overexposed = |max_saturated_fraction: f32, min_rgb_std: f32| {
         mvsa_trainer::cli::score(&mvsa_trainer::cli::ScoreArgs {
             degrade: vec![mvsa_trainer::cli::parse_degrade("overexpose").unwrap()],
@@ -227,11 +228,17 @@ fn train_evaluate_export_and_load() {
         })
         .unwrap()
     };
-    let saturation_off = overexposed(1.0, mvsa_model::health::HealthLimits::default().min_rgb_std);
+    let defaults = mvsa_model::health::HealthLimits::default();
+    let half = overexposed(0.5, defaults.min_rgb_std);
+    let saturation_off = overexposed(1.0, defaults.min_rgb_std);
     let both_off = overexposed(1.0, 0.0);
+    assert_eq!(half["health"]["max_saturated_fraction"], 0.5);
     assert_eq!(saturation_off["health"]["max_saturated_fraction"], 1.0);
     assert_eq!(both_off["health"]["min_rgb_std"], 0.0);
-    assert_eq!(exposure["health"]["max_saturated_fraction"], 0.5);
+    assert_eq!(
+        exposure["health"]["max_saturated_fraction"],
+        defaults.max_saturated_fraction
+    );
     let present = |scored: &serde_json::Value, key: &str, v: usize| {
         scored["robustness"][key]["views"][v]["present"]
             .as_u64()
@@ -243,10 +250,10 @@ fn train_evaluate_export_and_load() {
         let clean = scored["clean"]["views"][v]["present"].as_u64().unwrap();
         assert_eq!(present(&both_off, &key, v), clean, "{view}");
         assert!(
-            present(&saturation_off, &key, v) >= present(&scored, &key, v),
+            present(&saturation_off, &key, v) >= present(&half, &key, v),
             "{view}"
         );
-        judged += present(&scored, &key, v);
+        judged += present(&half, &key, v);
         kept += present(&saturation_off, &key, v);
     }
     assert!(kept > judged, "{kept} vs {judged}");
@@ -963,10 +970,11 @@ fn concurrent_trainings_draw_the_weights_of_their_own_seed() {
 
 /// The view-health check's limits against the simulator's frames as the robustness study sees
 /// them (the dataset recipe's cameras and sensor noise, the spec's input): clean and noisy
-/// frames are all healthy (far from both limits), and the study's overexposure makes most of the
-/// front view's frames unfit. Prints the distributions the trainer README quotes.
+/// frames are all healthy (far from both limits), and the study's overexposure clips most of the
+/// front view's pixels, past the limit of before 2026-12-22 (half) but under today's, so every
+/// frame stays in. Prints the distributions the trainer README quotes.
 #[test]
-fn the_view_health_check_keeps_clean_and_noisy_frames_and_drops_overexposed_ones() {
+fn the_view_health_check_keeps_clean_noisy_and_overexposed_frames() {
     use mvsa_model::health::{self, HealthLimits};
     let tmp = tempfile::tempdir().unwrap();
     let spec = recipe_episode("onion_sorting", 0, tmp.path());
@@ -1031,13 +1039,17 @@ fn the_view_health_check_keeps_clean_and_noisy_frames_and_drops_overexposed_ones
             );
             match name {
                 // The study's overexposure, min(1, 0.4 + 2x), clips about two thirds of the
-                // front view's pixels, a third of the side's and under half of the top's.
-                "overexpose" if view == "front" => assert!(
-                    unfit * 2 >= stats.len(),
-                    "{view} {name}: only {unfit} of {} unfit",
-                    stats.len()
-                ),
-                "overexpose" => {}
+                // front view's pixels, a third of the side's and under half of the top's: the
+                // limit of before (half) took most front frames away, today's none.
+                // The top view sees bright parts of the scene that it blows out entirely: those
+                // frames still go.
+                "overexpose" if view == "top" => assert!(unfit > 0 && sat.1 > 0.99, "{sat:?}"),
+                "overexpose" => {
+                    assert_eq!(unfit, 0, "{view} {name}: {sat:?}");
+                    if view == "front" {
+                        assert!(q(0.5) > 0.5, "{view} {name}: median {}", q(0.5));
+                    }
+                }
                 // Clean and noisy frames: nowhere near either limit.
                 _ => {
                     assert_eq!(unfit, 0, "{view} {name}");

@@ -71,6 +71,28 @@ def mean(xs):
     return sum(xs) / len(xs)
 
 
+def validation_drops(d, limit):
+    """Descriptive, not a choice: each model's drops on the validation episodes at `limit`."""
+    print(f"\nValidation episodes at {limit}: each model's change from clean (onion_loc / eef_loc / status / "
+          "action, points), 2980 samples a model")
+    runs = [load(d / f"valid_{k}_{limit}.json") for k in FOLDS]
+    keys = sorted(runs[0]["robustness"])
+    print("| model | clean | " + " | ".join(keys) + " |")
+    print("| --- " * (len(keys) + 2) + "|")
+    fmt = lambda xs: " / ".join(f"{x:+.2f}" for x in xs)
+    means = {key: [] for key in keys}
+    for k, r in zip(FOLDS, runs):
+        clean = [100 * a for a in accuracies(r["clean"])]
+        cells = []
+        for key in keys:
+            drop = [100 * a - c for c, a in zip(clean, accuracies(r["robustness"][key]))]
+            means[key].append(drop)
+            cells.append(fmt(drop))
+        print(f"| {k} | " + " / ".join(f"{c:.2f}" for c in clean) + " | " + " | ".join(cells) + " |")
+    print("| mean | | " + " | ".join(fmt([mean(col) for col in zip(*means[key])]) for key in keys)
+          + " |")
+
+
 def checks(d, limit):
     runs = [load(d / (f"test_{k}.json" if limit == "0.5" else f"test_{k}_{limit}.json"))
             for k in FOLDS]
@@ -98,6 +120,9 @@ def main():
     d = pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else ".")
     reproduced(d)
     chosen = choose(d)
+    validation_drops(d, "0.5")
+    if chosen != "0.5":
+        validation_drops(d, chosen)
     checks(d, "0.5")
     if chosen != "0.5":
         if all((d / f"test_{k}_{chosen}.json").exists() for k in FOLDS):
