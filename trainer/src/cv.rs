@@ -37,11 +37,13 @@ pub enum CvError {
     #[error("cannot read or write a result: {reason}: {}", .path.display())]
     Io { path: PathBuf, reason: String },
     #[error(
-        "{} was computed with another configuration ({stored}), this run's is {current}; delete it (or the whole results directory) to recompute it",
+        "{} was computed with another configuration (it differs in {differs}: {stored}), this run's is {current}; delete it (or the whole results directory) to recompute it",
         .path.display()
     )]
     Stale {
         path: PathBuf,
+        /// The setup's fields that differ, e.g. `health`.
+        differs: String,
         stored: String,
         current: String,
     },
@@ -143,11 +145,24 @@ impl FoldSetup {
     /// it was recorded), and one without health limits was scored at
     /// [`HEALTH_BEFORE_RECORDED`] (single-expert domains; multi-expert ones are not judged).
     fn matches(&self, current: &FoldSetup) -> bool {
-        self.train == current.train
-            && self.depth_clip_m == current.depth_clip_m
-            && self.masking == current.masking
-            && (self.dataset.is_empty() || self.dataset == current.dataset)
-            && self.scored_health() == current.health
+        self.differences(current).is_empty()
+    }
+
+    /// The names of the fields in which `self` does not match `current`.
+    fn differences(&self, current: &FoldSetup) -> Vec<&'static str> {
+        [
+            ("train", self.train != current.train),
+            ("depth_clip_m", self.depth_clip_m != current.depth_clip_m),
+            ("masking", self.masking != current.masking),
+            (
+                "dataset",
+                !self.dataset.is_empty() && self.dataset != current.dataset,
+            ),
+            ("health", self.scored_health() != current.health),
+        ]
+        .into_iter()
+        .filter_map(|(name, differs)| differs.then_some(name))
+        .collect()
     }
 
     fn scored_health(&self) -> Option<HealthLimits> {
@@ -484,6 +499,7 @@ pub fn run(
                         Some(stored) if !stored.matches(&current) => {
                             return Err(CvError::Stale {
                                 path,
+                                differs: stored.differences(&current).join(", "),
                                 stored: serde_json::to_string(stored).unwrap_or_default(),
                                 current: serde_json::to_string(&current).unwrap_or_default(),
                             });
@@ -1909,6 +1925,16 @@ mod tests {
             ..current.clone()
         };
         assert!(!other.matches(&current) && !current.matches(&other));
+        assert_eq!(other.differences(&current), ["health"]);
+        let elsewhere = FoldSetup {
+            dataset: "e".into(),
+            depth_clip_m: 3.0,
+            ..other.clone()
+        };
+        assert_eq!(
+            elsewhere.differences(&current),
+            ["depth_clip_m", "dataset", "health"]
+        );
         let text = serde_json::to_string(&other).unwrap();
         assert!(text.contains("\"max_saturated_fraction\":0.5"), "{text}");
         let mut value: serde_json::Value = serde_json::from_str(&text).unwrap();

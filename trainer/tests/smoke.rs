@@ -695,7 +695,7 @@ fn cross_validation_writes_a_resumable_report() {
     std::fs::write(&kept, r.to_string()).unwrap();
     let err = run(Cli::parse_from(args)).unwrap_err().to_string();
     assert!(
-        err.contains("was computed with another configuration")
+        err.contains("was computed with another configuration (it differs in health: ")
             && err.contains("\"max_saturated_fraction\":0.25"),
         "{err}"
     );
