@@ -1158,27 +1158,31 @@ mod tests {
         }
     }
 
+    /// `mvsa-trainer score` with its required flags and `extra`.
+    fn parse_score(extra: &[&str]) -> Result<ScoreArgs, clap::Error> {
+        let mut args = vec![
+            "mvsa-trainer",
+            "score",
+            "--domain",
+            "onion_sorting",
+            "--checkpoint",
+            "ck",
+            "--data",
+            "d",
+        ];
+        args.extend_from_slice(extra);
+        Cli::try_parse_from(args).map(|c| match c.command {
+            Command::Score(s) => s,
+            other => panic!("parsed as {other:?}"),
+        })
+    }
+
     /// `score`'s view-health limits default to the fusion server's and refuse a value outside
     /// 0..=1.
     #[test]
     fn score_health_limits_default_to_the_servers_and_are_checked() {
-        let score = |extra: &[&str]| {
-            let mut args = vec![
-                "mvsa-trainer",
-                "score",
-                "--domain",
-                "onion_sorting",
-                "--checkpoint",
-                "ck",
-                "--data",
-                "d",
-            ];
-            args.extend_from_slice(extra);
-            Cli::try_parse_from(args).map(|c| match c.command {
-                Command::Score(s) => (s.max_saturated_fraction, s.min_rgb_std),
-                other => panic!("parsed as {other:?}"),
-            })
-        };
+        let score =
+            |extra: &[&str]| parse_score(extra).map(|s| (s.max_saturated_fraction, s.min_rgb_std));
         let d = HealthLimits::default();
         assert_eq!(
             score(&[]).unwrap(),
@@ -1203,23 +1207,7 @@ mod tests {
     /// saying what it expected.
     #[test]
     fn score_degradations_parse_with_their_parameters() {
-        let score = |extra: &[&str]| {
-            let mut args = vec![
-                "mvsa-trainer",
-                "score",
-                "--domain",
-                "onion_sorting",
-                "--checkpoint",
-                "ck",
-                "--data",
-                "d",
-            ];
-            args.extend_from_slice(extra);
-            Cli::try_parse_from(args).map(|c| match c.command {
-                Command::Score(s) => s.degrade,
-                other => panic!("parsed as {other:?}"),
-            })
-        };
+        let score = |extra: &[&str]| parse_score(extra).map(|s| s.degrade);
         assert_eq!(score(&[]).unwrap(), Vec::new());
         let given = score(&[
             "--degrade",
