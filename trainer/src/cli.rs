@@ -813,6 +813,10 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
     } else {
         args.degrade.clone()
     };
+    let health = HealthLimits {
+        max_saturated_fraction: args.max_saturated_fraction,
+        min_rgb_std: args.min_rgb_std,
+    };
     let crate::cv::StudyScores {
         clean,
         robustness,
@@ -827,10 +831,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         meta.seed,
         &train::Scoring {
             rule: args.gate_rule,
-            health: HealthLimits {
-                max_saturated_fraction: args.max_saturated_fraction,
-                min_rgb_std: args.min_rgb_std,
-            },
+            health,
         },
     )?;
     if let Some(path) = &args.samples {
@@ -854,10 +855,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
         "heads": heads,
         "episodes": ids,
         "gate_rule": args.gate_rule.to_string(),
-        "health": {
-            "max_saturated_fraction": args.max_saturated_fraction,
-            "min_rgb_std": args.min_rgb_std,
-        },
+        "health": health,
         "clean": clean,
         "robustness": robustness,
     }))
