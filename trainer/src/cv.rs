@@ -252,6 +252,11 @@ pub struct Report {
     /// run, or by a run whose entry is gone).
     #[serde(default)]
     pub stored_unattributed: usize,
+    /// Of the stored fold results counted in `stored_by_run` and `stored_unattributed`, those of
+    /// variants a partial report leaves out: the runs computed them too, so the accounting of
+    /// what was recomputed counts every variant in `results/`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub stored_elsewhere: usize,
     /// Labels-only reference: the training folds' majority class per head.
     #[serde(default)]
     pub reference: Option<Row>,
@@ -667,15 +672,16 @@ pub fn run(
     let mut report = aggregate(spec, cfg, &results, seconds);
     report.wall_seconds = runs.iter().fold(0.0, |acc, r| acc + r.seconds);
     report.stored_by_run = vec![0; runs.len()];
-    for r in cfg
+    let elsewhere = runs_of_other_variants(out, &cfg.variants);
+    report.stored_elsewhere = elsewhere.len();
+    let reported = cfg
         .variants
         .iter()
         .filter_map(|v| results.get(&v.to_string()))
         .flatten()
-    {
-        let k = r
-            .run
-            .and_then(|id| runs.iter().position(|l| l.id != 0 && l.id == id));
+        .map(|r| r.run);
+    for run in reported.chain(elsewhere) {
+        let k = run.and_then(|id| runs.iter().position(|l| l.id != 0 && l.id == id));
         match k.and_then(|k| report.stored_by_run.get_mut(k)) {
             Some(n) => *n += 1,
             None => report.stored_unattributed += 1,
@@ -1017,6 +1023,54 @@ fn unseen(spec: &DomainSpec, dataset: &Dataset, window: usize) -> Option<f64> {
     (total > 0).then(|| 100.0 * none as f64 / total as f64)
 }
 
+/// The run each stored fold result of a variant not in `reported` names (`None`: it names
+/// none, or it cannot be read, which is logged). A partial report's runs computed those too.
+fn runs_of_other_variants(out: &Path, reported: &[Variant]) -> Vec<Option<u64>> {
+    #[derive(Deserialize)]
+    struct RunOf {
+        #[serde(default)]
+        run: Option<u64>,
+    }
+    let reported: Vec<PathBuf> = reported.iter().map(|v| result_dir(out, v)).collect();
+    let Ok(dirs) = std::fs::read_dir(out.join("results")) else {
+        return Vec::new();
+    };
+    let mut paths: Vec<PathBuf> = dirs
+        .flatten()
+        .map(|d| d.path())
+        .filter(|d| d.is_dir() && !reported.contains(d))
+        .filter_map(|d| std::fs::read_dir(d).ok())
+        .flatten()
+        .flatten()
+        .map(|f| f.path())
+        .filter(|f| {
+            f.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("fold") && n.ends_with(".json"))
+        })
+        .collect();
+    paths.sort();
+    paths
+        .iter()
+        .map(|path| {
+            let run = std::fs::read_to_string(path)
+                .map_err(|e| e.to_string())
+                .and_then(|t| serde_json::from_str::<RunOf>(&t).map_err(|e| e.to_string()));
+            match run {
+                Ok(r) => r.run,
+                Err(e) => {
+                    tracing::warn!(path = %path.display(), error = %e, "stored fold result not read for the run accounting");
+                    None
+                }
+            }
+        })
+        .collect()
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
 fn result_dir(out: &Path, variant: &Variant) -> PathBuf {
     out.join("results")
         .join(variant.to_string().replace(':', "_"))
@@ -1207,6 +1261,7 @@ pub fn aggregate(
         runs: Vec::new(),
         stored_by_run: Vec::new(),
         stored_unattributed: 0,
+        stored_elsewhere: 0,
         reference: None,
         unseen_percent: None,
         masking: None,
@@ -1610,6 +1665,12 @@ fn run_accounting(report: &Report) -> String {
             } else {
                 "s name"
             },
+        ));
+    }
+    if report.stored_elsewhere > 0 {
+        s.push_str(&format!(
+            " The stored results counted include {} of variants this report leaves out.",
+            report.stored_elsewhere
         ));
     }
     let computed: usize = report.runs.iter().map(|r| r.folds_computed).sum();

@@ -628,6 +628,21 @@ fn cross_validation_writes_a_resumable_report() {
     ] {
         assert!(md.contains(needle), "{needle:?} not in {md}");
     }
+    // A partial report of fewer variants than `results/` holds still accounts for every stored
+    // result: no_gating's were the runs' work too, so none of them counts as recomputed.
+    let mut mvsa_only = args.to_vec();
+    let variants = mvsa_only.iter().position(|a| *a == "--variants").unwrap();
+    mvsa_only[variants + 1] = "mvsa";
+    run(Cli::parse_from(mvsa_only)).unwrap();
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for needle in [
+        ", 4 computed, 3 stored; 2 ",
+        ", 1 computed, 1 stored.",
+        "The stored results counted include 2 of variants this report leaves out.",
+        "At least 1 of the fold results the runs computed were recomputed by a later run",
+    ] {
+        assert!(md.contains(needle), "{needle:?} not in {md}");
+    }
 
     // A run stopped before its end leaves its entry marked in progress (cv::log_run, unit
     // test the_run_log_is_kept_up_to_date_fold_by_fold); the report says so.
