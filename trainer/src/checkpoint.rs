@@ -46,9 +46,18 @@ pub struct CheckpointMeta {
     pub train: Option<TrainConfig>,
 }
 
-/// The two files of the checkpoint at `path`: `<path>.bpk` (weights) and `<path>.json`.
+/// The two files of the checkpoint at `path`: `<path>.bpk` (weights) and `<path>.json`. The
+/// suffixes are appended to the whole name, so `fold_0.3` and `fold_0.5` are two checkpoints;
+/// a path naming either half (`ck.bpk`, `ck.json`) stands for the checkpoint `ck`.
 pub(crate) fn paths(path: &Path) -> (PathBuf, PathBuf) {
-    (path.with_extension("bpk"), path.with_extension("json"))
+    let stem = match path.extension().and_then(|e| e.to_str()) {
+        Some("bpk" | "json") => path.with_extension(""),
+        _ => path.to_owned(),
+    };
+    (
+        crate::with_suffix(&stem, ".bpk"),
+        crate::with_suffix(&stem, ".json"),
+    )
 }
 
 /// Writes `net` and `meta` to `<path>.bpk` and `<path>.json`.
@@ -91,4 +100,29 @@ pub fn load(path: &Path) -> Result<(MvsaNet, CheckpointMeta), CheckpointError> {
         });
     }
     Ok((net, meta))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The suffixes are appended, so names that differ after a dot stay two checkpoints; a
+    /// path naming either half stands for the pair.
+    #[test]
+    fn checkpoint_files_keep_the_whole_name() {
+        let pair = |p: &str| {
+            let (w, j) = paths(Path::new(p));
+            (
+                w.to_str().unwrap().to_owned(),
+                j.to_str().unwrap().to_owned(),
+            )
+        };
+        let both = |stem: &str| (format!("{stem}.bpk"), format!("{stem}.json"));
+        assert_eq!(pair("runs/ck"), both("runs/ck"));
+        assert_eq!(pair("runs/fold_0.3"), both("runs/fold_0.3"));
+        assert_eq!(pair("runs/fold_0.5"), both("runs/fold_0.5"));
+        assert_eq!(pair("runs/ck.bpk"), both("runs/ck"));
+        assert_eq!(pair("runs/ck.json"), both("runs/ck"));
+        assert_eq!(pair("runs/v1.2/ck"), both("runs/v1.2/ck"));
+    }
 }

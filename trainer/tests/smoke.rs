@@ -87,7 +87,8 @@ fn train_evaluate_export_and_load() {
     let data_dir = tmp.path().join("data");
     let spec = tiny_dataset(&data_dir, 3);
     let out = tmp.path().join("model");
-    let ckpt = tmp.path().join("ckpt/mvsa");
+    // A dot in the name is part of it: the files are `mvsa_0.3.bpk` and `mvsa_0.3.json`.
+    let ckpt = tmp.path().join("ckpt/mvsa_0.3");
     let args = [
         "mvsa-trainer",
         "train",
@@ -110,6 +111,12 @@ fn train_evaluate_export_and_load() {
         "--quiet",
     ];
     run(Cli::parse_from(args)).unwrap();
+    let mut written: Vec<String> = std::fs::read_dir(tmp.path().join("ckpt"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    written.sort();
+    assert_eq!(written, ["mvsa_0.3.bpk", "mvsa_0.3.json"]);
 
     let model = ModelDir::open_for(&out, &spec).unwrap();
     let m = &model.manifest;
