@@ -723,7 +723,9 @@ fn write_samples(
         .map(|v| (v.name.as_str(), v.classes.as_slice()))
         .chain(std::iter::once(("action", spec.action.classes.as_slice())))
         .collect();
-    let tmp = path.with_extension("jsonl.partial");
+    // The whole name and a suffix: two runs writing `s_0.3.jsonl` and `s_0.5.jsonl` at once
+    // must not share a temporary file.
+    let tmp = crate::with_suffix(path, ".partial");
     let mut out = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
     for (condition, outcomes) in samples {
         for o in outcomes {
