@@ -83,11 +83,13 @@ pub struct Args {
     /// A frame with more than this fraction of its pixels clipped to white is treated as an
     /// absent view and counted (`mvsa_frames_unfit_total`); 1 turns the test off. The trainer's
     /// `evaluate` scores with the default, its `score` with its flag of the same name.
-    #[arg(long, default_value_t = HealthLimits::default().max_saturated_fraction)]
+    #[arg(long, default_value_t = HealthLimits::default().max_saturated_fraction,
+          value_parser = mvsa_model::health::parse_limit)]
     pub max_saturated_fraction: f32,
     /// A frame whose RGB standard deviation (0..1 units) is below this is flat (a lens cap, a
     /// black or frozen sensor) and treated as an absent view; 0 turns the test off.
-    #[arg(long, default_value_t = HealthLimits::default().min_rgb_std)]
+    #[arg(long, default_value_t = HealthLimits::default().min_rgb_std,
+          value_parser = mvsa_model::health::parse_limit)]
     pub min_rgb_std: f32,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
@@ -168,18 +170,6 @@ impl Args {
             }
             config.retention.max_bytes = Some(mib.saturating_mul(1 << 20));
         }
-        if !(0.0..=1.0).contains(&self.max_saturated_fraction) {
-            return Err(anyhow!(
-                "--max-saturated-fraction must be in 0..=1, got {}",
-                self.max_saturated_fraction
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.min_rgb_std) {
-            return Err(anyhow!(
-                "--min-rgb-std must be in 0..=1 (rgb values are scaled to 0..1), got {}",
-                self.min_rgb_std
-            ));
-        }
         config.health = HealthLimits {
             max_saturated_fraction: self.max_saturated_fraction,
             min_rgb_std: self.min_rgb_std,
@@ -253,6 +243,31 @@ mod tests {
             let err = parse(bad).unwrap_err().to_string();
             let flag = bad[0].split('=').next().unwrap_or_default();
             assert!(err.contains(flag), "{bad:?}: {err}");
+        }
+    }
+
+    /// The view-health flags default to the library's limits and refuse, at parsing, a value
+    /// outside 0..=1 with the trainer's words (one parser, `health::parse_limit`).
+    #[test]
+    fn health_flags_set_the_limits_and_bad_values_are_refused() {
+        assert_eq!(parse(&[]).unwrap().health, HealthLimits::default());
+        let config = parse(&["--max-saturated-fraction", "1", "--min-rgb-std", "0"]).unwrap();
+        assert_eq!(
+            config.health,
+            HealthLimits {
+                max_saturated_fraction: 1.0,
+                min_rgb_std: 0.0,
+            }
+        );
+        for (bad, says) in [
+            ("--max-saturated-fraction=1.5", "1.5 is not in 0..=1"),
+            ("--max-saturated-fraction=NaN", "NaN is not in 0..=1"),
+            ("--min-rgb-std=-0.1", "-0.1 is not in 0..=1"),
+            ("--min-rgb-std=x", "not a number"),
+        ] {
+            let err = parse(&[bad]).unwrap_err().to_string();
+            let flag = bad.split('=').next().unwrap();
+            assert!(err.contains(flag) && err.contains(says), "{bad}: {err}");
         }
     }
 }

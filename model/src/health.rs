@@ -50,6 +50,18 @@ impl Default for HealthLimits {
     }
 }
 
+/// Reads one of the limits from a command line: both are in 0..=1 (a fraction of the pixels,
+/// a standard deviation of values scaled to 0..1). The value parser of the fusion server's and
+/// the trainer's `--max-saturated-fraction` and `--min-rgb-std`, so both refuse the same values
+/// with the same words.
+pub fn parse_limit(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("{v} is not in 0..=1")),
+        Err(e) => Err(format!("{s:?} is not a number: {e}")),
+    }
+}
+
 /// Why a frame was judged unfit.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum Unhealthy {

@@ -233,13 +233,13 @@ pub struct ScoreArgs {
     /// frame with more than this fraction of its pixels clipped to white is an absent view; 1
     /// turns the test off.
     #[arg(long, default_value_t = HealthLimits::default().max_saturated_fraction,
-          value_parser = parse_unit_fraction)]
+          value_parser = mvsa_model::health::parse_limit)]
     pub max_saturated_fraction: f32,
     /// The view-health check's flatness test, as the fusion server's flag of the same name: a
     /// frame whose RGB standard deviation (0..1 units) is below this is an absent view; 0 turns
     /// the test off.
     #[arg(long, default_value_t = HealthLimits::default().min_rgb_std,
-          value_parser = parse_unit_fraction)]
+          value_parser = mvsa_model::health::parse_limit)]
     pub min_rgb_std: f32,
     /// Also write every scored sample's outcome here, one JSON line per condition and sample:
     /// `condition` (`clean` or `view:SPEC`), `episode`, `step`, the views `present` in the
@@ -251,14 +251,6 @@ pub struct ScoreArgs {
 
 fn parse_gate_rule(s: &str) -> Result<mvsa_model::decision::GateRule, String> {
     s.parse()
-}
-
-fn parse_unit_fraction(s: &str) -> Result<f32, String> {
-    match s.parse::<f32>() {
-        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
-        Ok(v) => Err(format!("{v} is not in 0..=1")),
-        Err(e) => Err(format!("{s:?} is not a number: {e}")),
-    }
 }
 
 #[derive(Debug, clap::Args)]
