@@ -398,7 +398,8 @@ fn train_evaluate_export_and_load() {
         }
     }
 
-    // `export` from the checkpoint reproduces the very same graphs.
+    // `export` from the checkpoint, in this process, computes what the graphs train wrote compute
+    // (the bytes differ: `a_checkpoint_exported_by_another_process_gives_the_same_bytes`).
     let again = tmp.path().join("model2");
     run(Cli::parse_from([
         "mvsa-trainer",
@@ -1123,4 +1124,73 @@ fn stdout_redirected_into_the_checkpoint_is_refused() {
             "{command}: {err}"
         );
     }
+}
+
+/// A checkpoint exported by another process gives the very bytes `train` exported, so a model
+/// retrained by its command has the same graph sha256s and model id. (burn-onnx numbers a
+/// graph's tensors with a counter of its process: a second export within one process names
+/// them differently, and `train_evaluate_export_and_load` checks what that one computes.)
+#[test]
+fn a_checkpoint_exported_by_another_process_gives_the_same_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let spec = tiny_dataset(&data, 3);
+    let (ckpt, trained, exported) = (
+        tmp.path().join("ck"),
+        tmp.path().join("trained"),
+        tmp.path().join("exported"),
+    );
+    let trainer = |args: &[&std::ffi::OsStr]| {
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_mvsa-trainer"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            output.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+    };
+    let os = |s: &'static str| std::ffi::OsStr::new(s);
+    trainer(&[
+        os("train"),
+        os("--domain"),
+        os("onion_sorting"),
+        os("--data"),
+        data.as_os_str(),
+        os("--out"),
+        trained.as_os_str(),
+        os("--steps"),
+        os("1"),
+        os("--samples-per-run"),
+        os("2"),
+        os("--holdout-every"),
+        os("3"),
+        os("--checkpoint"),
+        ckpt.as_os_str(),
+        os("--quiet"),
+    ]);
+    trainer(&[
+        os("export"),
+        os("--domain"),
+        os("onion_sorting"),
+        os("--checkpoint"),
+        ckpt.as_os_str(),
+        os("--out"),
+        exported.as_os_str(),
+    ]);
+    let a = ModelDir::open_for(&trained, &spec).unwrap();
+    let b = ModelDir::open_for(&exported, &spec).unwrap();
+    assert_eq!(a.manifest.graphs.len(), 3);
+    for entry in &a.manifest.graphs {
+        let role = entry.role;
+        assert_eq!(
+            b.manifest.graph(role).unwrap().sha256,
+            entry.sha256,
+            "{role}"
+        );
+        let bytes = |dir: &ModelDir| std::fs::read(dir.graph_path(role).unwrap()).unwrap();
+        assert!(bytes(&a) == bytes(&b), "{role} graph");
+    }
+    assert_eq!(b.manifest.model_id, a.manifest.model_id);
 }
