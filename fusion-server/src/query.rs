@@ -296,6 +296,61 @@ mod tests {
         }
     }
 
+    /// One parameter as a client might write it, well or badly.
+    fn parameter() -> impl proptest::strategy::Strategy<Value = String> {
+        use proptest::prelude::*;
+        let name = prop_oneof![
+            Just("since".to_owned()),
+            Just("until".to_owned()),
+            Just("limit".to_owned()),
+            Just("format".to_owned()),
+            Just("_x".to_owned()),
+            "[a-z_]{0,6}",
+        ];
+        let value = prop_oneof![
+            any::<u64>().prop_map(|n| n.to_string()),
+            (0u64..20_000).prop_map(|n| n.to_string()),
+            Just("json".to_owned()),
+            Just("mdp".to_owned()),
+            "[0-9]{4}-[0-9]{2}-[0-9]{2}T[0-9]{2}:[0-9]{2}:[0-9]{2}(\\.[0-9]{1,9})?Z?",
+            "\\PC{0,12}",
+        ];
+        (name, proptest::option::of(value)).prop_map(|(n, v)| match v {
+            Some(v) => format!("{n}={v}"),
+            None => n,
+        })
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 4000, ..Default::default() })]
+        /// Any parameter string is a query within the bounds or a refusal the client can read.
+        #[test]
+        fn any_parameters_give_a_bounded_query_or_a_named_refusal(
+            parts in proptest::collection::vec(parameter(), 0..5),
+            glue in "[;&]",
+            noise in "\\PC{0,40}",
+        ) {
+            for text in [parts.join(&glue), noise] {
+                match parse(&text) {
+                    Ok(q) => {
+                        proptest::prop_assert!(q.range.since_ns <= q.range.until_ns, "{text}");
+                        proptest::prop_assert!((1..=MAX_LIMIT).contains(&q.range.limit), "{text}");
+                    }
+                    Err(e) => {
+                        proptest::prop_assert!(
+                            ["unknown_parameter", "bad_value", "duplicate_parameter"]
+                                .contains(&e.cause),
+                            "{text}: {}",
+                            e.cause
+                        );
+                        let body: serde_json::Value = serde_json::from_slice(&e.to_json()).unwrap();
+                        proptest::prop_assert_eq!(body["error"].as_str(), Some(e.message.as_str()));
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn onion_state_id_follows_the_published_convention() {
         let spec = DomainSpec::builtin("onion_sorting").unwrap();
