@@ -1,63 +1,50 @@
-//! The pixel decoder every receiver runs (the fusion server's `decode_pixels`) on frames whose
-//! image payloads were damaged after encoding: it refuses what no longer decodes at the
-//! declared size, and never panics. `fuzz/` runs the same path under libFuzzer.
+//! The pixel decoder every receiver runs (the fusion server's `decode_pixels`) on frames the
+//! edge agent encoded, their image payloads damaged afterwards: it refuses what no longer
+//! decodes at the declared size, and never panics. `fuzz/` runs the same path under libFuzzer.
 // Helpers outside #[test] functions are not covered by clippy.toml's allow-unwrap-in-tests.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::io::Cursor;
 use std::sync::OnceLock;
 
-use image::{ImageBuffer, ImageFormat, Luma, Rgb};
-use mvsa_domain::pixels::decode_frame;
-use mvsa_proto::{CameraId, Depth, DepthEncoding, Frame, RgbEncoding};
+use mvsa_domain::dataset::RgbdFrame;
+use mvsa_edge_agent::encode::{DepthCodec, Encoder, FrameMeta, RgbCodec, decode_pixels};
+use mvsa_proto::{CameraId, Frame, RgbEncoding};
 use proptest::prelude::*;
 
 const W: u32 = 16;
 const H: u32 = 12;
 
-fn encoded(write: impl FnOnce(&mut Cursor<Vec<u8>>) -> image::ImageResult<()>) -> Vec<u8> {
-    let mut c = Cursor::new(Vec::new());
-    write(&mut c).unwrap();
-    c.into_inner()
-}
-
-/// Valid frames with a JPEG RGB, a PNG RGB and a PNG16 depth image (beside raw RGB).
+/// Valid frames as the edge agent encodes them: a JPEG RGB, a PNG RGB and a PNG16 depth image
+/// (beside raw RGB).
 fn frames() -> &'static [Frame; 3] {
     static FRAMES: OnceLock<[Frame; 3]> = OnceLock::new();
     FRAMES.get_or_init(|| {
-        let rgb = ImageBuffer::from_fn(W, H, |x, y| Rgb([(x * 15) as u8, (y * 20) as u8, 90u8]));
-        let depth = ImageBuffer::from_fn(W, H, |x, y| Luma([(x * 300 + y * 11) as u16]));
-        let frame = |rgb_encoding, rgb: Vec<u8>, depth: Option<Vec<u8>>| Frame {
-            camera: CameraId::new("front").unwrap(),
-            seq: 1,
-            capture_ns: 1,
-            width: W,
-            height: H,
-            rgb_encoding,
-            rgb,
-            depth: depth.map(|data| Depth {
-                encoding: DepthEncoding::Png16,
-                units_per_m: 1000.0,
-                data,
-            }),
-            intrinsics: None,
+        let mut raw = RgbdFrame::new(W, H, 1000);
+        for (i, p) in raw.rgb.iter_mut().enumerate() {
+            *p = ((i / 3) as u32 % W * 15 + i as u32 % 3 * 40) as u8;
+        }
+        for (i, d) in raw.depth.iter_mut().enumerate() {
+            *d = 300 * (i as u32 % W) as u16 + 11 * (i as u32 / W) as u16;
+        }
+        let frame = |rgb, depth| {
+            let meta = FrameMeta {
+                camera: CameraId::new("front").unwrap(),
+                seq: 1,
+                capture_ns: 1,
+                depth_units_per_m: 1000.0,
+                intrinsics: None,
+            };
+            let encoder = Encoder {
+                rgb,
+                jpeg_quality: 90,
+                depth,
+            };
+            encoder.encode(&raw, meta).unwrap()
         };
         [
-            frame(
-                RgbEncoding::Jpeg,
-                encoded(|c| rgb.write_to(c, ImageFormat::Jpeg)),
-                None,
-            ),
-            frame(
-                RgbEncoding::Png,
-                encoded(|c| rgb.write_to(c, ImageFormat::Png)),
-                None,
-            ),
-            frame(
-                RgbEncoding::RawRgb8,
-                rgb.as_raw().clone(),
-                Some(encoded(|c| depth.write_to(c, ImageFormat::Png))),
-            ),
+            frame(RgbCodec::Jpeg, DepthCodec::None),
+            frame(RgbCodec::Png, DepthCodec::None),
+            frame(RgbCodec::Raw, DepthCodec::Png16),
         ]
     })
 }
@@ -73,7 +60,7 @@ fn payload(frame: &mut Frame) -> &mut Vec<u8> {
 #[test]
 fn the_valid_frames_decode_and_cut_images_are_refused() {
     for frame in frames() {
-        let px = decode_frame(frame).unwrap();
+        let px = decode_pixels(frame).unwrap();
         assert_eq!(
             (px.width, px.height, px.rgb.len()),
             (W, H, (W * H * 3) as usize)
@@ -81,7 +68,7 @@ fn the_valid_frames_decode_and_cut_images_are_refused() {
         let mut cut = frame.clone();
         let p = payload(&mut cut);
         p.truncate(p.len() / 2);
-        let err = decode_frame(&cut).unwrap_err();
+        let err = decode_pixels(&cut).unwrap_err();
         assert_eq!(
             err.what,
             if frame.depth.is_some() {
@@ -118,7 +105,7 @@ proptest! {
             }
         }
         // A JPEG decoder may fill a damaged scan with something: accepted, it has the size.
-        if let Ok(px) = decode_frame(&frame) {
+        if let Ok(px) = decode_pixels(&frame) {
             prop_assert_eq!((px.width, px.height), (W, H));
             prop_assert_eq!(px.rgb.len(), (W * H * 3) as usize);
             prop_assert_eq!(px.depth.len(), (W * H) as usize);
