@@ -24,17 +24,23 @@ pub struct DemoArgs {
     /// Simulated domain: onion_sorting (3 cameras) or patrol (2).
     #[arg(long, default_value = "onion_sorting")]
     pub domain: String,
-    /// How long to run.
-    #[arg(long, default_value_t = 20.0)]
-    pub seconds: f64,
+    /// How long to run, in seconds of the world from the start of `--episode` [default: one
+    /// episode, so that the whole held-out episode is scored].
+    #[arg(long)]
+    pub seconds: Option<f64>,
     #[arg(long, default_value_t = 10.0)]
     pub fps: f64,
-    /// World seed; the shipped models were trained on seed 0, so seed 1 is a world they have not
-    /// seen.
-    #[arg(long, default_value_t = 1)]
+    /// World seed. The shipped models were trained on episodes 0-3 of seed 0's world and
+    /// scored on its episode 4 (the manifest's held-out figure).
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The episode of the world the cameras start at. The default is the shipped models'
+    /// held-out episode, which no model trained on: with seed 0, the live accuracy is then
+    /// measured on the very episode behind the trainer's held-out figure.
+    #[arg(long, default_value_t = HELD_OUT_EPISODE)]
+    pub episode: u64,
     /// Episode length in seconds [default: that of the shipped model's training episodes,
-    /// onion_sorting 20, patrol 60].
+    /// 60 s for both simulated domains].
     #[arg(long)]
     pub episode_s: Option<f64>,
     /// Where the in-process router listens [default: an ephemeral port on 127.0.0.1].
@@ -48,6 +54,14 @@ pub struct DemoArgs {
     pub data_dir: Option<PathBuf>,
 }
 
+/// The first episode `mvsa-trainer train` holds out of a dataset (every 5th: 4, 9, ...), the
+/// one behind the shipped manifests' `test/*` figures.
+pub const HELD_OUT_EPISODE: u64 = 4;
+
+/// World time that leads the scored episode: the cameras start this far before its first step,
+/// so that every camera has caught up by then (those frames are shown but not scored).
+const LEAD_NS: u64 = 1_000_000_000;
+
 /// `models/<domain>` under the working directory, else under the source tree.
 fn default_models(domain: &str) -> PathBuf {
     let here = PathBuf::from("models").join(domain);
@@ -59,24 +73,33 @@ fn default_models(domain: &str) -> PathBuf {
         .join(domain)
 }
 
-/// Per-variable accuracy of the served steps against the simulator, beside the trainer's
-/// held-out figure for the model.
-fn print_accuracy(
+/// Per variable (the state variables, then the action): its name, the steps scored right and
+/// the steps scored, against the simulator's truth for expert `expert_index`.
+type Tally = Vec<(String, u64, u64)>;
+
+/// Nothing scored yet, for every variable of `spec`.
+fn empty_tally(spec: &mvsa_domain::DomainSpec) -> Tally {
+    spec.state
+        .iter()
+        .map(|v| (v.name.clone(), 0, 0))
+        .chain(std::iter::once(("action".to_owned(), 0, 0)))
+        .collect()
+}
+
+/// Scores one expert's steps (those of the scored stretch, in order) as the trainer does.
+fn tally_accuracy(
     world: &World,
     spec: &mvsa_domain::DomainSpec,
     expert_index: usize,
     steps: &[Step],
-    held_out: &std::collections::BTreeMap<String, f64>,
-) {
-    let mut rows: Vec<(String, u64, u64)> = spec
-        .state
-        .iter()
-        .map(|v| (v.name.clone(), 0, 0))
-        .chain(std::iter::once(("action".to_owned(), 0, 0)))
-        .collect();
+    epoch_ns: u64,
+) -> Tally {
+    let mut rows = empty_tally(spec);
     let action = spec.state.len();
-    for (n, step) in steps.iter().enumerate() {
-        let truth = world.labels_at(step.time_ns as i64);
+    // As the trainer scores: one sample per step with a full window of the stretch (its 5th
+    // step on), states and action alike (an `unknown` action is wrong).
+    for step in steps.iter().skip(spec.window.saturating_sub(1)) {
+        let truth = world.labels_at(world_ns(step.time_ns, epoch_ns));
         let Some(expert) = truth.experts.get(expert_index) else {
             continue;
         };
@@ -84,20 +107,18 @@ fn print_accuracy(
             rows[v].2 += 1;
             rows[v].1 += u64::from(p.index == Some(expert.state[v] as u32));
         }
-        // As the trainer scores: every step with a full action window (`unknown` is wrong),
-        // none before the first full window.
-        if n + 1 >= spec.window {
-            rows[action].2 += 1;
-            rows[action].1 += u64::from(step.action.index == Some(expert.action as u32));
-        }
+        rows[action].2 += 1;
+        rows[action].1 += u64::from(step.action.index == Some(expert.action as u32));
     }
-    println!(
-        "\n{}: {} steps served; accuracy against the simulator's ground truth:",
-        spec.experts.names[expert_index],
-        steps.len()
-    );
+    rows
+}
+
+/// A tally beside the trainer's held-out figure for the model, under `title`.
+fn print_accuracy(title: &str, rows: &Tally, held_out: &BTreeMap<String, f64>) {
+    println!("\n{title}");
     println!("variable       live     held-out (trainer)   scored");
     for (name, correct, n) in rows {
+        let (correct, n) = (*correct, *n);
         let held = held_out
             .get(&format!("test/{name}"))
             .map_or_else(|| "-".to_owned(), |h| format!("{:.1} %", h * 100.0));
@@ -106,6 +127,11 @@ fn print_accuracy(
             correct as f64 * 100.0 / n.max(1) as f64
         );
     }
+}
+
+/// World time of a host-clock instant, the agents' epoch being `epoch_ns`.
+fn world_ns(host_ns: u64, epoch_ns: u64) -> i64 {
+    (i128::from(host_ns) - i128::from(epoch_ns)) as i64
 }
 
 #[derive(Default)]
@@ -147,12 +173,23 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let episode_s = args
         .episode_s
         .unwrap_or_else(|| mvsa_sim::shipped_episode_s(&args.domain));
+    let seconds = args.seconds.unwrap_or(episode_s);
+    if !(seconds.is_finite() && seconds > 0.0) {
+        return Err(anyhow!(
+            "--seconds must be a positive number of seconds, not {seconds}"
+        ));
+    }
     let params = WorldParams {
         episode_s: Some(episode_s),
         ..WorldParams::default()
     };
     let world = Arc::new(World::from_name(&args.domain, args.seed, params.clone())?);
     let spec = world.spec().clone();
+    // World time of the chosen episode's start (episode k starts at k episode lengths).
+    let start_ns = i64::try_from(args.episode)
+        .ok()
+        .and_then(|k| k.checked_mul(world.episode_start_ns(1)))
+        .ok_or_else(|| anyhow!("--episode {} starts past the world's clock", args.episode))?;
     let cameras: Vec<String> = world
         .camera_names()
         .iter()
@@ -174,43 +211,6 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         .declare_subscriber(CamPrefix::default().all())
         .await
         .map_err(|e| anyhow!("{e}"))?;
-    let receiver = sub.handler().clone();
-    let check_thread = std::thread::spawn(move || {
-        while let Ok(sample) = receiver.recv() {
-            let received_ns = mvsa_edge_agent::unix_now_ns();
-            let Ok(frame) = decode_frame(&sample.payload().to_bytes(), &DecodeLimits::default())
-            else {
-                continue;
-            };
-            // Spot-check one frame in ten: lossless PNG must equal the simulator's rendering.
-            let mismatch = (frame.seq % 10 == 0)
-                .then(|| {
-                    let cam = checker.camera_index(frame.camera.as_str()).ok()?;
-                    let got = decode_pixels(&frame).ok()?;
-                    let mut want = checker.new_frame();
-                    checker
-                        .render(cam, frame.capture_ns as i64, &mut want)
-                        .ok()?;
-                    Some(got != want)
-                })
-                .flatten();
-            let mut tallies = sink
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner);
-            let t = tallies.entry(frame.camera.to_string()).or_default();
-            t.received += 1;
-            if let Some(last) = t.last_seq {
-                t.gaps += frame.seq.saturating_sub(last + 1);
-            }
-            t.last_seq = Some(frame.seq);
-            t.latencies_us
-                .push(received_ns.saturating_sub(frame.capture_ns) / 1000);
-            if let Some(mismatch) = mismatch {
-                t.checked += 1;
-                t.mismatched += u64::from(mismatch);
-            }
-        }
-    });
 
     // The fusion server, on the shipped model of the domain.
     let models = args
@@ -258,12 +258,62 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         .await
         .map_err(|e| anyhow!("{e}"))?;
 
-    let max_frames = (args.seconds * args.fps).round() as u64;
+    // World time: the agents' epoch puts the start of the chosen episode LEAD_NS from now.
+    let epoch_ns = (i128::from(mvsa_edge_agent::unix_now_ns()) + i128::from(LEAD_NS)
+        - i128::from(start_ns))
+    .try_into()
+    .map_err(|_| {
+        anyhow!(
+            "episode {} starts too far from now for a clock epoch",
+            args.episode
+        )
+    })?;
+    let run_s = seconds + LEAD_NS as f64 * 1e-9;
+    let receiver = sub.handler().clone();
+    let check_thread = std::thread::spawn(move || {
+        while let Ok(sample) = receiver.recv() {
+            let received_ns = mvsa_edge_agent::unix_now_ns();
+            let Ok(frame) = decode_frame(&sample.payload().to_bytes(), &DecodeLimits::default())
+            else {
+                continue;
+            };
+            // Spot-check one frame in ten: lossless PNG must equal the simulator's rendering.
+            let mismatch = (frame.seq % 10 == 0)
+                .then(|| {
+                    let cam = checker.camera_index(frame.camera.as_str()).ok()?;
+                    let got = decode_pixels(&frame).ok()?;
+                    let mut want = checker.new_frame();
+                    checker
+                        .render(cam, world_ns(frame.capture_ns, epoch_ns), &mut want)
+                        .ok()?;
+                    Some(got != want)
+                })
+                .flatten();
+            let mut tallies = sink
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            let t = tallies.entry(frame.camera.to_string()).or_default();
+            t.received += 1;
+            if let Some(last) = t.last_seq {
+                t.gaps += frame.seq.saturating_sub(last + 1);
+            }
+            t.last_seq = Some(frame.seq);
+            t.latencies_us
+                .push(received_ns.saturating_sub(frame.capture_ns) / 1000);
+            if let Some(mismatch) = mismatch {
+                t.checked += 1;
+                t.mismatched += u64::from(mismatch);
+            }
+        }
+    });
+
+    let max_frames = (run_s * args.fps).round() as u64;
     let mut agents = Vec::new();
     for camera in &cameras {
         let mut flags = mvsa_edge_agent::Args::sim_client(camera, &endpoint)?;
         flags.domain.clone_from(&args.domain);
         flags.seed = args.seed;
+        flags.epoch_ns = epoch_ns;
         flags.episode_s = Some(episode_s);
         flags.fps = Some(args.fps);
         flags.max_frames = Some(max_frames);
@@ -276,14 +326,24 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         )));
     }
     println!(
-        "{} edge agents ({}) publishing {}x{} RGB-D at {} FPS for {} s\n",
+        "{} edge agents ({}) publishing {}x{} RGB-D at {} FPS for {:.0} s: world seed {}, episode {}{}, \
+         scored from its start for {} s",
         cameras.len(),
         cameras.join(", "),
         params.width,
         params.height,
         args.fps,
-        args.seconds
+        run_s,
+        args.seed,
+        args.episode,
+        match (args.seed, args.episode) {
+            (0, e) if e == HELD_OUT_EPISODE => " (the shipped models' held-out episode)",
+            (0, e) if e < HELD_OUT_EPISODE => " (one the shipped models were trained on)",
+            _ => " (one no shipped model has seen)",
+        },
+        seconds
     );
+    println!();
 
     println!(
         "while it runs, query it:  mvsa get -e {endpoint} -s 'mvsa/trajectory?limit=3'   (or zenoh's z_get)\n"
@@ -292,7 +352,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     // The live state-action stream, one line a second: the server's step beside the truth.
     let started = Instant::now();
     let mut ticker = tokio::time::interval(Duration::from_secs(1));
-    while started.elapsed().as_secs_f64() < args.seconds {
+    while started.elapsed().as_secs_f64() < run_s {
         ticker.tick().await;
         // The newest step of each expert.
         let latest: Vec<Step> = {
@@ -314,7 +374,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             continue;
         }
         for step in latest {
-            let truth = world.labels_at(step.time_ns as i64);
+            let truth = world.labels_at(world_ns(step.time_ns, epoch_ns));
             let Some(expert) = spec
                 .experts
                 .names
@@ -377,6 +437,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     watcher.close().await.map_err(|e| anyhow!("{e}"))?;
     router.close().await.map_err(|e| anyhow!("{e}"))?;
     let mut failures = 0;
+    let mut pooled = empty_tally(&spec);
     for (index, steps) in trajectories.iter().enumerate() {
         if steps.is_empty() {
             println!(
@@ -385,8 +446,46 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             );
             failures += 1;
         } else {
-            print_accuracy(&world, &spec, index, steps, &held_out);
+            // The steps of the scored stretch: from the episode's start, as the trainer scores
+            // it (the lead's steps are the episode before).
+            let end_ns = start_ns.saturating_add((seconds * 1e9) as i64);
+            let scored: Vec<Step> = steps
+                .iter()
+                .filter(|s| (start_ns..end_ns).contains(&world_ns(s.time_ns, epoch_ns)))
+                .cloned()
+                .collect();
+            let rows = tally_accuracy(&world, &spec, index, &scored, epoch_ns);
+            // The trainer's figure pools the experts: beside one of several it would mislead.
+            let beside = if spec.n_experts() > 1 {
+                BTreeMap::new()
+            } else {
+                held_out.clone()
+            };
+            print_accuracy(
+                &format!(
+                    "{}: {} steps served; accuracy against the simulator's ground truth:",
+                    spec.experts.names[index],
+                    steps.len()
+                ),
+                &rows,
+                &beside,
+            );
+            for (sum, row) in pooled.iter_mut().zip(&rows) {
+                sum.1 += row.1;
+                sum.2 += row.2;
+            }
         }
+    }
+    if spec.n_experts() > 1 {
+        // The trainer's held-out figure pools the experts (one sample per expert and step).
+        print_accuracy(
+            &format!(
+                "all {} experts together, as the trainer scores them:",
+                spec.n_experts()
+            ),
+            &pooled,
+            &held_out,
+        );
     }
     println!(
         "sets {} ({} with a view absent), frames refused {:?}",

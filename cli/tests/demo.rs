@@ -12,6 +12,11 @@ fn the_demo_runs_end_to_end_and_scores_the_served_trajectory() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "demo failed:\n{stdout}\n{stderr}");
     assert!(stdout.contains("matched the shared world"), "{stdout}");
+    // By default the cameras show the episode behind the shipped model's held-out figure.
+    assert!(
+        stdout.contains("world seed 0, episode 4 (the shipped models' held-out episode)"),
+        "{stdout}"
+    );
     for camera in ["front", "side", "top"] {
         let row = stdout
             .lines()
@@ -41,5 +46,33 @@ fn the_demo_runs_end_to_end_and_scores_the_served_trajectory() {
                 .any(|l| l.starts_with(var) && l.contains('%')),
             "{var} scored:\n{stdout}"
         );
+    }
+}
+
+#[test]
+fn the_demo_refuses_a_stretch_it_cannot_run() {
+    for (flags, message) in [
+        (
+            &["--seconds", "0"][..],
+            "--seconds must be a positive number of seconds, not 0",
+        ),
+        (
+            &["--seconds", "NaN"][..],
+            "--seconds must be a positive number of seconds, not NaN",
+        ),
+        (
+            &["--episode", "99999999999"][..],
+            "--episode 99999999999 starts past the world's clock",
+        ),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_mvsa"))
+            .arg("demo")
+            .args(flags)
+            .output()
+            .expect("run mvsa demo");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flags:?} ran");
+        assert!(stderr.contains(message), "{flags:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{flags:?}: {stderr}");
     }
 }
