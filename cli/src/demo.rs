@@ -190,6 +190,14 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         .ok()
         .and_then(|k| k.checked_mul(world.episode_start_ns(1)))
         .ok_or_else(|| anyhow!("--episode {} starts past the world's clock", args.episode))?;
+    // The agents' epoch (below) is the host-clock instant of world time zero: it must not fall
+    // before the Unix epoch.
+    if i128::from(start_ns) > i128::from(mvsa_edge_agent::unix_now_ns()) {
+        return Err(anyhow!(
+            "--episode {} starts too far from now for a clock epoch",
+            args.episode
+        ));
+    }
     let cameras: Vec<String> = world
         .camera_names()
         .iter()
@@ -264,7 +272,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     .try_into()
     .map_err(|_| {
         anyhow!(
-            "episode {} starts too far from now for a clock epoch",
+            "--episode {} starts too far from now for a clock epoch",
             args.episode
         )
     })?;

@@ -64,6 +64,10 @@ fn the_demo_refuses_a_stretch_it_cannot_run() {
             &["--episode", "99999999999"][..],
             "--episode 99999999999 starts past the world's clock",
         ),
+        (
+            &["--episode", "100000000"][..],
+            "--episode 100000000 starts too far from now for a clock epoch",
+        ),
     ] {
         let out = Command::new(env!("CARGO_BIN_EXE_mvsa"))
             .arg("demo")
