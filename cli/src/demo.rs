@@ -32,12 +32,12 @@ pub struct DemoArgs {
     pub fps: f64,
     /// World seed. The shipped models were trained on episodes 0-3 of seed 0's world and
     /// scored on its episode 4 (the manifest's held-out figure).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = mvsa_sim::SHIPPED_SEED)]
     pub seed: u64,
     /// The episode of the world the cameras start at. The default is the shipped models'
     /// held-out episode, which no model trained on: with seed 0, the live accuracy is then
     /// measured on the very episode behind the trainer's held-out figure.
-    #[arg(long, default_value_t = HELD_OUT_EPISODE)]
+    #[arg(long, default_value_t = mvsa_sim::SHIPPED_HELD_OUT_EPISODE)]
     pub episode: u64,
     /// Episode length in seconds [default: that of the shipped model's training episodes,
     /// 60 s for both simulated domains].
@@ -53,10 +53,6 @@ pub struct DemoArgs {
     #[arg(long)]
     pub data_dir: Option<PathBuf>,
 }
-
-/// The first episode `mvsa-trainer train` holds out of a dataset (every 5th: 4, 9, ...), the
-/// one behind the shipped manifests' `test/*` figures.
-pub const HELD_OUT_EPISODE: u64 = 4;
 
 /// World time that leads the scored episode: the cameras start this far before its first step,
 /// so that every camera has caught up by then (those frames are shown but not scored).
@@ -186,9 +182,8 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let world = Arc::new(World::from_name(&args.domain, args.seed, params.clone())?);
     let spec = world.spec().clone();
     // World time of the chosen episode's start (episode k starts at k episode lengths).
-    let start_ns = i64::try_from(args.episode)
-        .ok()
-        .and_then(|k| k.checked_mul(world.episode_start_ns(1)))
+    let start_ns = world
+        .checked_episode_start_ns(args.episode)
         .ok_or_else(|| anyhow!("--episode {} starts past the world's clock", args.episode))?;
     // The agents' epoch (below) is the host-clock instant of world time zero: it must not fall
     // before the Unix epoch.
@@ -344,10 +339,13 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         run_s,
         args.seed,
         args.episode,
-        match (args.seed, args.episode) {
-            (0, e) if e == HELD_OUT_EPISODE => " (the shipped models' held-out episode)",
-            (0, e) if e < HELD_OUT_EPISODE => " (one the shipped models were trained on)",
-            _ => " (one no shipped model has seen)",
+        if args.seed != mvsa_sim::SHIPPED_SEED || args.episode > mvsa_sim::SHIPPED_HELD_OUT_EPISODE
+        {
+            " (one no shipped model has seen)"
+        } else if args.episode == mvsa_sim::SHIPPED_HELD_OUT_EPISODE {
+            " (the shipped models' held-out episode)"
+        } else {
+            " (one the shipped models were trained on)"
         },
         seconds
     );

@@ -46,14 +46,14 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
     // the same detector and trackers (`mvsa_model::experts`).
     let world = World::from_name(
         "patrol",
-        0,
+        mvsa_sim::SHIPPED_SEED,
         WorldParams {
             episode_s: Some(episode_s("patrol")),
             ..WorldParams::default()
         },
     )?;
-    let start = world.episode_start_ns(4) as u64;
-    let end = world.episode_start_ns(5) as u64;
+    let start = world.episode_start_ns(mvsa_sim::SHIPPED_HELD_OUT_EPISODE) as u64;
+    let end = world.episode_start_ns(mvsa_sim::SHIPPED_HELD_OUT_EPISODE + 1) as u64;
     // The episode starts 300 ms from now, about when the agents' first frames go out: the
     // trackers start on this episode's robots, not on the previous episode's (the simulator
     // moves both robots to new start poses at an episode boundary, which no real scene does).
@@ -61,7 +61,7 @@ async fn patrol_robots_get_separate_trajectories_from_detected_masks() -> anyhow
     let epoch = mvsa_fusion_server::server::unix_now_ns() + lead - start;
     let agents: Vec<Agent> = ["cam1", "cam2"]
         .iter()
-        .map(|c| Agent::start_world(&router, "patrol", c, 0, epoch))
+        .map(|c| Agent::start_world(&router, "patrol", c, mvsa_sim::SHIPPED_SEED, epoch))
         .collect::<anyhow::Result<_>>()?;
     let seconds = (lead + end - start) / 1_000_000_000;
     // Until both robots have a step past the end of the episode.

@@ -168,11 +168,10 @@ async fn steps_flow_survive_a_lost_camera_and_a_server_restart() -> anyhow::Resu
     router.close().await
 }
 
-/// The episode `mvsa-trainer train` held out of the shipped model (`--holdout-every 5`: the
-/// fifth, `ep000004`) and the world its dataset was rendered from
-/// (`scripts/reproduce-models.sh`: seed 0, 60 s episodes, the default cameras and noise).
-const HELD_OUT_EPISODE: u64 = 4;
-const TRAINING_SEED: u64 = 0;
+/// The episode `mvsa-trainer train` held out of the shipped model and the world its dataset was
+/// rendered from (60 s episodes, the default cameras and noise).
+const HELD_OUT_EPISODE: u64 = mvsa_sim::SHIPPED_HELD_OUT_EPISODE;
+const TRAINING_SEED: u64 = mvsa_sim::SHIPPED_SEED;
 
 /// The live pipeline scores what the trainer scored: the simulated cameras play the held-out
 /// episode itself (the renderer is a pure function of world, camera and time), live through

@@ -17,6 +17,14 @@ pub use world::{
     ExpertTruth, Labels, ObjectBox, OnionTruth, SimError, World, WorldParams,
 };
 
+/// The world seed the shipped models' datasets were rendered from (`scripts/reproduce-models.sh`).
+pub const SHIPPED_SEED: u64 = 0;
+
+/// The episode of those datasets that `mvsa-trainer train` held out of the shipped models
+/// (`--holdout-every 5`: the fifth, `ep000004`) and scored them on: the manifests' `test/*`
+/// figures. Episodes before it are their training data.
+pub const SHIPPED_HELD_OUT_EPISODE: u64 = 4;
+
 /// The episode length in seconds of the datasets the shipped models were trained on
 /// (`scripts/reproduce-models.sh`, which must agree): the demo and the end-to-end tests play
 /// episodes of the same kind: 60 s, so that a patrol episode sees every heading (at 20 s the

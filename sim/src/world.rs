@@ -660,9 +660,15 @@ impl World {
         (k as u64, t_ns.rem_euclid(self.episode_ns))
     }
 
-    /// Start time of episode `k`.
+    /// Start time of episode `k`; `k` must start within the clock's range (see
+    /// [`Self::checked_episode_start_ns`] for an index from outside).
     pub fn episode_start_ns(&self, k: u64) -> i64 {
         k as i64 * self.episode_ns
+    }
+
+    /// Start time of episode `k`, or `None` when it lies past the clock's range.
+    pub fn checked_episode_start_ns(&self, k: u64) -> Option<i64> {
+        i64::try_from(k).ok()?.checked_mul(self.episode_ns)
     }
 
     fn rig(&self, camera: usize) -> Result<&CameraRig, SimError> {
