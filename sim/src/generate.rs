@@ -20,6 +20,17 @@ pub enum GenerateError {
     Sim(#[from] SimError),
     #[error("a generator thread panicked")]
     Thread,
+    #[error("no episodes asked for: a dataset needs at least one")]
+    NoEpisodes,
+    #[error(
+        "{episodes} episodes from index {first} end past the world clock \
+         (its last episode index is {last})"
+    )]
+    EpisodeRange {
+        first: u64,
+        episodes: u64,
+        last: u64,
+    },
 }
 
 /// What to generate.
@@ -240,12 +251,34 @@ fn write_episode(world: &World, writer: &DatasetWriter, k: u64) -> Result<(), Ge
     Ok(())
 }
 
+/// The world episode indices `cfg` asks for, refused (before anything is written) when empty
+/// or when an episode would end past the world clock.
+fn episode_range(
+    world: &World,
+    cfg: &GenerateConfig,
+) -> Result<std::ops::Range<u64>, GenerateError> {
+    if cfg.episodes == 0 {
+        return Err(GenerateError::NoEpisodes);
+    }
+    // The end of the last episode is the start of the one after it.
+    let end = cfg.first_episode.checked_add(cfg.episodes);
+    match end.and_then(|end| world.checked_episode_start_ns(end).map(|_| end)) {
+        Some(end) => Ok(cfg.first_episode..end),
+        None => Err(GenerateError::EpisodeRange {
+            first: cfg.first_episode,
+            episodes: cfg.episodes,
+            last: (i64::MAX / world.episode_duration_ns()) as u64 - 1,
+        }),
+    }
+}
+
 /// Writes `cfg.episodes` episodes of `world` to a new dataset at `out`.
 pub fn generate(
     world: &World,
     out: &Path,
     cfg: &GenerateConfig,
 ) -> Result<DatasetMeta, GenerateError> {
+    let episodes = episode_range(world, cfg)?;
     let writer = DatasetWriter::create(
         out,
         world.spec(),
@@ -254,14 +287,13 @@ pub fn generate(
         concat!("mvsa-sim ", env!("CARGO_PKG_VERSION")),
     )?;
     let threads = cfg.threads.clamp(1, 64);
-    let episodes: Vec<u64> = (cfg.first_episode..cfg.first_episode + cfg.episodes).collect();
     let results: Vec<Result<(), GenerateError>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..threads)
             .map(|j| {
                 let writer = &writer;
-                let episodes = &episodes;
+                let episodes = episodes.clone();
                 s.spawn(move || -> Result<(), GenerateError> {
-                    for &k in episodes.iter().skip(j).step_by(threads) {
+                    for k in episodes.skip(j).step_by(threads) {
                         write_episode(world, writer, k)?;
                     }
                     Ok(())
@@ -516,5 +548,40 @@ mod tests {
             let table = generator_table(&world, &GenerateConfig::default());
             assert_eq!(table["episode_s"].as_float(), Some(seconds), "{domain}");
         }
+    }
+
+    /// `--episodes 0` and an episode past the world clock are refused before the dataset
+    /// directory is created; they were an empty dataset, an overflow panic in the episode
+    /// range and one in a generator thread.
+    #[test]
+    fn an_episode_range_the_world_cannot_hold_is_refused_before_anything_is_written() {
+        let world = World::from_name("onion_sorting", 0, WorldParams::default()).unwrap();
+        let ep = world.episode_duration_ns();
+        let last = (i64::MAX / ep) as u64 - 1;
+        let cfg = |first_episode, episodes| GenerateConfig {
+            first_episode,
+            episodes,
+            ..GenerateConfig::default()
+        };
+        assert_eq!(
+            episode_range(&world, &cfg(last, 1)).unwrap(),
+            last..last + 1
+        );
+        assert_eq!(episode_range(&world, &cfg(3, 2)).unwrap(), 3..5);
+        let dir = tempfile::tempdir().unwrap();
+        for (first, episodes) in [(last + 1, 1), (last, 2), (u64::MAX, 2), (0, u64::MAX)] {
+            let out = dir.path().join(format!("{first}-{episodes}"));
+            let err = generate(&world, &out, &cfg(first, episodes)).unwrap_err();
+            assert!(
+                matches!(err, GenerateError::EpisodeRange { last: l, .. } if l == last),
+                "{first} + {episodes}: {err}"
+            );
+            assert!(err.to_string().contains("past the world clock"), "{err}");
+            assert!(!out.exists(), "{first} + {episodes}: nothing is written");
+        }
+        let out = dir.path().join("none");
+        let err = generate(&world, &out, &cfg(0, 0)).unwrap_err();
+        assert!(matches!(err, GenerateError::NoEpisodes), "{err}");
+        assert!(!out.exists());
     }
 }

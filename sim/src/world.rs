@@ -65,6 +65,10 @@ pub struct Degradation {
     pub from: DegradeFrom,
 }
 
+/// The largest capture-time jitter `--degrade CAMERA:jitter=MS` takes: a stamp a second off is
+/// a clock fault, not jitter.
+const MAX_JITTER_NS: i64 = 1_000_000_000;
+
 fn parse_duration_ns(s: &str) -> Option<i64> {
     let s = s.trim();
     let (num, scale) = if let Some(n) = s.strip_suffix("ms") {
@@ -138,7 +142,9 @@ impl std::str::FromStr for Degradation {
                         } else {
                             format!("{v}ms")
                         };
-                        parse_duration_ns(&with_unit).ok_or_else(|| bad("bad jitter"))?
+                        parse_duration_ns(&with_unit)
+                            .filter(|&ns| ns <= MAX_JITTER_NS)
+                            .ok_or_else(|| bad("bad jitter (at most 1000 ms)"))?
                     }
                 },
             },
@@ -712,7 +718,7 @@ impl World {
                     let h =
                         rng::hash(&[self.seed, stream::JITTER, camera as u64, nominal_ns as u64]);
                     let u = f64::from(rng::unit_f32(h)) * 2.0 - 1.0;
-                    cap.capture_ns = nominal_ns + (u * max_ns as f64).round() as i64;
+                    cap.capture_ns = nominal_ns.saturating_add((u * max_ns as f64).round() as i64);
                 }
                 _ => {}
             }
@@ -989,9 +995,18 @@ mod tests {
         );
         let d: Degradation = "cam1:jitter=40@0s".parse().unwrap();
         assert_eq!(d.kind, DegradationKind::Jitter { max_ns: 40_000_000 });
+        let d: Degradation = "cam1:jitter=1s".parse().unwrap();
+        assert_eq!(
+            d.kind,
+            DegradationKind::Jitter {
+                max_ns: MAX_JITTER_NS
+            }
+        );
         let d: Degradation = "cam1:drop=0.5@2".parse().unwrap();
         assert_eq!(d.kind, DegradationKind::Drops { probability: 0.5 });
         for bad in [
+            "cam1:jitter=1001",
+            "cam1:jitter=1e30@0s",
             "front",
             "front:melt@1s",
             "front:noise@x",
