@@ -104,15 +104,16 @@ pub struct DetectorArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Adam steps.
-    #[arg(long, default_value_t = crate::detector::train::DEFAULT_STEPS)]
+    #[arg(long, default_value_t = crate::detector::train::DEFAULT_STEPS, value_parser = parse_count)]
     pub steps: usize,
     /// Images per step.
-    #[arg(long, default_value_t = crate::detector::train::DEFAULT_BATCH)]
+    #[arg(long, default_value_t = crate::detector::train::DEFAULT_BATCH, value_parser = parse_count)]
     pub batch: usize,
     /// Peak learning rate (cosine decay to 5 % of it).
-    #[arg(long, default_value_t = crate::detector::train::DEFAULT_LEARNING_RATE)]
+    #[arg(long, default_value_t = crate::detector::train::DEFAULT_LEARNING_RATE,
+          value_parser = parse_rate)]
     pub learning_rate: f64,
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = 1e-4, value_parser = parse_weight::<f64>)]
     pub weight_decay: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -169,7 +170,8 @@ pub struct EvaluateArgs {
     /// Report directory.
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, default_value_t = 5)]
+    /// Cross-validation folds (at least 2; the dataset needs at least as many episodes).
+    #[arg(long, default_value_t = 5, value_parser = parse_folds)]
     pub folds: usize,
     /// Comma-separated variants; `all` = mvsa, every single view, no_gating, no_depth,
     /// no_state_action.
@@ -286,22 +288,23 @@ pub struct TrainArgs {
 /// The training flags `train` and `evaluate` share.
 #[derive(Debug, clap::Args)]
 pub struct TrainingFlags {
-    #[arg(long, default_value_t = train::DEFAULT_STEPS)]
+    #[arg(long, default_value_t = train::DEFAULT_STEPS, value_parser = parse_count)]
     pub steps: usize,
-    #[arg(long, default_value_t = train::DEFAULT_RUNS_PER_STEP)]
+    #[arg(long, default_value_t = train::DEFAULT_RUNS_PER_STEP, value_parser = parse_count)]
     pub runs_per_step: usize,
-    #[arg(long, default_value_t = train::DEFAULT_SAMPLES_PER_RUN)]
+    #[arg(long, default_value_t = train::DEFAULT_SAMPLES_PER_RUN, value_parser = parse_count)]
     pub samples_per_run: usize,
-    #[arg(long, default_value_t = train::DEFAULT_LEARNING_RATE)]
+    #[arg(long, default_value_t = train::DEFAULT_LEARNING_RATE, value_parser = parse_rate)]
     pub learning_rate: f64,
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = 1e-4, value_parser = parse_weight::<f64>)]
     pub weight_decay: f64,
-    #[arg(long, default_value_t = 0.25)]
+    /// Probability of dropping each view of a training sample (at least one view stays).
+    #[arg(long, default_value_t = 0.25, value_parser = parse_probability)]
     pub view_dropout: f64,
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = 0.3, value_parser = parse_weight::<f32>)]
     pub aux_weight: f32,
     /// Probability that a training run has one view degraded (noise or exposure).
-    #[arg(long, default_value_t = train::DEFAULT_DEGRADE_PROB)]
+    #[arg(long, default_value_t = train::DEFAULT_DEGRADE_PROB, value_parser = parse_probability)]
     pub degrade_prob: f64,
     /// Experimental, not exportable: one state gating head per state variable (gated
     /// variants) instead of one shared by every variable. `train` then needs `--checkpoint`
@@ -345,7 +348,7 @@ pub struct TrainingFlags {
     /// Experimental (with the correctness gate): this fraction of the training episodes' 6 s
     /// blocks trains only the gates and the rest only the experts, so the gates learn how often
     /// each expert is right on frames it has not fitted.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = parse_fraction_below_one)]
     pub gate_holdout: f64,
     /// After training, re-estimate the batch norms' running statistics on clean training
     /// windows (the statistics evaluation and serving use). On by default;
@@ -376,7 +379,7 @@ pub struct TrainingFlags {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Depth beyond this many metres is clipped.
-    #[arg(long, default_value_t = 4.0)]
+    #[arg(long, default_value_t = 4.0, value_parser = parse_metres)]
     pub depth_clip_m: f32,
     /// Multi-expert domains: mask each expert with this detector (a directory with
     /// detector.onnx and detector.json) and one tracker per view, as the fusion server does,
@@ -641,6 +644,77 @@ fn load_for(
         &setup.preprocessing,
         masking,
     )?)
+}
+
+/// `--steps`, `--runs-per-step`, `--samples-per-run`, `detector --batch`: at least 1 (0 would
+/// train nothing and still write a model).
+fn parse_count(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("{text:?} is not a whole number")),
+    }
+}
+
+/// `evaluate --folds`: at least 2 (one fold would have no training episodes).
+fn parse_folds(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(n) if n >= 2 => Ok(n),
+        Ok(n) => Err(format!("cross-validation needs at least 2 folds, got {n}")),
+        Err(_) => Err(format!("{text:?} is not a whole number")),
+    }
+}
+
+fn parse_finite<T: std::str::FromStr + Into<f64> + Copy>(text: &str) -> Result<(T, f64), String> {
+    let x: T = text
+        .parse()
+        .map_err(|_| format!("{text:?} is not a number"))?;
+    let v: f64 = x.into();
+    if v.is_finite() {
+        Ok((x, v))
+    } else {
+        Err(format!("must be finite, got {v}"))
+    }
+}
+
+/// `--learning-rate`: finite and above 0.
+fn parse_rate(text: &str) -> Result<f64, String> {
+    match parse_finite::<f64>(text)? {
+        (x, _) if x > 0.0 => Ok(x),
+        (x, _) => Err(format!("must be above 0, got {x}")),
+    }
+}
+
+/// `--weight-decay`, `--aux-weight`: finite and not negative.
+fn parse_weight<T: std::str::FromStr + Into<f64> + Copy>(text: &str) -> Result<T, String> {
+    match parse_finite::<T>(text)? {
+        (x, v) if v >= 0.0 => Ok(x),
+        (_, v) => Err(format!("must not be negative, got {v}")),
+    }
+}
+
+/// `--view-dropout`, `--degrade-prob`: a probability, 0 to 1.
+fn parse_probability(text: &str) -> Result<f64, String> {
+    match parse_finite::<f64>(text)? {
+        (x, _) if (0.0..=1.0).contains(&x) => Ok(x),
+        (x, _) => Err(format!("must be a probability from 0 to 1, got {x}")),
+    }
+}
+
+/// `--gate-holdout`: a fraction in [0, 1) (1 would leave the experts nothing to learn from).
+fn parse_fraction_below_one(text: &str) -> Result<f64, String> {
+    match parse_finite::<f64>(text)? {
+        (x, _) if (0.0..1.0).contains(&x) => Ok(x),
+        (x, _) => Err(format!("must be at least 0 and below 1, got {x}")),
+    }
+}
+
+/// `--depth-clip-m`: finite and above 0.
+fn parse_metres(text: &str) -> Result<f32, String> {
+    match parse_finite::<f32>(text)? {
+        (x, _) if x > 0.0 => Ok(x),
+        (x, _) => Err(format!("must be above 0 metres, got {x}")),
+    }
 }
 
 /// `--noise-sigma-max`: above training's smallest sigma (0.03), at most 1 (inputs are 0..1).
@@ -1126,6 +1200,92 @@ mod tests {
         );
         for bad in ["0.02", "1.5", "x"] {
             assert!(parse(&["--noise-sigma-max", bad]).is_err(), "{bad}");
+        }
+    }
+
+    /// Training settings that would train nothing, diverge at once or mean nothing are refused
+    /// when parsed: `--steps 0` and `--runs-per-step 0` wrote an untrained model, and
+    /// `--learning-rate nan` a manifest the loader then refused.
+    #[test]
+    fn training_settings_outside_their_range_are_refused() {
+        let tc = training(&[
+            "--steps",
+            "3",
+            "--runs-per-step",
+            "2",
+            "--samples-per-run",
+            "4",
+            "--learning-rate",
+            "1e-3",
+            "--weight-decay",
+            "0",
+            "--view-dropout",
+            "1",
+            "--aux-weight",
+            "0",
+            "--degrade-prob",
+            "0",
+            "--gate-holdout",
+            "0.5",
+        ]);
+        assert_eq!((tc.steps, tc.runs_per_step, tc.samples_per_run), (3, 2, 4));
+        assert_eq!((tc.learning_rate, tc.weight_decay), (1e-3, 0.0));
+        assert_eq!(
+            (tc.view_dropout, tc.aux_weight, tc.degrade_prob),
+            (1.0, 0.0, 0.0)
+        );
+        assert_eq!(tc.gate_holdout, 0.5);
+        for (flag, bad) in [
+            ("--steps", "0"),
+            ("--steps", "-1"),
+            ("--runs-per-step", "0"),
+            ("--samples-per-run", "0"),
+            ("--learning-rate", "0"),
+            ("--learning-rate", "-1e-3"),
+            ("--learning-rate", "nan"),
+            ("--learning-rate", "inf"),
+            ("--weight-decay", "-1"),
+            ("--weight-decay", "nan"),
+            ("--view-dropout", "1.5"),
+            ("--view-dropout", "-0.1"),
+            ("--aux-weight", "-1"),
+            ("--aux-weight", "inf"),
+            ("--degrade-prob", "2"),
+            ("--degrade-prob", "nan"),
+            ("--gate-holdout", "1"),
+            ("--depth-clip-m", "0"),
+            ("--depth-clip-m", "nan"),
+        ] {
+            let err = parse(&[&format!("{flag}={bad}")]).unwrap_err().to_string();
+            assert!(
+                err.contains(&format!("invalid value '{bad}' for '{flag}")),
+                "{flag} {bad}: {err}"
+            );
+        }
+        let evaluate = |extra: &[&str]| {
+            let mut args = vec!["mvsa-trainer", "evaluate", "--domain", "onion_sorting"];
+            args.extend_from_slice(&["--data", "d", "--out", "o"]);
+            args.extend_from_slice(extra);
+            Cli::try_parse_from(args)
+        };
+        assert!(evaluate(&["--folds", "2"]).is_ok());
+        for bad in ["0", "1"] {
+            let err = evaluate(&["--folds", bad]).unwrap_err().to_string();
+            assert!(err.contains("at least 2 folds"), "{bad}: {err}");
+        }
+        let detector = |extra: &[&str]| {
+            let mut args = vec!["mvsa-trainer", "detector", "--domain", "patrol"];
+            args.extend_from_slice(&["--data", "d", "--out", "o"]);
+            args.extend_from_slice(extra);
+            Cli::try_parse_from(args)
+        };
+        assert!(detector(&[]).is_ok());
+        for (flag, bad) in [
+            ("--steps", "0"),
+            ("--batch", "0"),
+            ("--learning-rate", "nan"),
+        ] {
+            assert!(detector(&[flag, bad]).is_err(), "detector {flag} {bad}");
         }
     }
 
