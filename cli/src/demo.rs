@@ -26,7 +26,7 @@ pub struct DemoArgs {
     pub domain: String,
     /// How long to run, in seconds of the world from the start of `--episode` [default: one
     /// episode, so that the whole held-out episode is scored].
-    #[arg(long)]
+    #[arg(long, value_parser = crate::parse_seconds)]
     pub seconds: Option<f64>,
     #[arg(long, default_value_t = 10.0)]
     pub fps: f64,
@@ -169,17 +169,13 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let episode_s = args
         .episode_s
         .unwrap_or_else(|| mvsa_sim::shipped_episode_s(&args.domain));
-    let seconds = args.seconds.unwrap_or(episode_s);
-    if !(seconds.is_finite() && seconds > 0.0) {
-        return Err(anyhow!(
-            "--seconds must be a positive number of seconds, not {seconds}"
-        ));
-    }
     let params = WorldParams {
         episode_s: Some(episode_s),
         ..WorldParams::default()
     };
+    // The world checks --episode-s; --seconds, when given, was checked when parsed.
     let world = Arc::new(World::from_name(&args.domain, args.seed, params.clone())?);
+    let seconds = args.seconds.unwrap_or(episode_s);
     let spec = world.spec().clone();
     // World time of the chosen episode's start (episode k starts at k episode lengths).
     let start_ns = world

@@ -28,10 +28,10 @@ pub struct RecordArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Stop after this many seconds (default: until Ctrl-C).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::parse_seconds)]
     pub seconds: Option<f64>,
     /// How long to wait for the first frame of every camera.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = crate::parse_seconds)]
     pub wait_s: f64,
     /// Store RGB as JPEG (quality 90) instead of lossless PNG.
     #[arg(long)]

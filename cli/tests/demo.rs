@@ -54,11 +54,19 @@ fn the_demo_refuses_a_stretch_it_cannot_run() {
     for (flags, message) in [
         (
             &["--seconds", "0"][..],
-            "--seconds must be a positive number of seconds, not 0",
+            "invalid value '0' for '--seconds <SECONDS>': must be a positive number of seconds, not 0",
         ),
         (
             &["--seconds", "NaN"][..],
-            "--seconds must be a positive number of seconds, not NaN",
+            "'--seconds <SECONDS>': must be a positive number of seconds, not NaN",
+        ),
+        (
+            &["--seconds", "1e30"][..],
+            "'--seconds <SECONDS>': 1000000000000000000000000000000 s is longer than a duration can be",
+        ),
+        (
+            &["--episode-s", "0"][..],
+            "episode_s: 0 is not within 5..=90 seconds for this domain",
         ),
         (
             &["--episode", "99999999999"][..],

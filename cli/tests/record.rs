@@ -125,3 +125,35 @@ async fn names_the_cameras_it_never_heard_from() {
     assert!(err.contains("cam1, cam2"), "{err}");
     router.close().await.unwrap();
 }
+
+/// `--seconds` and `--wait-s` that no recording can last are refused when parsed:
+/// `--wait-s 1e30` was a panic in `Duration::from_secs_f64`, `--wait-s NaN` a wait of "NaN s".
+#[test]
+fn durations_no_recording_can_last_are_refused() {
+    let parse = |flag: &str, value: &str| {
+        Cli::try_parse_from(["record", "--out", "o", &format!("{flag}={value}")]).map(|c| c.record)
+    };
+    let ok = parse("--wait-s", "2.5").unwrap();
+    assert_eq!(ok.wait_s, 2.5);
+    assert_eq!(parse("--seconds", "3").unwrap().seconds, Some(3.0));
+    for flag in ["--seconds", "--wait-s"] {
+        for (bad, why) in [
+            ("0", "must be a positive number of seconds, not 0"),
+            ("-1", "must be a positive number of seconds, not -1"),
+            ("NaN", "must be a positive number of seconds, not NaN"),
+            ("inf", "must be a positive number of seconds, not inf"),
+            ("1e30", "s is longer than a duration can be"),
+            ("soon", "\"soon\" is not a number of seconds"),
+        ] {
+            let err = parse(flag, bad)
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default();
+            assert!(
+                err.contains(&format!("invalid value '{bad}' for '{flag}")),
+                "{flag} {bad}: {err}"
+            );
+            assert!(err.contains(why), "{flag} {bad}: {err}");
+        }
+    }
+}

@@ -162,7 +162,10 @@ impl Args {
                     "--retain-hours must be a positive number of hours, got {h}"
                 ));
             }
-            config.retention.max_age = Some(Duration::from_secs_f64(h * 3600.0));
+            // `from_secs_f64` panics past Duration's range (about 5e15 hours).
+            let age = Duration::try_from_secs_f64(h * 3600.0)
+                .map_err(|_| anyhow!("--retain-hours {h} is longer than a duration can be"))?;
+            config.retention.max_age = Some(age);
         }
         if let Some(mib) = self.retain_mib {
             if mib == 0 {
@@ -238,6 +241,7 @@ mod tests {
             &["--retain-hours", "0"][..],
             &["--retain-hours=-2"],
             &["--retain-hours", "NaN"],
+            &["--retain-hours", "1e30"],
             &["--retain-mib", "0"],
         ] {
             let err = parse(bad).unwrap_err().to_string();
