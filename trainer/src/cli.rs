@@ -155,7 +155,7 @@ pub struct ExportArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Fixed batch size of the exported graphs.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = parse_count)]
     pub batch: usize,
 }
 
@@ -1287,6 +1287,24 @@ mod tests {
         ] {
             assert!(detector(&[flag, bad]).is_err(), "detector {flag} {bad}");
         }
+        // `export --batch 0` reached burn-onnx, which failed on an empty tensor.
+        let export = |batch: &str| {
+            Cli::try_parse_from([
+                "mvsa-trainer",
+                "export",
+                "--domain",
+                "onion_sorting",
+                "--checkpoint",
+                "c",
+                "--out",
+                "o",
+                "--batch",
+                batch,
+            ])
+        };
+        assert!(export("2").is_ok());
+        let err = export("0").unwrap_err().to_string();
+        assert!(err.contains("must be at least 1"), "{err}");
     }
 
     /// `--bn-passes` reaches the training configuration and its re-estimate; 0 is refused.
