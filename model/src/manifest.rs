@@ -641,8 +641,16 @@ impl Manifest {
 
     /// Sets `model_id` and writes the manifest as pretty JSON to `dir/manifest.json`.
     pub fn write(&mut self, dir: &Path) -> Result<PathBuf, ManifestError> {
-        self.model_id = self.compute_model_id();
         let path = dir.join(MANIFEST_FILE);
+        self.write_file(&path)?;
+        Ok(path)
+    }
+
+    /// As [`Self::write`], to a file of any name (an exporter stages the manifest under another
+    /// name and renames it into place).
+    pub fn write_file(&mut self, path: &Path) -> Result<(), ManifestError> {
+        self.model_id = self.compute_model_id();
+        let path = path.to_owned();
         let mut text = serde_json::to_string_pretty(self)
             .map_err(|e| ManifestError::Invalid(format!("cannot serialise the manifest: {e}")))?;
         text.push('\n');
@@ -650,7 +658,7 @@ impl Manifest {
             path: path.clone(),
             source,
         })?;
-        Ok(path)
+        Ok(())
     }
 }
 

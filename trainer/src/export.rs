@@ -20,8 +20,8 @@ use burn::tensor::{Device, Tensor};
 use burn_onnx::export::OnnxExporter;
 use mvsa_domain::DomainSpec;
 use mvsa_model::manifest::{
-    DomainRef, FORMAT_VERSION, GraphRole, GraphSpec, Manifest, ManifestError, ModelDir,
-    Preprocessing, TensorSpec, TrainingInfo, Variant, file_sha256,
+    DomainRef, FORMAT_VERSION, GraphRole, GraphSpec, MANIFEST_FILE, Manifest, ManifestError,
+    ModelDir, Preprocessing, TensorSpec, TrainingInfo, Variant, file_sha256,
 };
 use onnx_ir::{Message, ModelProto};
 
@@ -332,8 +332,17 @@ pub struct ExportInfo {
     pub batch: usize,
 }
 
+/// What an export's files are written as before they are renamed into place.
+pub const STAGING_SUFFIX: &str = ".partial";
+
+fn staged(dir: &Path, file: &str) -> std::path::PathBuf {
+    dir.join(format!("{file}{STAGING_SUFFIX}"))
+}
+
 /// Writes the three graphs and `manifest.json` into `dir` (created if missing) and reopens it
-/// as the fusion server would.
+/// as the fusion server would. Every file is written under a staging name first and renamed
+/// into place only once all four are written, the manifest last: an export that fails (a full
+/// disk, say) leaves a model already in `dir` as it was, and removes what it staged.
 pub fn export_model_dir(
     net: &MvsaNet,
     cfg: &NetConfig,
@@ -360,23 +369,52 @@ pub fn export_model_dir(
         (GraphRole::ActionEncoder, ACTION_ENCODER_FILE),
         (GraphRole::ActionHead, ACTION_HEAD_FILE),
     ];
-    let mut specs = Vec::new();
-    for ((bytes, io), (role, file)) in graphs.iter().zip(io).zip(roles) {
-        let path = dir.join(file);
-        std::fs::write(&path, bytes).map_err(|source| ExportError::Io {
-            path: path.clone(),
-            source,
-        })?;
-        let sha256 = file_sha256(&path).map_err(|source| ExportError::Io { path, source })?;
-        specs.push(GraphSpec {
-            role,
-            file: file.to_owned(),
-            sha256,
-            inputs: io.inputs,
-            outputs: io.outputs,
-        });
+    let files = [
+        STATE_FILE,
+        ACTION_ENCODER_FILE,
+        ACTION_HEAD_FILE,
+        MANIFEST_FILE,
+    ];
+    let stage = || -> Result<(), ExportError> {
+        let mut specs = Vec::new();
+        for ((bytes, io), (role, file)) in graphs.iter().zip(io).zip(roles) {
+            let path = staged(dir, file);
+            std::fs::write(&path, bytes).map_err(|source| ExportError::Io {
+                path: path.clone(),
+                source,
+            })?;
+            let sha256 = file_sha256(&path).map_err(|source| ExportError::Io { path, source })?;
+            specs.push(GraphSpec {
+                role,
+                file: file.to_owned(),
+                sha256,
+                inputs: io.inputs,
+                outputs: io.outputs,
+            });
+        }
+        manifest_of(cfg, spec, info, specs).write_file(&staged(dir, MANIFEST_FILE))?;
+        Ok(())
+    };
+    if let Err(e) = stage() {
+        for file in files {
+            let _ = std::fs::remove_file(staged(dir, file));
+        }
+        return Err(e);
     }
-    let mut manifest = Manifest {
+    for file in files {
+        let (from, to) = (staged(dir, file), dir.join(file));
+        std::fs::rename(&from, &to).map_err(|source| ExportError::Io { path: to, source })?;
+    }
+    Ok(ModelDir::open_for(dir, spec)?)
+}
+
+fn manifest_of(
+    cfg: &NetConfig,
+    spec: &DomainSpec,
+    info: &ExportInfo,
+    specs: Vec<GraphSpec>,
+) -> Manifest {
+    Manifest {
         format_version: FORMAT_VERSION,
         model_id: String::new(),
         domain: DomainRef::from_spec(spec),
@@ -389,7 +427,5 @@ pub fn export_model_dir(
         seed: info.seed,
         training: info.training.clone(),
         metrics: info.metrics.clone(),
-    };
-    manifest.write(dir)?;
-    Ok(ModelDir::open_for(dir, spec)?)
+    }
 }

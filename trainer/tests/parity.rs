@@ -388,6 +388,70 @@ fn report(compared: &[Compared]) {
     }
 }
 
+/// An export that fails part-way (here its second graph cannot be written) leaves the model
+/// already in the directory byte for byte as it was, loadable, and nothing staged behind it.
+#[test]
+fn a_failed_export_leaves_the_model_in_place() {
+    use mvsa_trainer::export::{ACTION_ENCODER_FILE, STAGING_SUFFIX};
+    let spec = small_spec();
+    let views: Vec<String> = spec.views.iter().map(|v| v.name.clone()).collect();
+    let cfg = config(&spec, Fusion::Gated, true, views.len());
+    let info = ExportInfo {
+        variant: Variant::Mvsa,
+        views,
+        seed: 42,
+        training: TrainingInfo::default(),
+        metrics: BTreeMap::new(),
+        depth_clip_m: 4.0,
+        batch: BATCH,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let first = train_a_little(&cfg, &mut Lcg(42));
+    let model = export_model_dir(&first, &cfg, &spec, &info, dir.path()).unwrap();
+    let snapshot = |d: &std::path::Path| -> BTreeMap<String, Vec<u8>> {
+        std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.is_file())
+            .map(|p| {
+                (
+                    p.file_name().unwrap().to_string_lossy().into_owned(),
+                    std::fs::read(&p).unwrap(),
+                )
+            })
+            .collect()
+    };
+    let before = snapshot(dir.path());
+    assert_eq!(before.len(), 4, "{:?}", before.keys());
+
+    // A directory where the encoder is staged: writing it fails after the state graph is staged.
+    let blocker = dir
+        .path()
+        .join(format!("{ACTION_ENCODER_FILE}{STAGING_SUFFIX}"));
+    std::fs::create_dir(&blocker).unwrap();
+    let second = train_a_little(&cfg, &mut Lcg(7));
+    let err = export_model_dir(&second, &cfg, &spec, &info, dir.path()).unwrap_err();
+    assert!(
+        err.to_string().contains("cannot write the model directory"),
+        "{err}"
+    );
+    assert_eq!(
+        snapshot(dir.path()),
+        before,
+        "the model in place is untouched"
+    );
+    let reopened = mvsa_model::manifest::ModelDir::open_for(dir.path(), &spec).unwrap();
+    assert_eq!(reopened.manifest.model_id, model.manifest.model_id);
+
+    // Once the blocker is gone the same export goes through and replaces the model.
+    std::fs::remove_dir(&blocker).unwrap();
+    let replaced = export_model_dir(&second, &cfg, &spec, &info, dir.path()).unwrap();
+    assert_ne!(replaced.manifest.model_id, model.manifest.model_id);
+    let after = snapshot(dir.path());
+    assert_eq!(after.len(), 4, "{:?}", after.keys());
+    assert_ne!(after, before);
+}
+
 #[test]
 fn mvsa_graphs_match_onnx_runtime() {
     let compared = check_variant(Fusion::Gated, true, Variant::Mvsa, false);
