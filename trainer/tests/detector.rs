@@ -387,6 +387,25 @@ fn detector_command_writes_the_model_and_card_and_refuses_bad_input() {
     .unwrap();
     assert!(out.join(CARD_FILE).is_file());
 
+    // A run that fails at its last write (the card's staging path is a directory) leaves the
+    // detector in place byte for byte, and its staged model is removed.
+    let files = || {
+        (
+            std::fs::read(out.join(MODEL_FILE)).unwrap(),
+            std::fs::read(out.join(CARD_FILE)).unwrap(),
+        )
+    };
+    let before = files();
+    let suffix = mvsa_trainer::export::STAGING_SUFFIX;
+    let blocker = out.join(format!("{CARD_FILE}{suffix}"));
+    std::fs::create_dir(&blocker).unwrap();
+    let err = run(Cli::try_parse_from(args(&["--seed", "9"])).unwrap()).unwrap_err();
+    assert!(err.to_string().contains(CARD_FILE), "{err}");
+    assert!(files() == before, "the detector in place is untouched");
+    assert!(!out.join(format!("{MODEL_FILE}{suffix}")).exists());
+    std::fs::remove_dir(&blocker).unwrap();
+    DetectorCard::read(&out).unwrap();
+
     // Refusals: wrong domain, unknown class list, no training episode left.
     let bad = |extra: &[&str], domain: &str| {
         let mut a = args(extra);

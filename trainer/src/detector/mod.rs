@@ -390,121 +390,139 @@ pub fn run(
         path: out.to_owned(),
         source,
     })?;
-    let model_path = out.join(MODEL_FILE);
-    let bytes = export::export_onnx(&net, &arch)?;
-    std::fs::write(&model_path, &bytes).map_err(|source| DetectorError::Io {
-        path: model_path.clone(),
-        source,
-    })?;
-    let sha256 =
-        mvsa_model::manifest::file_sha256(&model_path).map_err(|source| DetectorError::Io {
+    // Both files are staged and renamed into place once both are written, the card last, as
+    // the model export does: a run that fails leaves a detector already in `out` as it was.
+    let staged = |file: &str| out.join(format!("{file}{}", crate::export::STAGING_SUFFIX));
+    let model_path = staged(MODEL_FILE);
+    let card_path = staged(CARD_FILE);
+    let result = (|| -> Result<DetectorCard, DetectorError> {
+        let bytes = export::export_onnx(&net, &arch)?;
+        std::fs::write(&model_path, &bytes).map_err(|source| DetectorError::Io {
             path: model_path.clone(),
             source,
         })?;
+        let sha256 =
+            mvsa_model::manifest::file_sha256(&model_path).map_err(|source| DetectorError::Io {
+                path: model_path.clone(),
+                source,
+            })?;
 
-    let ids = |eps: &[usize]| -> Vec<String> {
-        eps.iter()
-            .filter_map(|&e| dataset.episodes().get(e).map(|ep| ep.id.clone()))
-            .collect()
-    };
-    let metrics = if test_eps.is_empty() {
-        None
-    } else {
-        let test = load_images(dataset, &classes, &test_eps)?;
-        let config = eval_config(classes.len());
-        let detections =
-            train::detect_onnx(&model_path, &test, &config, SessionOptions::default())?;
-        let agnostic = class_agnostic(&test, &detections);
-        let per_class = score(&test, detections, classes.len());
-        let map50 = mean_ap(&per_class);
-        Some(DetectorMetrics {
-            iou_threshold: MAP_IOU,
-            episodes: ids(&test_eps),
-            images: test.len(),
-            map50,
-            class_agnostic_ap50: agnostic,
-            per_class: classes
-                .iter()
-                .zip(per_class)
-                .map(|(c, metric)| ClassMetric {
-                    class: c.clone(),
-                    metric,
-                })
-                .collect(),
-            detect_config: config,
-            how: format!(
-                "every camera image of the held-out episodes through {MODEL_FILE} on ONNX Runtime \
+        let ids = |eps: &[usize]| -> Vec<String> {
+            eps.iter()
+                .filter_map(|&e| dataset.episodes().get(e).map(|ep| ep.id.clone()))
+                .collect()
+        };
+        let metrics = if test_eps.is_empty() {
+            None
+        } else {
+            let test = load_images(dataset, &classes, &test_eps)?;
+            let config = eval_config(classes.len());
+            let detections =
+                train::detect_onnx(&model_path, &test, &config, SessionOptions::default())?;
+            let agnostic = class_agnostic(&test, &detections);
+            let per_class = score(&test, detections, classes.len());
+            let map50 = mean_ap(&per_class);
+            Some(DetectorMetrics {
+                iou_threshold: MAP_IOU,
+                episodes: ids(&test_eps),
+                images: test.len(),
+                map50,
+                class_agnostic_ap50: agnostic,
+                per_class: classes
+                    .iter()
+                    .zip(per_class)
+                    .map(|(c, metric)| ClassMetric {
+                        class: c.clone(),
+                        metric,
+                    })
+                    .collect(),
+                detect_config: config,
+                how: format!(
+                    "every camera image of the held-out episodes through {MODEL_FILE} on ONNX Runtime \
                  (mvsa_model::detect::Detector); VOC all-point AP at IoU >= {MAP_IOU}, boxes with \
                  fewer than {} visible pixels or under {} of their extent visible ignored",
-                data::MIN_VISIBLE_PX,
-                data::MIN_VISIBLE_FRACTION
-            ),
-        })
-    };
-    // The colours are a recommendation: a dataset they cannot be measured on (an expert never
-    // seen) still gets its detector, and a card without `tracking`.
-    let identity = if spec.n_experts() > 1 {
-        match identity::measure(dataset, spec, &train_eps, &test_eps) {
-            Ok(r) => Some(r),
-            Err(DetectorError::Config { reason, .. }) => {
-                tracing::warn!("the card recommends no expert colours: {reason}");
-                None
+                    data::MIN_VISIBLE_PX,
+                    data::MIN_VISIBLE_FRACTION
+                ),
+            })
+        };
+        // The colours are a recommendation: a dataset they cannot be measured on (an expert never
+        // seen) still gets its detector, and a card without `tracking`.
+        let identity = if spec.n_experts() > 1 {
+            match identity::measure(dataset, spec, &train_eps, &test_eps) {
+                Ok(r) => Some(r),
+                Err(DetectorError::Config { reason, .. }) => {
+                    tracing::warn!("the card recommends no expert colours: {reason}");
+                    None
+                }
+                Err(e) => return Err(e),
             }
-            Err(e) => return Err(e),
-        }
-    } else {
-        None
-    };
-    let card = DetectorCard {
-        tracking: identity.as_ref().map(identity::IdentityReport::tracking),
-        identity,
-        format: CARD_FORMAT.into(),
-        format_version: CARD_FORMAT_VERSION,
-        domain: spec.name.clone(),
-        domain_digest: spec.digest(),
-        model: MODEL_FILE.into(),
-        sha256,
-        layout: OutputLayout::Yolov8,
-        input: InputCard {
-            name: export::INPUT_NAME.into(),
-            shape: vec![1, 3, height, width],
-            width,
-            height,
-            preprocessing: format!(
-                "letterbox (aspect kept, centred, padded with {LETTERBOX_PAD}), RGB, NCHW, value / 255 \
+        } else {
+            None
+        };
+        let card = DetectorCard {
+            tracking: identity.as_ref().map(identity::IdentityReport::tracking),
+            identity,
+            format: CARD_FORMAT.into(),
+            format_version: CARD_FORMAT_VERSION,
+            domain: spec.name.clone(),
+            domain_digest: spec.digest(),
+            model: MODEL_FILE.into(),
+            sha256,
+            layout: OutputLayout::Yolov8,
+            input: InputCard {
+                name: export::INPUT_NAME.into(),
+                shape: vec![1, 3, height, width],
+                width,
+                height,
+                preprocessing: format!(
+                    "letterbox (aspect kept, centred, padded with {LETTERBOX_PAD}), RGB, NCHW, value / 255 \
                  (mvsa_model::detect::Letterbox)"
-            ),
-        },
-        output: OutputCard {
-            name: export::OUTPUT_NAME.into(),
-            shape: vec![1, arch.channels(), arch.candidates()],
-            rows: format!(
-                "cx, cy, w, h in network input pixels, then {} class scores in [0, 1] (no objectness); \
+                ),
+            },
+            output: OutputCard {
+                name: export::OUTPUT_NAME.into(),
+                shape: vec![1, arch.channels(), arch.candidates()],
+                rows: format!(
+                    "cx, cy, w, h in network input pixels, then {} class scores in [0, 1] (no objectness); \
                  candidate n is grid cell (row n / {gw}, column n % {gw}) of stride {}",
-                classes.len(),
-                arch.stride(),
-                gw = arch.grid()[1],
-            ),
-        },
-        detect_config: recommended_config(classes.len()),
-        architecture: arch,
-        metrics,
-        training: DetectorTraining {
-            dataset: cfg.dataset.clone(),
-            episodes: ids(&train_eps),
-            images: train_images,
-            boxes,
-            config: cfg.train.clone(),
-            stats,
-            command: cfg.command.clone(),
-        },
-        classes,
+                    classes.len(),
+                    arch.stride(),
+                    gw = arch.grid()[1],
+                ),
+            },
+            detect_config: recommended_config(classes.len()),
+            architecture: arch,
+            metrics,
+            training: DetectorTraining {
+                dataset: cfg.dataset.clone(),
+                episodes: ids(&train_eps),
+                images: train_images,
+                boxes,
+                config: cfg.train.clone(),
+                stats,
+                command: cfg.command.clone(),
+            },
+            classes,
+        };
+        let text = serde_json::to_string_pretty(&card)?;
+        std::fs::write(&card_path, text + "\n").map_err(|source| DetectorError::Io {
+            path: card_path.clone(),
+            source,
+        })?;
+        Ok(card)
+    })();
+    let card = match result {
+        Ok(card) => card,
+        Err(e) => {
+            let _ = std::fs::remove_file(&model_path);
+            let _ = std::fs::remove_file(&card_path);
+            return Err(e);
+        }
     };
-    let card_path = out.join(CARD_FILE);
-    let text = serde_json::to_string_pretty(&card)?;
-    std::fs::write(&card_path, text + "\n").map_err(|source| DetectorError::Io {
-        path: card_path,
-        source,
-    })?;
+    for (from, file) in [(&model_path, MODEL_FILE), (&card_path, CARD_FILE)] {
+        let to = out.join(file);
+        std::fs::rename(from, &to).map_err(|source| DetectorError::Io { path: to, source })?;
+    }
     Ok(card)
 }
