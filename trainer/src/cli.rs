@@ -665,56 +665,58 @@ fn parse_folds(text: &str) -> Result<usize, String> {
     }
 }
 
-fn parse_finite<T: std::str::FromStr + Into<f64> + Copy>(text: &str) -> Result<(T, f64), String> {
+/// A finite number that `ok` accepts; otherwise "must {what}, got X".
+fn parse_number<T>(text: &str, ok: fn(f64) -> bool, what: &str) -> Result<T, String>
+where
+    T: std::str::FromStr + Into<f64> + Copy + std::fmt::Display,
+{
     let x: T = text
         .parse()
         .map_err(|_| format!("{text:?} is not a number"))?;
     let v: f64 = x.into();
-    if v.is_finite() {
-        Ok((x, v))
+    if !v.is_finite() {
+        Err(format!("must be finite, got {x}"))
+    } else if ok(v) {
+        Ok(x)
     } else {
-        Err(format!("must be finite, got {v}"))
+        Err(format!("must {what}, got {x}"))
     }
 }
 
 /// `--learning-rate`: finite and above 0.
 fn parse_rate(text: &str) -> Result<f64, String> {
-    match parse_finite::<f64>(text)? {
-        (x, _) if x > 0.0 => Ok(x),
-        (x, _) => Err(format!("must be above 0, got {x}")),
-    }
+    parse_number(text, |x| x > 0.0, "be above 0")
 }
 
 /// `--weight-decay`, `--aux-weight`: finite and not negative.
-fn parse_weight<T: std::str::FromStr + Into<f64> + Copy>(text: &str) -> Result<T, String> {
-    match parse_finite::<T>(text)? {
-        (x, v) if v >= 0.0 => Ok(x),
-        (_, v) => Err(format!("must not be negative, got {v}")),
-    }
+fn parse_weight<T>(text: &str) -> Result<T, String>
+where
+    T: std::str::FromStr + Into<f64> + Copy + std::fmt::Display,
+{
+    parse_number(text, |x| x >= 0.0, "not be negative")
 }
 
 /// `--view-dropout`, `--degrade-prob`: a probability, 0 to 1.
 fn parse_probability(text: &str) -> Result<f64, String> {
-    match parse_finite::<f64>(text)? {
-        (x, _) if (0.0..=1.0).contains(&x) => Ok(x),
-        (x, _) => Err(format!("must be a probability from 0 to 1, got {x}")),
-    }
+    parse_number(
+        text,
+        |x| (0.0..=1.0).contains(&x),
+        "be a probability from 0 to 1",
+    )
 }
 
 /// `--gate-holdout`: a fraction in [0, 1) (1 would leave the experts nothing to learn from).
 fn parse_fraction_below_one(text: &str) -> Result<f64, String> {
-    match parse_finite::<f64>(text)? {
-        (x, _) if (0.0..1.0).contains(&x) => Ok(x),
-        (x, _) => Err(format!("must be at least 0 and below 1, got {x}")),
-    }
+    parse_number(
+        text,
+        |x| (0.0..1.0).contains(&x),
+        "be at least 0 and below 1",
+    )
 }
 
 /// `--depth-clip-m`: finite and above 0.
 fn parse_metres(text: &str) -> Result<f32, String> {
-    match parse_finite::<f32>(text)? {
-        (x, _) if x > 0.0 => Ok(x),
-        (x, _) => Err(format!("must be above 0 metres, got {x}")),
-    }
+    parse_number(text, |x| x > 0.0, "be above 0 metres")
 }
 
 /// `--noise-sigma-max`: above training's smallest sigma (0.03), at most 1 (inputs are 0..1).

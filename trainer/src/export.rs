@@ -335,8 +335,30 @@ pub struct ExportInfo {
 /// What an export's files are written as before they are renamed into place.
 pub const STAGING_SUFFIX: &str = ".partial";
 
-fn staged(dir: &Path, file: &str) -> std::path::PathBuf {
+/// Where `file` of `dir` is staged.
+pub(crate) fn staged(dir: &Path, file: &str) -> std::path::PathBuf {
     dir.join(format!("{file}{STAGING_SUFFIX}"))
+}
+
+/// Settles files staged in `dir` (see [`staged`]): when staging succeeded, renames each into
+/// place in the order given (the file that names the others last); when it failed, removes
+/// what was staged. A failed rename is `(path, error)`.
+pub(crate) fn settle_staged<T, E>(
+    dir: &Path,
+    files: &[&str],
+    staging: Result<T, E>,
+) -> Result<Result<T, E>, (std::path::PathBuf, std::io::Error)> {
+    if staging.is_err() {
+        for file in files {
+            let _ = std::fs::remove_file(staged(dir, file));
+        }
+        return Ok(staging);
+    }
+    for file in files {
+        let to = dir.join(file);
+        std::fs::rename(staged(dir, file), &to).map_err(|e| (to, e))?;
+    }
+    Ok(staging)
 }
 
 /// Writes the three graphs and `manifest.json` into `dir` (created if missing) and reopens it
@@ -369,12 +391,6 @@ pub fn export_model_dir(
         (GraphRole::ActionEncoder, ACTION_ENCODER_FILE),
         (GraphRole::ActionHead, ACTION_HEAD_FILE),
     ];
-    let files = [
-        STATE_FILE,
-        ACTION_ENCODER_FILE,
-        ACTION_HEAD_FILE,
-        MANIFEST_FILE,
-    ];
     let stage = || -> Result<(), ExportError> {
         let mut specs = Vec::new();
         for ((bytes, io), (role, file)) in graphs.iter().zip(io).zip(roles) {
@@ -395,16 +411,13 @@ pub fn export_model_dir(
         manifest_of(cfg, spec, info, specs).write_file(&staged(dir, MANIFEST_FILE))?;
         Ok(())
     };
-    if let Err(e) = stage() {
-        for file in files {
-            let _ = std::fs::remove_file(staged(dir, file));
-        }
-        return Err(e);
-    }
-    for file in files {
-        let (from, to) = (staged(dir, file), dir.join(file));
-        std::fs::rename(&from, &to).map_err(|source| ExportError::Io { path: to, source })?;
-    }
+    let files: Vec<&str> = roles
+        .iter()
+        .map(|&(_, f)| f)
+        .chain([MANIFEST_FILE])
+        .collect();
+    settle_staged(dir, &files, stage())
+        .map_err(|(path, source)| ExportError::Io { path, source })??;
     Ok(ModelDir::open_for(dir, spec)?)
 }
 

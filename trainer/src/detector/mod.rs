@@ -392,9 +392,8 @@ pub fn run(
     })?;
     // Both files are staged and renamed into place once both are written, the card last, as
     // the model export does: a run that fails leaves a detector already in `out` as it was.
-    let staged = |file: &str| out.join(format!("{file}{}", crate::export::STAGING_SUFFIX));
-    let model_path = staged(MODEL_FILE);
-    let card_path = staged(CARD_FILE);
+    let model_path = crate::export::staged(out, MODEL_FILE);
+    let card_path = crate::export::staged(out, CARD_FILE);
     let result = (|| -> Result<DetectorCard, DetectorError> {
         let bytes = export::export_onnx(&net, &arch)?;
         std::fs::write(&model_path, &bytes).map_err(|source| DetectorError::Io {
@@ -512,17 +511,6 @@ pub fn run(
         })?;
         Ok(card)
     })();
-    let card = match result {
-        Ok(card) => card,
-        Err(e) => {
-            let _ = std::fs::remove_file(&model_path);
-            let _ = std::fs::remove_file(&card_path);
-            return Err(e);
-        }
-    };
-    for (from, file) in [(&model_path, MODEL_FILE), (&card_path, CARD_FILE)] {
-        let to = out.join(file);
-        std::fs::rename(from, &to).map_err(|source| DetectorError::Io { path: to, source })?;
-    }
-    Ok(card)
+    crate::export::settle_staged(out, &[MODEL_FILE, CARD_FILE], result)
+        .map_err(|(path, source)| DetectorError::Io { path, source })?
 }
