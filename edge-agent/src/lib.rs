@@ -32,6 +32,25 @@ use crate::stats::{RateLimitedWarn, Stats};
 /// The paper's capture rate.
 pub const DEFAULT_FPS: f64 = 10.0;
 
+/// The fastest capture rate `--fps` takes.
+pub const MAX_FPS: f64 = 1000.0;
+
+/// A capture rate `--fps` takes, in (0, [`MAX_FPS`]] frames per second, else why not.
+pub fn check_fps(fps: f64) -> Result<f64, String> {
+    if fps.is_finite() && fps > 0.0 && fps <= MAX_FPS {
+        Ok(fps)
+    } else {
+        Err(format!("must be in (0, {MAX_FPS}], got {fps}"))
+    }
+}
+
+/// The deepest capture-to-encode queue `--queue` takes: 64 frames is over 6 s at 10 FPS, and
+/// about 650 MB of 1080p RGB-D; a queue that deep only delays what it publishes.
+pub const MAX_QUEUE: usize = 64;
+
+/// The longest `--stats-interval-s`: one stats line a day.
+const MAX_STATS_INTERVAL_S: f64 = 86_400.0;
+
 /// Zenoh's default wait before dropping a congested message is 1 ms, which silently loses large
 /// frames on any hiccup; a third of a 30 FPS frame period rides those out (see the README).
 const WAIT_BEFORE_DROP_US: &str = "10000";
@@ -70,7 +89,8 @@ pub struct Args {
     /// Capture rate [default: the recording's rate for replays, else 10].
     #[arg(long)]
     pub fps: Option<f64>,
-    /// Stop after this many captured frames (default: run until stopped or a replay ends).
+    /// Stop after this many captured frames, at least 1 (default: run until stopped or a
+    /// replay ends).
     #[arg(long)]
     pub max_frames: Option<u64>,
 
@@ -95,7 +115,7 @@ pub struct Args {
     /// patrol]; agents of one world share it (sim source).
     #[arg(long)]
     pub episode_s: Option<f64>,
-    /// Degradations of this camera, e.g. `noise@5s`, `dead@10s`, `drop:0.2@0s` (sim source; repeatable).
+    /// Degradations of this camera, e.g. `noise@5s`, `dead@10s`, `drop=0.2@0s` (sim source; repeatable).
     #[arg(long = "degrade")]
     pub degrade: Vec<String>,
 
@@ -131,10 +151,10 @@ pub struct Args {
     pub jpeg_quality: u8,
     #[arg(long, value_enum, default_value = "png16")]
     pub depth_encoding: DepthCodec,
-    /// Frames held between capture and encoding; when full the oldest is dropped.
+    /// Frames held between capture and encoding, 1-64; when full the oldest is dropped.
     #[arg(long, default_value_t = 2)]
     pub queue: usize,
-    /// Seconds between stats lines (0: never).
+    /// Seconds between stats lines, at most a day (0: never).
     #[arg(long, default_value_t = 10.0)]
     pub stats_interval_s: f64,
     /// Key prefix cameras publish under.
@@ -227,10 +247,8 @@ impl Config {
         let camera = CameraId::new(&args.camera).map_err(|e| flag("--camera", e.to_string()))?;
         let cams_prefix =
             CamPrefix::new(&args.cams_prefix).map_err(|e| flag("--cams-prefix", e.to_string()))?;
-        if let Some(fps) = args.fps
-            && !(fps.is_finite() && fps > 0.0 && fps <= 1000.0)
-        {
-            return Err(flag("--fps", format!("must be in (0, 1000], got {fps}")));
+        if let Some(fps) = args.fps {
+            check_fps(fps).map_err(|e| flag("--fps", e))?;
         }
         if !(1..=100).contains(&args.jpeg_quality) {
             return Err(flag(
@@ -238,10 +256,31 @@ impl Config {
                 format!("must be 1-100, got {}", args.jpeg_quality),
             ));
         }
-        if !(args.stats_interval_s.is_finite() && args.stats_interval_s >= 0.0) {
+        if !(args.stats_interval_s.is_finite()
+            && (0.0..=MAX_STATS_INTERVAL_S).contains(&args.stats_interval_s))
+        {
             return Err(flag(
                 "--stats-interval-s",
-                format!("must be >= 0, got {}", args.stats_interval_s),
+                format!(
+                    "must be 0 (never) to {MAX_STATS_INTERVAL_S} s, got {}",
+                    args.stats_interval_s
+                ),
+            ));
+        }
+        if args.max_frames == Some(0) {
+            return Err(flag(
+                "--max-frames",
+                "must be at least 1 (leave it out to run until stopped)".into(),
+            ));
+        }
+        if !(1..=MAX_QUEUE).contains(&args.queue) {
+            return Err(flag(
+                "--queue",
+                format!(
+                    "must be 1-{MAX_QUEUE} frames (a deeper queue only adds latency and memory), \
+                     got {}",
+                    args.queue
+                ),
             ));
         }
         let dataset = || {
@@ -315,7 +354,7 @@ impl Config {
                 jpeg_quality: args.jpeg_quality,
                 depth: args.depth_encoding,
             },
-            queue: args.queue.max(1),
+            queue: args.queue,
             stats_interval: (args.stats_interval_s > 0.0)
                 .then(|| Duration::from_secs_f64(args.stats_interval_s)),
             cams_prefix,

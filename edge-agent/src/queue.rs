@@ -28,12 +28,13 @@ pub enum Pop<T> {
 }
 
 impl<T> DropOldest<T> {
-    /// A queue holding at most `capacity` items (at least 1).
+    /// A queue holding at most `capacity` items (at least 1). Room grows as items arrive, so
+    /// a large bound costs nothing until it is used.
     pub fn new(capacity: usize) -> Self {
         let capacity = capacity.max(1);
         Self {
             inner: Mutex::new(Inner {
-                items: VecDeque::with_capacity(capacity),
+                items: VecDeque::new(),
                 closed: false,
             }),
             ready: Condvar::new(),
@@ -105,6 +106,15 @@ mod tests {
         assert_eq!(q.pop_timeout(Duration::ZERO), Pop::Item(2));
         assert_eq!(q.pop_timeout(Duration::ZERO), Pop::Item(3));
         assert_eq!(q.pop_timeout(Duration::from_millis(5)), Pop::TimedOut);
+    }
+
+    /// The bound is not allocated up front: `new(usize::MAX)` once aborted the process.
+    #[test]
+    fn a_huge_bound_costs_nothing_until_used() {
+        let q = DropOldest::new(usize::MAX);
+        assert_eq!(q.push([0u8; 1024]), None);
+        assert_eq!(q.len(), 1);
+        assert_eq!(q.pop_timeout(Duration::ZERO), Pop::Item([0u8; 1024]));
     }
 
     #[test]

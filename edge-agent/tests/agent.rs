@@ -183,6 +183,21 @@ async fn bad_flags_are_refused_with_their_name() {
         ),
         (&["--camera", "front", "--fps", "0"][..], "--fps"),
         (
+            &["--camera", "front", "--max-frames", "0"][..],
+            "--max-frames",
+        ),
+        (&["--camera", "front", "--queue", "0"][..], "--queue"),
+        // Once a panic (`Duration::from_secs_f64`) and an abort (a queue's room allocated up
+        // front).
+        (
+            &["--camera", "front", "--stats-interval-s", "1e30"][..],
+            "--stats-interval-s",
+        ),
+        (
+            &["--camera", "front", "--queue", "100000000000000"][..],
+            "--queue",
+        ),
+        (
             &["--camera", "front", "--degrade", "melt@1s"][..],
             "--degrade",
         ),
