@@ -35,17 +35,19 @@ pub struct Args {
     #[arg(long = "camera", value_name = "VIEW=CAMERA")]
     pub cameras: Vec<String>,
     /// Largest capture-time distance from a set's pivot at which a frame joins it
-    /// (default: three quarters of a frame period).
+    /// (default: three quarters of a frame period; less than the frames queued per camera,
+    /// about a second).
     #[arg(long)]
     pub tolerance_ms: Option<f64>,
     /// Longest a frame waits for the other cameras before a set goes out with them absent
-    /// (default: two frame periods).
+    /// (default: two frame periods; less than the frames queued per camera, about a second).
     #[arg(long)]
     pub max_wait_ms: Option<f64>,
     /// Frames queued per camera before decoding; beyond it the oldest is dropped.
     #[arg(long, default_value_t = 4)]
     pub intake_queue: usize,
-    /// Frames whose capture time is further than this from the server clock are refused.
+    /// Frames whose capture time is further than this from the server clock are refused (at
+    /// least 1).
     #[arg(long, default_value_t = 5000)]
     pub max_clock_skew_ms: u64,
     /// fdatasync the store at most every N ms instead of after every step (0 = every step).
@@ -62,7 +64,7 @@ pub struct Args {
     /// ONNX Runtime library (default: ORT_DYLIB_PATH, then .cache/onnxruntime, then the exe dir).
     #[arg(long)]
     pub ort_dylib: Option<PathBuf>,
-    /// ONNX Runtime threads per operator.
+    /// ONNX Runtime threads per operator, at most the machine's cores.
     #[arg(long, default_value_t = 1)]
     pub intra_threads: usize,
     /// Re-encode all frames of each action window instead of caching encodings (benchmarks).
@@ -147,10 +149,41 @@ impl Args {
         if let Some(w) = self.max_wait_ms {
             config.sync.max_wait_ns = ms("max-wait-ms", w)?;
         }
+        // Beyond the span of a camera's queue, frames are pushed out before they could be
+        // matched (tolerance) or waited out (max wait: a stalled camera would stop every set).
+        let rate = config.spec.frame_rate_hz;
+        let span_ns = config.sync.queue_span_ns(rate);
+        let span = || {
+            format!(
+                "the synchronizer keeps {} frames per camera, {:.0} ms at {rate} Hz",
+                config.sync.queue_per_camera,
+                span_ns as f64 * 1e-6
+            )
+        };
+        if config.sync.tolerance_ns >= span_ns {
+            return Err(anyhow!(
+                "--tolerance-ms {:.0} must be shorter than the frames queued to match ({})",
+                config.sync.tolerance_ns as f64 * 1e-6,
+                span()
+            ));
+        }
+        if config.sync.max_wait_ns >= span_ns {
+            return Err(anyhow!(
+                "--max-wait-ms {:.0} must be shorter than the frames queued to wait ({}): \
+                 longer, a stalled camera would stop every set",
+                config.sync.max_wait_ns as f64 * 1e-6,
+                span()
+            ));
+        }
         if self.intake_queue == 0 {
             return Err(anyhow!("--intake-queue must be at least 1"));
         }
         config.intake_queue = self.intake_queue;
+        if self.max_clock_skew_ms == 0 {
+            return Err(anyhow!(
+                "--max-clock-skew-ms must be at least 1 (at 0 every frame would be refused)"
+            ));
+        }
         config.max_clock_skew_ns = self.max_clock_skew_ms.saturating_mul(1_000_000);
         config.durability = match self.fsync_interval_ms {
             0 => Durability::EveryStep,
@@ -178,9 +211,16 @@ impl Args {
             min_rgb_std: self.min_rgb_std,
         };
         config.ort_dylib = self.ort_dylib.clone();
+        let cores = std::thread::available_parallelism().map_or(1, usize::from);
+        if !(1..=cores).contains(&self.intra_threads) {
+            return Err(anyhow!(
+                "--intra-threads must be 1 to this machine's {cores} cores, got {}",
+                self.intra_threads
+            ));
+        }
         config.session = SessionOptions {
             optimization: Optimization::All,
-            intra_threads: self.intra_threads.max(1),
+            intra_threads: self.intra_threads,
         };
         if self.recompute_window {
             config.encoder_mode = EncoderMode::RecomputeWindow;
@@ -247,6 +287,49 @@ mod tests {
             let err = parse(bad).unwrap_err().to_string();
             let flag = bad[0].split('=').next().unwrap_or_default();
             assert!(err.contains(flag), "{bad:?}: {err}");
+        }
+    }
+
+    /// Synchronizer, clock and thread settings the server cannot work with are refused with
+    /// their flag; the largest that work are taken.
+    #[test]
+    fn sync_clock_and_thread_flags_outside_what_works_are_refused() {
+        // Onion sorting runs at 10 Hz: 10 frames, a second, per camera.
+        let config = parse(&["--tolerance-ms", "999", "--max-wait-ms", "999.5"]).unwrap();
+        assert_eq!(
+            (config.sync.tolerance_ns, config.sync.max_wait_ns),
+            (999_000_000, 999_500_000)
+        );
+        assert_eq!(
+            parse(&["--max-clock-skew-ms", "1"])
+                .unwrap()
+                .max_clock_skew_ns,
+            1_000_000
+        );
+        for (bad, says) in [
+            (
+                &["--tolerance-ms", "1000"][..],
+                "10 frames per camera, 1000 ms at 10 Hz",
+            ),
+            (
+                &["--tolerance-ms", "1e300"],
+                "shorter than the frames queued",
+            ),
+            (
+                &["--max-wait-ms", "1000"],
+                "a stalled camera would stop every set",
+            ),
+            (&["--max-wait-ms=-1"], "not a duration"),
+            (
+                &["--max-clock-skew-ms", "0"],
+                "every frame would be refused",
+            ),
+            (&["--intra-threads", "0"], "cores, got 0"),
+            (&["--intra-threads", "100000"], "cores, got 100000"),
+        ] {
+            let err = parse(bad).unwrap_err().to_string();
+            let flag = bad[0].split('=').next().unwrap_or_default();
+            assert!(err.contains(flag) && err.contains(says), "{bad:?}: {err}");
         }
     }
 

@@ -53,6 +53,13 @@ impl SyncConfig {
             min_interval_ns: period_ns / 2,
         }
     }
+
+    /// How long a camera's queue holds frames arriving at `frame_rate_hz`: a frame that waits
+    /// longer is pushed out by the ones behind it.
+    pub fn queue_span_ns(&self, frame_rate_hz: f64) -> u64 {
+        let period_ns = 1e9 / frame_rate_hz.max(1e-3);
+        (self.queue_per_camera as f64 * period_ns) as u64
+    }
 }
 
 /// A synchronized set: one slot per camera, in the order the synchronizer was given.
@@ -565,6 +572,32 @@ mod tests {
             t.push_next(7, 1, 1, "x"),
             Err(PushError::UnknownCamera(7))
         ));
+    }
+
+    /// Why `--max-wait-ms` is refused beyond the queue's span: while a live camera sends
+    /// nothing, every other camera's head is pushed out before its wait runs out, so no set
+    /// ever goes out; within the span the wait runs out and sets go out without it.
+    #[test]
+    fn a_wait_longer_than_the_queue_holds_stops_every_set() {
+        let at_10hz = |max_wait_ms: u64| {
+            let mut s = Synchronizer::new(
+                2,
+                SyncConfig {
+                    max_wait_ns: max_wait_ms * MS,
+                    ..SyncConfig::for_rate(10.0)
+                },
+            );
+            let mut sets = 0;
+            for k in 1..=100u64 {
+                s.push_next(0, k * 100 * MS, k * 100 * MS, "a").unwrap();
+                while s.poll(k * 100 * MS).is_some() {
+                    sets += 1;
+                }
+            }
+            (sets, s.config().queue_span_ns(10.0) / MS)
+        };
+        assert_eq!(at_10hz(900), (91, 1000));
+        assert_eq!(at_10hz(1100), (0, 1000));
     }
 
     #[test]
