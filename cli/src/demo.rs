@@ -28,7 +28,8 @@ pub struct DemoArgs {
     /// episode, so that the whole held-out episode is scored].
     #[arg(long, value_parser = crate::parse_seconds)]
     pub seconds: Option<f64>,
-    #[arg(long, default_value_t = 10.0)]
+    /// The cameras' capture rate.
+    #[arg(long, default_value_t = mvsa_edge_agent::DEFAULT_FPS, value_parser = parse_fps)]
     pub fps: f64,
     /// World seed. The shipped models were trained on episodes 0-3 of seed 0's world and
     /// scored on its episode 4 (the manifest's held-out figure).
@@ -52,6 +53,15 @@ pub struct DemoArgs {
     /// The trajectory store [default: a new folder under the system temp dir].
     #[arg(long)]
     pub data_dir: Option<PathBuf>,
+}
+
+/// `--fps`, refused when parsed (before a router or server starts) by the agents' own rule.
+fn parse_fps(text: &str) -> Result<f64, String> {
+    let fps: f64 = text
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?} is not a number of frames per second"))?;
+    mvsa_edge_agent::check_fps(fps)
 }
 
 /// World time that leads the scored episode: the cameras start this far before its first step,
@@ -150,22 +160,6 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         ort.display()
     );
 
-    let endpoint = match &args.listen {
-        Some(e) => e.clone(),
-        None => {
-            let port = std::net::TcpListener::bind("127.0.0.1:0")?
-                .local_addr()?
-                .port();
-            format!("tcp/127.0.0.1:{port}")
-        }
-    };
-    let router = zenoh::open(mvsa_transport::router_config(std::slice::from_ref(
-        &endpoint,
-    ))?)
-    .await
-    .map_err(|e| anyhow!("router on {endpoint}: {e}"))?;
-    println!("zenoh router: {endpoint}");
-
     let episode_s = args
         .episode_s
         .unwrap_or_else(|| mvsa_sim::shipped_episode_s(&args.domain));
@@ -189,6 +183,22 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             args.episode
         ));
     }
+    let endpoint = match &args.listen {
+        Some(e) => e.clone(),
+        None => {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")?
+                .local_addr()?
+                .port();
+            format!("tcp/127.0.0.1:{port}")
+        }
+    };
+    let router = zenoh::open(mvsa_transport::router_config(std::slice::from_ref(
+        &endpoint,
+    ))?)
+    .await
+    .map_err(|e| anyhow!("router on {endpoint}: {e}"))?;
+    println!("zenoh router: {endpoint}");
+
     let cameras: Vec<String> = world
         .camera_names()
         .iter()

@@ -65,6 +65,14 @@ fn the_demo_refuses_a_stretch_it_cannot_run() {
             "'--seconds <SECONDS>': 1000000000000000000000000000000 s is longer than a duration can be",
         ),
         (
+            &["--fps", "0"][..],
+            "invalid value '0' for '--fps <FPS>': must be in (0, 1000], got 0",
+        ),
+        (
+            &["--fps", "fast"][..],
+            "'--fps <FPS>': \"fast\" is not a number of frames per second",
+        ),
+        (
             &["--episode-s", "0"][..],
             "episode_s: 0 is not within 5..=90 seconds for this domain",
         ),
@@ -86,5 +94,8 @@ fn the_demo_refuses_a_stretch_it_cannot_run() {
         assert!(!out.status.success(), "{flags:?} ran");
         assert!(stderr.contains(message), "{flags:?}: {stderr}");
         assert!(!stderr.contains("panicked"), "{flags:?}: {stderr}");
+        // Refused before anything starts: no router, no server, no trajectory store.
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(!stdout.contains("zenoh router"), "{flags:?}: {stdout}");
     }
 }
