@@ -86,6 +86,14 @@ impl Args {
         if args.compose.is_empty() {
             bail!("--compose is empty\n{USAGE}");
         }
+        // The fault deadlines are a lease plus seconds: a lease that is no time refuses here,
+        // not as a panic in `Duration::from_secs_f64` mid-run.
+        if !(args.lease_s.is_finite() && args.lease_s > 0.0 && args.lease_s <= 3600.0) {
+            bail!(
+                "--lease-s must be the compose file's lease, over 0 and at most 3600 s, got {}\n{USAGE}",
+                args.lease_s
+            );
+        }
         Ok(args)
     }
 }
