@@ -9,6 +9,8 @@
 //! that, so neither a process crash nor a power cut loses a step anyone was given.
 //! [`Durability::Interval`] syncs at most once per interval: a power cut can then lose the
 //! last interval's steps (a process crash still loses nothing written, the kernel has them).
+//! A write the disk refuses (full, I/O error) is cut off again before `append` returns its
+//! error, so a segment never holds torn bytes before a stored step.
 //! At open, a torn record at the end of the newest segment (a crash mid-write) is cut off and
 //! counted; corruption inside an older segment stops the read of that segment there and is
 //! counted, without deleting anything.
@@ -138,6 +140,9 @@ struct ExpertLog {
     next_seq: u64,
     dirty: bool,
     last_sync: Instant,
+    /// The newest segment may hold bytes past its `bytes`: a refused write whose cut failed
+    /// too. They are cut before anything else is appended.
+    torn: bool,
 }
 
 /// A page of steps read from the store.
@@ -225,6 +230,7 @@ impl StepStore {
             next_seq: 0,
             dirty: false,
             last_sync: Instant::now(),
+            torn: false,
         };
         let last = files.len().saturating_sub(1);
         for (i, (first_seq, path)) in files.into_iter().enumerate() {
@@ -330,6 +336,7 @@ impl StepStore {
                     next_seq: 0,
                     dirty: false,
                     last_sync: Instant::now(),
+                    torn: false,
                 },
             );
         }
@@ -344,13 +351,24 @@ impl StepStore {
                 expected: log.next_seq,
             });
         }
+        if log.torn
+            && let Some(seg) = log.segments.last()
+        {
+            let cut = OpenOptions::new()
+                .write(true)
+                .open(&seg.path)
+                .and_then(|f| f.set_len(seg.bytes));
+            cut.map_err(io_err(&seg.path))?;
+        }
+        log.torn = false;
         let record_len = 8 + payload.len() as u64;
         let rotate = log
             .segments
             .last()
             .is_none_or(|s| s.bytes > 0 && s.bytes + record_len > config.segment_max_bytes);
         if rotate {
-            if let Some(f) = log.file.take() {
+            // Kept open until synced: a failed sync is tried again at the next append.
+            if let Some(f) = &log.file {
                 let path = log
                     .segments
                     .last()
@@ -358,6 +376,7 @@ impl StepStore {
                     .unwrap_or_default();
                 f.sync_data().map_err(io_err(&path))?;
             }
+            log.file = None;
             let path = log.dir.join(format!("seg-{:020}.log", step.seq));
             log.segments.push(Segment {
                 path,
@@ -390,15 +409,26 @@ impl StepStore {
         record.extend_from_slice(&(payload.len() as u32).to_le_bytes());
         record.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
         record.extend_from_slice(&payload);
-        file.write_all(&record).map_err(io_err(&seg.path))?;
-        log.dirty = true;
         let due = match config.durability {
             Durability::EveryStep => true,
             Durability::Interval(every) => log.last_sync.elapsed() >= every,
         };
+        let written = file
+            .write_all(&record)
+            .and_then(|()| if due { file.sync_data() } else { Ok(()) });
+        if let Err(e) = written {
+            // A full disk writes part of the record before it refuses; a failed sync leaves
+            // all of it unsure. Cut it, so the next record follows the last stored one (torn
+            // bytes mid-segment would end the scan at the next open, and every step after
+            // them with it).
+            if file.set_len(seg.bytes).is_err() {
+                log.file = None;
+                log.torn = true;
+            }
+            return Err(io_err(&seg.path)(e));
+        }
+        log.dirty = !due;
         if due {
-            file.sync_data().map_err(io_err(&seg.path))?;
-            log.dirty = false;
             log.last_sync = Instant::now();
         }
         seg.bytes += record_len;
@@ -799,6 +829,98 @@ mod tests {
         let store = StepStore::open(config).unwrap();
         assert_eq!(store.len("sorter"), 4);
         assert_eq!(store.recovery().truncated_bytes, 0);
+    }
+
+    /// The environment variable that makes [`a_write_the_disk_refuses_midway_leaves_no_torn_record`]
+    /// the child half: the store directory to fill.
+    const FULL_DISK_CHILD: &str = "MVSA_STORE_FULL_DISK_CHILD";
+
+    /// The process's file size limit (RLIMIT_FSIZE), from `/proc/self/limits`.
+    fn file_size_limit() -> Option<u64> {
+        let limits = fs::read_to_string("/proc/self/limits").ok()?;
+        let line = limits.lines().find(|l| l.starts_with("Max file size"))?;
+        line.split_whitespace().nth(3)?.parse().ok()
+    }
+
+    /// The child: under a file size limit, appends until the kernel refuses a write midway
+    /// (EFBIG after a short write), then checks that the refused record left no bytes behind.
+    fn fill_to_the_limit(dir: &Path) {
+        let limit = file_size_limit().expect("a file size limit");
+        let mut store = StepStore::open(StoreConfig::new(dir)).unwrap();
+        let mut stored = 0;
+        let err = loop {
+            match store.append(&step("sorter", stored)) {
+                Ok(()) => stored += 1,
+                Err(e) => break e,
+            }
+            assert!(stored < 10_000, "the limit of {limit} bytes never bit");
+        };
+        assert!(err.to_string().contains("os error 27"), "{err}");
+        let seg = dir.join("steps/sorter/seg-00000000000000000000.log");
+        let on_disk = fs::metadata(&seg).unwrap().len();
+        let kept = store.experts["sorter"].segments[0].bytes;
+        // Short of the limit: part of the refused record was written, then cut off again.
+        assert!(
+            kept < limit,
+            "records end exactly at the limit: nothing was torn"
+        );
+        assert_eq!(
+            on_disk, kept,
+            "the refused record's first bytes are still there"
+        );
+        // The same step again is refused the same way, and leaves nothing either.
+        assert!(store.append(&step("sorter", stored)).is_err());
+        assert_eq!(fs::metadata(&seg).unwrap().len(), kept);
+        println!("stored={stored}");
+    }
+
+    /// A disk that fills up (here a file size limit, the same short write and error) refuses
+    /// a record midway. The store cuts the part it wrote, so the steps appended once there is
+    /// room again follow the stored ones directly: they once followed the torn bytes, and at
+    /// the next open the scan stopped at those bytes and cut every step after them.
+    #[test]
+    fn a_write_the_disk_refuses_midway_leaves_no_torn_record() {
+        if let Some(dir) = std::env::var_os(FULL_DISK_CHILD) {
+            fill_to_the_limit(Path::new(&dir));
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let name = "store::tests::a_write_the_disk_refuses_midway_leaves_no_torn_record";
+        // 2 blocks of 512 bytes: a handful of records. SIGXFSZ ignored, so the write fails
+        // with EFBIG instead of killing the child.
+        let out = std::process::Command::new("sh")
+            .arg("-c")
+            .arg(r#"trap '' XFSZ; ulimit -f 2 && exec "$0" --exact "$1" --nocapture"#)
+            .arg(std::env::current_exe().unwrap())
+            .arg(name)
+            .env(FULL_DISK_CHILD, dir.path())
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "child failed:\n{stdout}\n{stderr}");
+        let stored: u64 = stdout
+            .lines()
+            .find_map(|l| l.strip_prefix("stored="))
+            .and_then(|n| n.trim().parse().ok())
+            .unwrap_or_else(|| panic!("the child ran no fill:\n{stdout}\n{stderr}"));
+        assert!(stored > 0);
+        // Room again: the next steps are stored after the kept ones, and all of them survive
+        // a reopen.
+        let config = StoreConfig::new(dir.path());
+        {
+            let mut store = StepStore::open(config.clone()).unwrap();
+            assert_eq!(store.recovery().truncated_bytes, 0);
+            assert_eq!(store.next_seq("sorter"), stored);
+            for seq in stored..stored + 3 {
+                store.append(&step("sorter", seq)).unwrap();
+            }
+        }
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.recovery().truncated_bytes, 0);
+        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+        assert_eq!(seqs, (0..stored + 3).collect::<Vec<_>>());
     }
 
     #[test]
