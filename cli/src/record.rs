@@ -154,12 +154,21 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     let mut step = 0u64;
     let mut epoch_ns: Option<u64> = None;
-    loop {
+    // The first error stops the recording; what was written before it is kept, finished and
+    // listed in dataset.toml (every step and frame is whole or absent, see DatasetWriter).
+    let mut stopped: Option<anyhow::Error> = None;
+    'record: loop {
         tokio::select! {
             () = &mut stop => break,
             () = async { match until { Some(u) => tokio::time::sleep_until(u).await, None => std::future::pending().await } } => break,
             sample = sub.recv_async() => {
-                let sample = sample.map_err(|e| anyhow!("zenoh: {e}"))?;
+                let sample = match sample {
+                    Ok(sample) => sample,
+                    Err(e) => {
+                        stopped = Some(anyhow!("zenoh: {e}"));
+                        break;
+                    }
+                };
                 match classify(&prefix, &cameras, &sample, &limits) {
                     Ok((view, frame)) if (frame.width, frame.height) != (metas[view].width, metas[view].height) => {
                         drop(frame);
@@ -184,7 +193,12 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                 if let Some((t, frame)) = slot {
                     match decode_pixels(frame) {
                         Ok(pixels) => {
-                            episode.write_frame(&cameras[view], frame.seq, *t as i64, &pixels)?;
+                            if let Err(e) =
+                                episode.write_frame(&cameras[view], frame.seq, *t as i64, &pixels)
+                            {
+                                stopped = Some(e.into());
+                                break 'record;
+                            }
                             cs.frame = Some(frame.seq);
                             cs.capture_ns = Some(*t as i64);
                             *summary.frames.entry(cameras[view].clone()).or_default() += 1;
@@ -194,22 +208,35 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                 }
                 cams.insert(cameras[view].clone(), cs);
             }
-            episode.write_step(&StepRecord {
+            let written = episode.write_step(&StepRecord {
                 step,
                 t_ns: set.time_ns.saturating_sub(epoch) as i64,
                 cameras: cams,
                 experts: unlabelled_experts(&spec),
-            })?;
+            });
+            if let Err(e) = written {
+                stopped = Some(e.into());
+                break 'record;
+            }
             step += 1;
             summary.partial_steps += u64::from(set.partial);
         }
     }
     summary.steps = step;
-    episode.finish()?;
-    writer.finish()?;
+    let finished = episode.finish().and_then(|()| writer.finish());
     drop(sub);
-    session.close().await.map_err(|e| anyhow!("zenoh: {e}"))?;
-    Ok(summary)
+    let closed = session.close().await.map_err(|e| anyhow!("zenoh: {e}"));
+    let out = args.out.display();
+    match (stopped, finished) {
+        (None, Ok(_)) => closed.map(|()| summary),
+        (Some(e), Ok(_)) => Err(e.context(format!(
+            "recording stopped after {step} steps; {out} holds them, a dataset as it stands"
+        ))),
+        (Some(e), Err(f)) => Err(e.context(format!(
+            "recording stopped after {step} steps, and {out} could not be finished ({f})"
+        ))),
+        (None, Err(f)) => Err(anyhow::Error::from(f).context(format!("finishing {out}"))),
+    }
 }
 
 fn reject(summary: &mut RecordSummary, cause: &str) {

@@ -157,3 +157,80 @@ fn durations_no_recording_can_last_are_refused() {
         }
     }
 }
+
+/// A disk that fills mid-recording (here a file size limit of 8 KB, the same short write and
+/// error) stops `mvsa record` with an error naming the steps kept, and what it wrote is a
+/// dataset that reads back: the line the disk refused is cut off, the manifest is written.
+/// It used to return at the error with no manifest, so the whole recording was unreadable.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_stops_the_recording_and_keeps_what_it_wrote() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    // 16 blocks of 512 bytes; SIGXFSZ ignored, so writes past the limit fail with EFBIG.
+    // Frames of 32x24 stay far below it: the labels file, a line a step, reaches it first.
+    let recorder = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(r#"trap '' XFSZ; ulimit -f 16 && exec "$0" "$@""#)
+        .arg(env!("CARGO_BIN_EXE_mvsa"))
+        .args(["record", "--seconds", "30", "--out"])
+        .arg(&out)
+        .args([
+            "-m",
+            "client",
+            "-e",
+            router.endpoint(),
+            "--no-multicast-scouting",
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()?;
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let mut agents = Vec::new();
+    for camera in ["front", "side", "top"] {
+        let mut flags = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
+        (flags.width, flags.height, flags.fps) = (32, 24, Some(10.0));
+        flags.max_frames = Some(300);
+        flags.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;
+        let config = mvsa_edge_agent::Config::from_args(&flags)?;
+        let mut stopped = stopped.clone();
+        agents.push(tokio::spawn(mvsa_edge_agent::run(config, async move {
+            let _ = stopped.wait_for(|&s| s).await;
+        })));
+    }
+    let done = within(
+        Duration::from_secs(25),
+        "the recorder stopping at the limit",
+        tokio::task::spawn_blocking(move || recorder.wait_with_output()),
+    )
+    .await???;
+    stop.send(true)?;
+    for agent in agents {
+        agent.await??;
+    }
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(!done.status.success(), "it ran on past the limit: {stderr}");
+    assert!(stderr.contains("os error 27"), "{stderr}");
+    let kept: u64 = stderr
+        .split("recording stopped after ")
+        .nth(1)
+        .and_then(|rest| rest.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no step count in: {stderr}"));
+    assert!(kept >= 5, "{stderr}");
+
+    let labels = out.join("episodes/ep000000/labels.jsonl");
+    assert!(std::fs::metadata(&labels)?.len() <= 8192);
+    let dataset = Dataset::open(&out)?;
+    assert_eq!(dataset.n_steps() as u64, kept);
+    let mut frames = 0;
+    for (n, step) in dataset.steps(0).enumerate() {
+        let step = step?;
+        assert_eq!(step.record.step, n as u64);
+        frames += step.frames.iter().flatten().count();
+    }
+    assert!(frames as u64 >= kept * 2, "{frames} frames in {kept} steps");
+    router.close().await
+}

@@ -2,7 +2,7 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -466,17 +466,17 @@ impl DatasetWriter {
                 std::fs::create_dir_all(&d).map_err(io(&d))?;
             }
             let path = cdir.join(INDEX);
-            let mut w = BufWriter::new(File::create(&path).map_err(io(&path))?);
-            writeln!(w, "{INDEX_HEADER}").map_err(io(&path))?;
+            let mut index = Lines::create(&path)?;
+            index.push(INDEX_HEADER)?;
             cams.push(CamWriter {
                 dir: cdir,
                 index_path: path,
-                index: w,
+                index,
                 last_seq: None,
             });
         }
         let labels_path = dir.join(LABELS);
-        let labels = BufWriter::new(File::create(&labels_path).map_err(io(&labels_path))?);
+        let labels = Lines::create(&labels_path)?;
         Ok(EpisodeWriter {
             owner: self,
             id: id.to_owned(),
@@ -518,8 +518,63 @@ impl DatasetWriter {
 struct CamWriter {
     dir: PathBuf,
     index_path: PathBuf,
-    index: BufWriter<File>,
+    index: Lines,
     last_seq: Option<u64>,
+}
+
+/// An append-only file of whole lines: a line the disk refuses midway (a full disk writes part
+/// of it first) is cut off again, so the file ends with the last line written whole and a
+/// reader never meets a torn line before later ones.
+#[derive(Debug)]
+struct Lines {
+    path: PathBuf,
+    file: File,
+    /// Bytes of the whole lines written.
+    len: u64,
+    /// The file may hold bytes past `len` (a refused line whose cut failed too): cut before
+    /// the next line.
+    torn: bool,
+}
+
+impl Lines {
+    /// A new, empty file at `path` (it must not exist).
+    fn create(path: &Path) -> Result<Self, DatasetError> {
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .create_new(true)
+            .open(path)
+            .map_err(io(path))?;
+        Ok(Self {
+            path: path.to_owned(),
+            file,
+            len: 0,
+            torn: false,
+        })
+    }
+
+    /// Appends `line` and a newline, whole or not at all.
+    fn push(&mut self, line: &str) -> Result<(), DatasetError> {
+        if self.torn {
+            self.file.set_len(self.len).map_err(io(&self.path))?;
+            self.torn = false;
+        }
+        let mut bytes = Vec::with_capacity(line.len() + 1);
+        bytes.extend_from_slice(line.as_bytes());
+        bytes.push(b'\n');
+        if let Err(e) = self.file.write_all(&bytes) {
+            self.torn = self.file.set_len(self.len).is_err();
+            return Err(io(&self.path)(e));
+        }
+        self.len += bytes.len() as u64;
+        Ok(())
+    }
+}
+
+/// Removes the frame files a refused frame wrote, so nothing is left that no index lists.
+fn remove_all(paths: &[&Path]) {
+    for path in paths {
+        let _ = std::fs::remove_file(path);
+    }
 }
 
 /// Writes one episode: frames per camera and one label record per step.
@@ -529,7 +584,7 @@ pub struct EpisodeWriter<'a> {
     id: String,
     cams: Vec<CamWriter>,
     labels_path: PathBuf,
-    labels: BufWriter<File>,
+    labels: Lines,
     next_step: u64,
     encode_buf: Vec<u8>,
 }
@@ -603,21 +658,26 @@ impl EpisodeWriter<'_> {
             path: rgb_path.clone(),
             source,
         })?;
-        std::fs::write(&rgb_path, &self.encode_buf).map_err(io(&rgb_path))?;
-        let depth_rel = if frame.depth.is_empty() {
-            String::new()
+        if frame.depth.len() != n && !frame.depth.is_empty() {
+            return Err(DatasetError::invalid(
+                &cam.index_path,
+                format!("depth has {} values for {n} pixels", frame.depth.len()),
+            ));
+        }
+        // A frame is whole (its files and its index line) or absent: what a refused write
+        // (a full disk) leaves of it is removed.
+        if let Err(e) = std::fs::write(&rgb_path, &self.encode_buf) {
+            remove_all(&[&rgb_path]);
+            return Err(io(&rgb_path)(e));
+        }
+        let (depth_rel, depth_path) = if frame.depth.is_empty() {
+            (String::new(), None)
         } else {
-            if frame.depth.len() != n {
-                return Err(DatasetError::invalid(
-                    &cam.index_path,
-                    format!("depth has {} values for {n} pixels", frame.depth.len()),
-                ));
-            }
             let rel = format!("depth/{seq:06}.png");
             let path = cam.dir.join(&rel);
             let bytes: Vec<u8> = frame.depth.iter().flat_map(|d| d.to_ne_bytes()).collect();
             self.encode_buf.clear();
-            png_encoder(&mut self.encode_buf)
+            let written = png_encoder(&mut self.encode_buf)
                 .write_image(
                     &bytes,
                     frame.width,
@@ -627,12 +687,23 @@ impl EpisodeWriter<'_> {
                 .map_err(|source| DatasetError::Image {
                     path: path.clone(),
                     source,
-                })?;
-            std::fs::write(&path, &self.encode_buf).map_err(io(&path))?;
-            rel
+                })
+                .and_then(|()| std::fs::write(&path, &self.encode_buf).map_err(io(&path)));
+            if let Err(e) = written {
+                remove_all(&[&rgb_path, &path]);
+                return Err(e);
+            }
+            (rel, Some(path))
         };
-        writeln!(cam.index, "{seq},{capture_ns},{rgb_rel},{depth_rel}")
-            .map_err(io(&cam.index_path))?;
+        if let Err(e) = cam
+            .index
+            .push(&format!("{seq},{capture_ns},{rgb_rel},{depth_rel}"))
+        {
+            let mut written = vec![rgb_path.as_path()];
+            written.extend(depth_path.as_deref());
+            remove_all(&written);
+            return Err(e);
+        }
         cam.last_seq = Some(seq);
         Ok(())
     }
@@ -653,17 +724,15 @@ impl EpisodeWriter<'_> {
             line: self.next_step as usize + 1,
             source,
         })?;
-        writeln!(self.labels, "{line}").map_err(io(&self.labels_path))?;
+        self.labels.push(&line)?;
         self.next_step += 1;
         Ok(())
     }
 
-    /// Flushes the episode's files and registers it with the dataset.
-    pub fn finish(mut self) -> Result<(), DatasetError> {
-        self.labels.flush().map_err(io(&self.labels_path))?;
-        for c in &mut self.cams {
-            c.index.flush().map_err(io(&c.index_path))?;
-        }
+    /// Registers the episode with the dataset: its steps so far are whole (a step or frame
+    /// whose write was refused left nothing), so an episode cut short by a write error is
+    /// finished as it stands.
+    pub fn finish(self) -> Result<(), DatasetError> {
         match self.owner.finished.lock() {
             Ok(mut set) => set.insert(self.id.clone()),
             Err(poisoned) => poisoned.into_inner().insert(self.id.clone()),
@@ -1236,6 +1305,57 @@ mod tests {
         assert_eq!(classes[0].state, Some(vec![2, 2, 2]));
         assert_eq!(classes[0].action, Some(0));
         assert_eq!(ds.steps(7).count(), 0);
+    }
+
+    /// A frame whose write fails midway (its depth file cannot be written) leaves neither its
+    /// RGB file nor an index line, and the same frame can be written again once it can.
+    #[test]
+    fn a_frame_whose_write_fails_leaves_nothing_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = DomainSpec::builtin("onion_sorting").unwrap();
+        let w = DatasetWriter::create(
+            dir.path(),
+            &spec,
+            cameras(&spec, 4, 3),
+            toml::Table::new(),
+            "test",
+        )
+        .unwrap();
+        let mut ep = w.episode("ep000000").unwrap();
+        let write_views = |ep: &mut EpisodeWriter<'_>, step: u64| {
+            for v in &spec.views {
+                ep.write_frame(&v.camera, step, step as i64 * 100, &frame(4, 3, step as u8))
+                    .unwrap();
+            }
+        };
+        write_views(&mut ep, 0);
+        ep.write_step(&labelled_step(&spec, 0, true)).unwrap();
+        let cam = dir
+            .path()
+            .join("episodes/ep000000")
+            .join(&spec.views[0].camera);
+        // A file where the depth folder was: the RGB file is written, the depth file is not.
+        std::fs::rename(cam.join("depth"), cam.join("depth.away")).unwrap();
+        std::fs::write(cam.join("depth"), b"").unwrap();
+        let camera = &spec.views[0].camera;
+        let err = ep.write_frame(camera, 1, 100, &frame(4, 3, 1)).unwrap_err();
+        assert!(err.to_string().contains("depth/000001.png"), "{err}");
+        assert!(
+            !cam.join("rgb/000001.png").exists(),
+            "an RGB file no index lists"
+        );
+        let index = std::fs::read_to_string(cam.join(INDEX)).unwrap();
+        assert_eq!(index.lines().count(), 2, "{index}");
+        std::fs::remove_file(cam.join("depth")).unwrap();
+        std::fs::rename(cam.join("depth.away"), cam.join("depth")).unwrap();
+        write_views(&mut ep, 1);
+        ep.write_step(&labelled_step(&spec, 1, true)).unwrap();
+        ep.finish().unwrap();
+        w.finish().unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let steps: Vec<_> = ds.steps(0).collect::<Result<_, _>>().unwrap();
+        assert_eq!(steps.len(), 2);
+        assert_eq!(steps[1].frames[0].as_ref().unwrap(), &frame(4, 3, 1));
     }
 
     trait TapDrop {
