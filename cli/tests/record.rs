@@ -168,21 +168,12 @@ async fn a_full_disk_stops_the_recording_and_keeps_what_it_wrote() -> anyhow::Re
     let router = TestRouter::start().await?;
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
-    // 16 blocks of 512 bytes; SIGXFSZ ignored, so writes past the limit fail with EFBIG.
-    // Frames of 32x24 stay far below it: the labels file, a line a step, reaches it first.
-    let recorder = std::process::Command::new("sh")
-        .arg("-c")
-        .arg(r#"trap '' XFSZ; ulimit -f 16 && exec "$0" "$@""#)
-        .arg(env!("CARGO_BIN_EXE_mvsa"))
+    // 16 blocks of 512 bytes. Frames of 32x24 stay far below it: the labels file, a line a
+    // step, reaches it first.
+    let recorder = mvsa_tests::with_file_size_limit(16, env!("CARGO_BIN_EXE_mvsa"))
         .args(["record", "--seconds", "30", "--out"])
         .arg(&out)
-        .args([
-            "-m",
-            "client",
-            "-e",
-            router.endpoint(),
-            "--no-multicast-scouting",
-        ])
+        .args(router.client_flags())
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())

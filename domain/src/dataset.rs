@@ -1243,16 +1243,14 @@ mod tests {
         }
     }
 
+    /// A writer for `spec` at `root`, every camera `w`x`h`.
+    fn writer(root: &Path, spec: &DomainSpec, w: u32, h: u32) -> DatasetWriter {
+        DatasetWriter::create(root, spec, cameras(spec, w, h), toml::Table::new(), "test").unwrap()
+    }
+
     fn write_small(root: &Path) -> DomainSpec {
         let spec = DomainSpec::builtin("onion_sorting").unwrap();
-        let w = DatasetWriter::create(
-            root,
-            &spec,
-            cameras(&spec, 4, 3),
-            toml::Table::new(),
-            "test",
-        )
-        .unwrap();
+        let w = writer(root, &spec, 4, 3);
         let mut ep = w.episode("ep000000").unwrap();
         for step in 0..3u64 {
             for (i, v) in spec.views.iter().enumerate() {
@@ -1313,14 +1311,7 @@ mod tests {
     fn a_frame_whose_write_fails_leaves_nothing_behind() {
         let dir = tempfile::tempdir().unwrap();
         let spec = DomainSpec::builtin("onion_sorting").unwrap();
-        let w = DatasetWriter::create(
-            dir.path(),
-            &spec,
-            cameras(&spec, 4, 3),
-            toml::Table::new(),
-            "test",
-        )
-        .unwrap();
+        let w = writer(dir.path(), &spec, 4, 3);
         let mut ep = w.episode("ep000000").unwrap();
         let write_views = |ep: &mut EpisodeWriter<'_>, step: u64| {
             for v in &spec.views {
@@ -1408,14 +1399,7 @@ mod tests {
     fn unlabelled_template_is_accepted() {
         let dir = tempfile::tempdir().unwrap();
         let spec = DomainSpec::builtin("patrol").unwrap();
-        let w = DatasetWriter::create(
-            dir.path(),
-            &spec,
-            cameras(&spec, 2, 2),
-            toml::Table::new(),
-            "rec",
-        )
-        .unwrap();
+        let w = writer(dir.path(), &spec, 2, 2);
         let mut ep = w.episode("rec0").unwrap();
         ep.write_frame("cam1", 5, 10, &frame(2, 2, 0)).unwrap();
         let mut cams = BTreeMap::new();

@@ -144,13 +144,7 @@ async fn main() -> anyhow::Result<()> {
                 "--stats-interval-s",
                 "0",
             ])
-            .args([
-                "-m",
-                "client",
-                "-e",
-                router.endpoint(),
-                "--no-multicast-scouting",
-            ])
+            .args(router.client_flags())
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
             .spawn()?;

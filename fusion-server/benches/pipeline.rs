@@ -157,12 +157,8 @@ async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
             &format!("{}", period_ms * 0.75),
             "--max-wait-ms",
             &format!("{}", period_ms * 2.0),
-            "-m",
-            "client",
-            "-e",
-            router.endpoint(),
-            "--no-multicast-scouting",
         ])
+        .args(router.client_flags())
         .env("RUST_LOG", "warn")
         .spawn()?;
     let pid = server.id();

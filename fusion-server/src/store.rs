@@ -835,17 +835,10 @@ mod tests {
     /// the child half: the store directory to fill.
     const FULL_DISK_CHILD: &str = "MVSA_STORE_FULL_DISK_CHILD";
 
-    /// The process's file size limit (RLIMIT_FSIZE), from `/proc/self/limits`.
-    fn file_size_limit() -> Option<u64> {
-        let limits = fs::read_to_string("/proc/self/limits").ok()?;
-        let line = limits.lines().find(|l| l.starts_with("Max file size"))?;
-        line.split_whitespace().nth(3)?.parse().ok()
-    }
-
     /// The child: under a file size limit, appends until the kernel refuses a write midway
     /// (EFBIG after a short write), then checks that the refused record left no bytes behind.
     fn fill_to_the_limit(dir: &Path) {
-        let limit = file_size_limit().expect("a file size limit");
+        let limit = mvsa_tests::file_size_limit().expect("a file size limit");
         let mut store = StepStore::open(StoreConfig::new(dir)).unwrap();
         let mut stored = 0;
         let err = loop {
@@ -886,13 +879,9 @@ mod tests {
         }
         let dir = tempfile::tempdir().unwrap();
         let name = "store::tests::a_write_the_disk_refuses_midway_leaves_no_torn_record";
-        // 2 blocks of 512 bytes: a handful of records. SIGXFSZ ignored, so the write fails
-        // with EFBIG instead of killing the child.
-        let out = std::process::Command::new("sh")
-            .arg("-c")
-            .arg(r#"trap '' XFSZ; ulimit -f 2 && exec "$0" --exact "$1" --nocapture"#)
-            .arg(std::env::current_exe().unwrap())
-            .arg(name)
+        // 2 blocks of 512 bytes: a handful of records.
+        let out = mvsa_tests::with_file_size_limit(2, std::env::current_exe().unwrap())
+            .args(["--exact", name, "--nocapture"])
             .env(FULL_DISK_CHILD, dir.path())
             .output()
             .unwrap();

@@ -15,6 +15,32 @@ use mvsa_transport::{ZenohArgs, router_config};
 use zenoh::Session;
 use zenoh::pubsub::Subscriber;
 
+/// `program` run in a child whose files may grow to at most `blocks` blocks of 512 bytes
+/// (`ulimit -f`, RLIMIT_FSIZE), with SIGXFSZ ignored: a write past the limit is cut short and
+/// then fails with EFBIG (os error 27), as a write to a full disk is cut short and fails with
+/// ENOSPC. Add the program's arguments to the returned command.
+pub fn with_file_size_limit(
+    blocks: u32,
+    program: impl AsRef<std::ffi::OsStr>,
+) -> std::process::Command {
+    let mut command = std::process::Command::new("sh");
+    command
+        .arg("-c")
+        .arg(format!(
+            r#"trap '' XFSZ; ulimit -f {blocks} && exec "$0" "$@""#
+        ))
+        .arg(program);
+    command
+}
+
+/// The process's file size limit in bytes (RLIMIT_FSIZE), from `/proc/self/limits`; `None`
+/// when unlimited.
+pub fn file_size_limit() -> Option<u64> {
+    let limits = std::fs::read_to_string("/proc/self/limits").ok()?;
+    let line = limits.lines().find(|l| l.starts_with("Max file size"))?;
+    line.split_whitespace().nth(3)?.parse().ok()
+}
+
 /// The default bound on one await in a test.
 pub const STEP_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -154,6 +180,17 @@ impl TestRouter {
 
     pub fn endpoint(&self) -> &str {
         &self.endpoint
+    }
+
+    /// The command-line flags of a client of this router, for a binary under test.
+    pub fn client_flags(&self) -> [&str; 5] {
+        [
+            "-m",
+            "client",
+            "-e",
+            &self.endpoint,
+            "--no-multicast-scouting",
+        ]
     }
 
     /// Flags for a client of this router, as a binary under test would be given them.
