@@ -74,7 +74,7 @@ pub fn save(net: &MvsaNet, meta: &CheckpointMeta, path: &Path) -> Result<(), Che
     net.save_into(&mut store)
         .map_err(|e| write_err(&weights, e.to_string()))?;
     let text = serde_json::to_string_pretty(meta).map_err(|e| write_err(&json, e.to_string()))?;
-    std::fs::write(&json, text).map_err(|e| write_err(&json, e.to_string()))
+    crate::write_atomic(&json, text.as_bytes()).map_err(|e| write_err(&json, e.to_string()))
 }
 
 /// Reads a checkpoint written by [`save`] into a fresh network on the default device.

@@ -323,7 +323,7 @@ fn masking_stats(
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
     }
     let text = serde_json::to_string_pretty(&stored).map_err(|e| io_err(&path, e))?;
-    std::fs::write(&path, text).map_err(|e| io_err(&path, e))?;
+    crate::write_atomic(&path, text.as_bytes()).map_err(|e| io_err(&path, e))?;
     Ok(Some(stored))
 }
 
@@ -641,7 +641,8 @@ pub fn run(
                         let path = result_dir(out, variant).join(format!("fold{fold}.json"));
                         let text =
                             serde_json::to_string_pretty(&r).map_err(|e| io_err(&path, e))?;
-                        std::fs::write(&path, text).map_err(|e| io_err(&path, e))?;
+                        crate::write_atomic(&path, text.as_bytes())
+                            .map_err(|e| io_err(&path, e))?;
                         log_run(&log, &runs_path, started, 1, true)?;
                         Ok(r)
                     });
@@ -695,10 +696,10 @@ pub fn run(
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
     let json = out.join("report.json");
     let text = serde_json::to_string_pretty(&report).map_err(|e| io_err(&json, e))?;
-    std::fs::write(&json, text).map_err(|e| io_err(&json, e))?;
+    crate::write_atomic(&json, text.as_bytes()).map_err(|e| io_err(&json, e))?;
     let md = out.join("report.md");
     let text = markdown(&report) + &status_rules_section(out);
-    std::fs::write(&md, text).map_err(|e| io_err(&md, e))?;
+    crate::write_atomic(&md, text.as_bytes()).map_err(|e| io_err(&md, e))?;
     Ok(report)
 }
 
@@ -891,7 +892,7 @@ fn unix_now() -> u64 {
 
 fn write_runs(path: &Path, runs: &[RunLog]) -> Result<(), CvError> {
     let text = serde_json::to_string_pretty(runs).map_err(|e| io_err(path, e))?;
-    std::fs::write(path, text).map_err(|e| io_err(path, e))
+    crate::write_atomic(path, text.as_bytes()).map_err(|e| io_err(path, e))
 }
 
 /// Brings this run's entry (the last) up to date: `computed` more fold results, the wall time

@@ -21,3 +21,60 @@ pub(crate) fn with_suffix(path: &std::path::Path, suffix: &str) -> std::path::Pa
     name.push(suffix);
     name.into()
 }
+
+/// Writes `bytes` to `path` whole or not at all: into `<path>.partial`, synced, then renamed
+/// over `path`. A run stopped mid-write (Ctrl-C, out of memory, a full disk, a power cut)
+/// leaves the file as it was or absent, never torn: `evaluate` resumes from its fold results
+/// and `runs.json`, and a torn one stopped the resume at a JSON error.
+pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write as _;
+    let tmp = with_suffix(path, export::STAGING_SUFFIX);
+    let written = std::fs::File::create(&tmp)
+        .and_then(|mut f| f.write_all(bytes).and_then(|()| f.sync_all()))
+        .and_then(|()| std::fs::rename(&tmp, path));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The file [`a_write_the_disk_cuts_short_leaves_the_old_file_whole`]'s child writes.
+    const CHILD: &str = "MVSA_TRAINER_WRITE_ATOMIC_CHILD";
+
+    /// Under a 512-byte file size limit (a full disk's short write and error, for real), a
+    /// 4 KiB write fails and the file keeps its old content; `std::fs::write` would have left
+    /// its first 512 bytes.
+    #[test]
+    fn a_write_the_disk_cuts_short_leaves_the_old_file_whole() {
+        if let Some(path) = std::env::var_os(CHILD) {
+            let err = write_atomic(std::path::Path::new(&path), &[b'x'; 4096]).unwrap_err();
+            assert!(err.to_string().contains("os error 27"), "{err}");
+            println!("refused: {err}");
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("fold0.json");
+        std::fs::write(&path, "{\"old\": true}").unwrap();
+        let name = "tests::a_write_the_disk_cuts_short_leaves_the_old_file_whole";
+        let out = mvsa_tests::with_file_size_limit(1, std::env::current_exe().unwrap())
+            .args(["--exact", name, "--nocapture"])
+            .env(CHILD, &path)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success() && stdout.contains("refused: "),
+            "child:\n{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "{\"old\": true}");
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "the staging file is removed");
+        write_atomic(&path, b"{\"new\": true}").unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "{\"new\": true}");
+    }
+}

@@ -172,5 +172,6 @@ pub fn write_into_card(dir: &Path, report: &IdentityReport) -> Result<(), Detect
     card.identity = Some(report.clone());
     let path = dir.join(super::CARD_FILE);
     let text = serde_json::to_string_pretty(&card)?;
-    std::fs::write(&path, text + "\n").map_err(|source| DetectorError::Io { path, source })
+    crate::write_atomic(&path, (text + "\n").as_bytes())
+        .map_err(|source| DetectorError::Io { path, source })
 }

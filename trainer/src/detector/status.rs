@@ -675,9 +675,11 @@ pub fn write(report: &StatusRulesReport, out: &Path) -> Result<(), StatusError> 
         path: json.clone(),
         source,
     })?;
-    std::fs::write(&json, text + "\n").map_err(|source| StatusError::Io { path: json, source })?;
+    crate::write_atomic(&json, (text + "\n").as_bytes())
+        .map_err(|source| StatusError::Io { path: json, source })?;
     let md = out.join(MD_FILE);
-    std::fs::write(&md, report.markdown()).map_err(|source| StatusError::Io { path: md, source })
+    crate::write_atomic(&md, report.markdown().as_bytes())
+        .map_err(|source| StatusError::Io { path: md, source })
 }
 
 /// Reads `status_rules.json` from `dir`.
