@@ -2,6 +2,7 @@
 
 pub mod dataset;
 pub mod pixels;
+pub mod report;
 pub mod spec;
 
 pub use dataset::{
@@ -9,6 +10,7 @@ pub use dataset::{
     EpisodeWriter, ExpertClasses, ExpertLabel, FrameEntry, Intrinsics, Pose, RgbFormat, RgbdFrame,
     Step, StepRecord, Steps, unlabelled_experts,
 };
+pub use report::error_chain;
 pub use spec::{
     ActionSpec, BUILTIN_DOMAINS, DomainSpec, ExpertsSpec, InputSpec, MAX_ID_BYTES, SpecError,
     StateVar, ViewSpec, check_id,

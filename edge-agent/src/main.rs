@@ -17,14 +17,14 @@ async fn main() -> ExitCode {
     let config = match Config::from_args(&args) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("error: {e}");
+            eprintln!("error: {}", mvsa_domain::error_chain(&e));
             return ExitCode::from(2);
         }
     };
     match run(config, shutdown_signal()).await {
         Ok(_) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            eprintln!("error: {}", mvsa_domain::error_chain(&e));
             ExitCode::FAILURE
         }
     }

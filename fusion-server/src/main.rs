@@ -32,7 +32,7 @@ async fn main() -> ExitCode {
             ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", mvsa_domain::error_chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }

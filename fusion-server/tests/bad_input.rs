@@ -372,3 +372,33 @@ async fn frames_that_show_nothing_are_absent_views_counted_per_camera() -> anyho
     close_session(client).await?;
     router.close().await
 }
+
+/// The binary refuses a data directory or domain spec it cannot use with one line naming each
+/// cause once: anyhow's chain printed the OS error and the TOML error of a message that embeds
+/// its source twice (`mvsa_domain::error_chain` prints for every MVSA binary).
+#[test]
+fn a_refused_start_names_each_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("not-a-dir");
+    std::fs::write(&file, "root:x:0:0\n").unwrap();
+    for (flags, cause) in [
+        (
+            ["--data-dir", file.to_str().unwrap()],
+            "Not a directory (os error 20)",
+        ),
+        (["--domain", file.to_str().unwrap()], "key with no value"),
+    ] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-server"))
+            .args(flags)
+            .arg("--models")
+            .arg(models())
+            .args(["-m", "peer", "--no-multicast-scouting"])
+            .env("RUST_LOG", "error")
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{flags:?}: {stderr}");
+        assert!(stderr.starts_with("error: "), "{flags:?}: {stderr}");
+        assert_eq!(stderr.matches(cause).count(), 1, "{flags:?}: {stderr}");
+    }
+}

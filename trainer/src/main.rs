@@ -16,7 +16,7 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", mvsa_domain::error_chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }
