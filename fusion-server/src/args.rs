@@ -150,7 +150,8 @@ impl Args {
             config.sync.max_wait_ns = ms("max-wait-ms", w)?;
         }
         // Beyond the span of a camera's queue, frames are pushed out before they could be
-        // matched (tolerance) or waited out (max wait: a stalled camera would stop every set).
+        // matched (tolerance), and a full queue ends the wait (max wait): neither would be the
+        // setting asked for.
         let rate = config.spec.frame_rate_hz;
         let span_ns = config.sync.queue_span_ns(rate);
         let span = || {
@@ -170,7 +171,7 @@ impl Args {
         if config.sync.max_wait_ns >= span_ns {
             return Err(anyhow!(
                 "--max-wait-ms {:.0} must be shorter than the frames queued to wait ({}): \
-                 longer, a stalled camera would stop every set",
+                 a full queue ends the wait sooner",
                 config.sync.max_wait_ns as f64 * 1e-6,
                 span()
             ));
@@ -317,7 +318,7 @@ mod tests {
             ),
             (
                 &["--max-wait-ms", "1000"],
-                "a stalled camera would stop every set",
+                "a full queue ends the wait sooner",
             ),
             (&["--max-wait-ms=-1"], "not a duration"),
             (

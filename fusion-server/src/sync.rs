@@ -242,9 +242,14 @@ impl<T> Synchronizer<T> {
         if nonempty.is_empty() {
             return None;
         }
+        // A full queue ends the wait too: its next frame would push the head out, and with it
+        // the wait would start over, so a camera that stalls with its token alive would stop
+        // every set (cameras running faster than the domain's rate fill a queue sooner than
+        // the span `--max-wait-ms` is checked against).
         let waited_out = nonempty.iter().any(|&c| {
-            let head = &self.streams[c].queue[0];
-            now_ns.saturating_sub(head.arrived_ns) >= self.config.max_wait_ns
+            let stream = &self.streams[c];
+            stream.queue.len() >= self.config.queue_per_camera
+                || now_ns.saturating_sub(stream.queue[0].arrived_ns) >= self.config.max_wait_ns
         });
         let live_missing = self.streams.iter().any(|s| s.alive && s.queue.is_empty());
         if live_missing && !waited_out {
@@ -574,11 +579,11 @@ mod tests {
         ));
     }
 
-    /// Why `--max-wait-ms` is refused beyond the queue's span: while a live camera sends
-    /// nothing, every other camera's head is pushed out before its wait runs out, so no set
-    /// ever goes out; within the span the wait runs out and sets go out without it.
+    /// While a live camera sends nothing, a wait longer than the queue holds is cut short by
+    /// the full queue: without that, every other camera's head was pushed out before its wait
+    /// ran out, the wait started over, and no set ever went out. Nothing is dropped either.
     #[test]
-    fn a_wait_longer_than_the_queue_holds_stops_every_set() {
+    fn a_wait_longer_than_the_queue_holds_is_cut_short_by_the_full_queue() {
         let at_10hz = |max_wait_ms: u64| {
             let mut s = Synchronizer::new(
                 2,
@@ -594,10 +599,17 @@ mod tests {
                     sets += 1;
                 }
             }
-            (sets, s.config().queue_span_ns(10.0) / MS)
+            (
+                sets,
+                s.counters().overflow,
+                s.config().queue_span_ns(10.0) / MS,
+            )
         };
-        assert_eq!(at_10hz(900), (91, 1000));
-        assert_eq!(at_10hz(1100), (0, 1000));
+        // 10 frames, a second, per camera at 10 Hz: the set of frame k goes out with frame k+9.
+        assert_eq!(at_10hz(900), (91, 0, 1000));
+        assert_eq!(at_10hz(1100), (91, 0, 1000));
+        assert_eq!(at_10hz(60_000), (91, 0, 1000));
+        assert_eq!(at_10hz(500).0, 95);
     }
 
     #[test]
