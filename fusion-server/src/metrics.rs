@@ -345,6 +345,11 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "Bytes of segments the store's retention deleted.",
         vec![(String::new(), s.retired.bytes)],
     );
+    counter(
+        "mvsa_store_retire_errors_total",
+        "Segments retention could not delete (kept, served, tried again at the next pass).",
+        vec![(String::new(), s.retired.failed)],
+    );
     let _ = writeln!(
         out,
         "# HELP mvsa_steps_stored Steps in the durable store, per expert.\n# TYPE mvsa_steps_stored gauge"

@@ -69,6 +69,9 @@ pub struct Retired {
     pub segments: u64,
     pub steps: u64,
     pub bytes: u64,
+    /// Deletions that failed: the segment is kept, still served, and tried again at the
+    /// next retention pass (the next segment closed).
+    pub failed: u64,
 }
 
 impl StoreConfig {
@@ -196,7 +199,7 @@ impl StepStore {
         for name in dirs {
             let mut log = store.open_expert(&root.join(&name))?;
             let retention = store.config.retention;
-            retire(&mut log, retention, &mut store.retired)?;
+            retire(&mut log, retention, &mut store.retired);
             store.experts.insert(name, log);
         }
         Ok(store)
@@ -441,7 +444,7 @@ impl StepStore {
         }
         log.recent.push_back(step.clone());
         if rotate {
-            retire(log, config.retention, &mut self.retired)?;
+            retire(log, config.retention, &mut self.retired);
         }
         Ok(())
     }
@@ -492,13 +495,14 @@ impl StepStore {
 
 /// Deletes the closed segments `retention` no longer keeps, oldest first, and forgets their
 /// steps (also from the in-memory window).
-fn retire(
-    log: &mut ExpertLog,
-    retention: Retention,
-    retired: &mut Retired,
-) -> Result<(), StoreError> {
+/// Deletes the closed segments `retention` no longer keeps, oldest first. A deletion that
+/// fails is logged and counted and ends the pass there: that segment and the newer ones stay
+/// indexed and served (they are still on disk), and the step being appended is stored either
+/// way. (An error here used to fail the append of a step already stored, and dropped every
+/// segment of the pass from the index, deleted or not.)
+fn retire(log: &mut ExpertLog, retention: Retention, retired: &mut Retired) {
     if retention == Retention::default() {
-        return Ok(());
+        return;
     }
     let newest_ns = log
         .segments
@@ -523,12 +527,21 @@ fn retire(
         total -= seg.bytes;
         drop += 1;
     }
-    for seg in log.segments.drain(..drop) {
+    let mut deleted = 0;
+    for seg in &log.segments[..drop] {
         match fs::remove_file(&seg.path) {
             Ok(()) => {}
             Err(e) if e.kind() == io::ErrorKind::NotFound => {}
-            Err(e) => return Err(io_err(&seg.path)(e)),
+            Err(e) => {
+                retired.failed += 1;
+                tracing::error!(
+                    path = %seg.path.display(),
+                    "step store: segment not deleted, kept and tried again later: {e}"
+                );
+                break;
+            }
         }
+        deleted += 1;
         retired.segments += 1;
         retired.steps += seg.count;
         retired.bytes += seg.bytes;
@@ -538,7 +551,8 @@ fn retire(
             "step store: segment retired"
         );
     }
-    if drop > 0 {
+    log.segments.drain(..deleted);
+    if deleted > 0 {
         if let Ok(d) = File::open(&log.dir) {
             let _ = d.sync_all();
         }
@@ -547,7 +561,6 @@ fn retire(
             log.recent.pop_front();
         }
     }
-    Ok(())
 }
 
 impl Drop for StepStore {
@@ -1021,6 +1034,46 @@ mod tests {
         let store = StepStore::open(config).unwrap();
         assert_eq!(store.len("sorter"), 200 - first_kept);
         assert_eq!(store.next_seq("sorter"), 200);
+    }
+
+    /// A segment retention cannot delete (here a directory where its file was: unlink fails,
+    /// even for root) is kept and served, counted, and deleted by a later pass; the appends
+    /// that ran the passes all succeed.
+    #[test]
+    fn a_segment_retention_cannot_delete_is_kept_and_tried_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig::new(dir.path());
+        config.segment_max_bytes = 600;
+        config.retention.max_bytes = Some(1500);
+        let mut store = StepStore::open(config).unwrap();
+        for seq in 0..6 {
+            store.append(&step("sorter", seq)).unwrap();
+        }
+        let (first, _) = segment_files(dir.path(), "sorter")[0];
+        let path = dir.path().join(format!("steps/sorter/seg-{first:020}.log"));
+        let aside = dir.path().join("aside.log");
+        fs::rename(&path, &aside).unwrap();
+        fs::create_dir(&path).unwrap();
+        fs::write(path.join("pin"), b"").unwrap();
+        let mut seq = 6;
+        while store.retired().failed == 0 {
+            store.append(&step("sorter", seq)).unwrap();
+            seq += 1;
+            assert!(seq < 200, "retention never reached the first segment");
+        }
+        assert_eq!(store.retired().segments, 0);
+        assert_eq!(store.len("sorter"), seq, "every step still indexed");
+        fs::remove_dir_all(&path).unwrap();
+        fs::rename(&aside, &path).unwrap();
+        let failed = store.retired().failed;
+        for seq in seq..seq + 20 {
+            store.append(&step("sorter", seq)).unwrap();
+        }
+        let retired = store.retired();
+        assert_eq!(retired.failed, failed, "{retired:?}");
+        assert!(retired.segments > 0 && !path.exists(), "{retired:?}");
+        let page = store.plan("sorter", all(1000)).read().unwrap();
+        assert_eq!(page.steps.first().unwrap().seq, retired.steps);
     }
 
     #[test]
