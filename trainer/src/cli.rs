@@ -182,8 +182,8 @@ pub struct EvaluateArgs {
     /// Skip the robustness study.
     #[arg(long)]
     pub no_robustness: bool,
-    /// Folds trained at once, one thread each.
-    #[arg(long, default_value_t = 2)]
+    /// Folds trained at once, one thread each (at least 1).
+    #[arg(long, default_value_t = 2, value_parser = parse_count)]
     pub jobs: usize,
     #[arg(long)]
     pub quiet: bool,
@@ -647,7 +647,7 @@ fn load_for(
 }
 
 /// `--steps`, `--runs-per-step`, `--samples-per-run`, `detector --batch`: at least 1 (0 would
-/// train nothing and still write a model).
+/// train nothing and still write a model); `evaluate --jobs` (0 was silently 1).
 fn parse_count(text: &str) -> Result<usize, String> {
     match text.parse::<usize>() {
         Ok(0) => Err("must be at least 1".into()),
@@ -1275,6 +1275,8 @@ mod tests {
             let err = evaluate(&["--folds", bad]).unwrap_err().to_string();
             assert!(err.contains("at least 2 folds"), "{bad}: {err}");
         }
+        let err = evaluate(&["--jobs", "0"]).unwrap_err().to_string();
+        assert!(err.contains("must be at least 1"), "{err}");
         let detector = |extra: &[&str]| {
             let mut args = vec!["mvsa-trainer", "detector", "--domain", "patrol"];
             args.extend_from_slice(&["--data", "d", "--out", "o"]);
