@@ -155,8 +155,21 @@ fn insert(
         .map_err(|e| ConfigError::Rejected {
             flag,
             value: format!("{key}:{value}"),
-            reason: e.to_string(),
+            reason: config_reason(&e.to_string()),
         })
+}
+
+/// The message inside zenoh's configuration errors, which print as Rust debug output
+/// (`Json5Err(Message { msg: "unknown variant ...", location: ... })`, `Str("unknown key")`).
+fn config_reason(text: &str) -> String {
+    let inner = if let Some((_, msg)) = text.split_once("msg: \"") {
+        msg.split_once("\", location:").map_or(msg, |(m, _)| m)
+    } else if let Some(s) = text.strip_prefix("Str(\"") {
+        s.split_once("\")").map_or(s, |(m, _)| m)
+    } else {
+        text
+    };
+    inner.replace("\\\"", "\"").replace("\\\\", "\\")
 }
 
 fn json_string(s: &str) -> String {
@@ -237,6 +250,17 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.starts_with("--cfg"), "{err}");
+        // zenoh's message, not its debug output (`Str("unknown key")`, `Json5Err(Message ...`).
+        assert!(err.contains(": unknown key"), "{err}");
+        let err = parse(&["--cfg", "mode:\"bogus\""])
+            .to_config()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(": unknown variant `bogus`, expected one of `router`, `peer`, `client`")
+                && !err.contains("Json5Err"),
+            "{err}"
+        );
         let err = parse(&["-c", "/nonexistent.json5"])
             .to_config()
             .unwrap_err()
