@@ -190,6 +190,8 @@ impl Metrics {
 pub struct Snapshot {
     pub alive: Vec<bool>,
     pub last_frame_age_s: Vec<Option<f64>>,
+    /// Measured per camera from its accepted frames' stamps.
+    pub frame_rate_hz: Vec<Option<f64>>,
     pub intake_dropped: Vec<u64>,
     pub sync: crate::sync::SyncCounters,
     pub steps_stored: BTreeMap<String, u64>,
@@ -374,6 +376,15 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
                 out,
                 "mvsa_camera_last_frame_age_seconds{{camera=\"{c}\"}} {a}"
             );
+        }
+    }
+    let _ = writeln!(
+        out,
+        "# HELP mvsa_camera_frame_rate_hz The camera's frame rate, measured from its accepted frames' capture stamps.\n# TYPE mvsa_camera_frame_rate_hz gauge"
+    );
+    for (c, hz) in m.cameras.iter().zip(&s.frame_rate_hz) {
+        if let Some(hz) = hz {
+            let _ = writeln!(out, "mvsa_camera_frame_rate_hz{{camera=\"{c}\"}} {hz}");
         }
     }
     if let Ok(h) = m.step_latency.lock() {

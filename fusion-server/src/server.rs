@@ -35,7 +35,7 @@ use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
-use crate::sync::{PushError, SyncConfig, SyncSet, Synchronizer};
+use crate::sync::{FrameRate, PushError, SyncConfig, SyncSet, Synchronizer};
 
 /// Everything the server needs to start.
 #[derive(Debug, Clone)]
@@ -104,7 +104,14 @@ struct CameraState {
     last_frame: Option<Instant>,
     last_capture_ns: Option<u64>,
     last_seq: Option<u64>,
+    /// Measured from the accepted frames' stamps.
+    rate: FrameRate,
+    /// A warning that the rate is off the domain's is out (re-armed once it is back).
+    rate_warned: bool,
 }
+
+/// A camera more than this far off the domain's frame rate (as a ratio) is warned about.
+const RATE_WARN_OFF: f64 = 0.25;
 
 /// One camera's frame, ready for inference: per expert (domain order) its preprocessed frame,
 /// `None` where the detector did not find that expert (single-expert domains: always `Some`).
@@ -166,6 +173,7 @@ impl Shared {
                 .iter()
                 .map(|s| s.last_frame.map(|t| t.elapsed().as_secs_f64()))
                 .collect(),
+            frame_rate_hz: states.iter().map(|s| s.rate.hz()).collect(),
             intake_dropped: lock(&self.intake).dropped().to_vec(),
             sync: lock(&self.sync).counters(),
             steps_stored: store
@@ -628,6 +636,33 @@ fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
     s.sync_ready.notify_one();
 }
 
+/// Warns, once until it is back, about a camera off the domain's frame rate: the networks'
+/// action window is a number of frames, trained at the domain's rate, so at another rate it
+/// spans another stretch of the task.
+fn check_rate(s: &Shared, camera: &str, st: &mut CameraState) {
+    let expected = s.spec.frame_rate_hz;
+    let Some(off) = st.rate.off_by(expected) else {
+        return;
+    };
+    if off > RATE_WARN_OFF && !st.rate_warned {
+        st.rate_warned = true;
+        let hz = st.rate.hz().unwrap_or(0.0);
+        let window = s.spec.window as f64;
+        tracing::warn!(
+            camera,
+            measured_hz = format!("{hz:.1}"),
+            domain_hz = expected,
+            "camera is off the domain's frame rate: the {}-frame action window spans {:.2} s \
+             instead of the {:.2} s it was trained on; set the camera to {expected} FPS",
+            s.spec.window,
+            window / hz,
+            window / expected
+        );
+    } else if off < RATE_WARN_OFF / 2.0 {
+        st.rate_warned = false;
+    }
+}
+
 fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
     let frame_len = s.preprocessing.frame_len();
     loop {
@@ -714,6 +749,8 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                 st[index].last_frame = Some(Instant::now());
                 st[index].last_capture_ns = Some(capture_ns);
                 st[index].last_seq = Some(seq);
+                st[index].rate.observe(capture_ns, seq);
+                check_rate(s, camera, &mut st[index]);
                 // Frames make a camera without a token alive (its token may arrive after its
                 // first frames); once its token is withdrawn only a new token does.
                 if !st[index].token_gone {
@@ -956,6 +993,8 @@ struct CameraStatus {
     last_frame_age_ms: Option<f64>,
     last_capture_ns: Option<u64>,
     last_seq: Option<u64>,
+    /// Measured from the accepted frames' capture stamps; the domain's rate is the model's.
+    frame_rate_hz: Option<f64>,
     frames_received: u64,
     frames_accepted: u64,
     /// Accepted frames the view-health check judged unfit (treated as absent), by cause.
@@ -1060,6 +1099,7 @@ fn status(s: &Shared) -> Status {
                     .map(|t| t.elapsed().as_secs_f64() * 1e3),
                 last_capture_ns: states[i].last_capture_ns,
                 last_seq: states[i].last_seq,
+                frame_rate_hz: states[i].rate.hz().map(|hz| (hz * 100.0).round() / 100.0),
                 frames_received: s.metrics.received[i].load(Ordering::Relaxed),
                 frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
                 frames_unfit: s.metrics.unfit_of(c.as_str()),

@@ -62,6 +62,48 @@ impl SyncConfig {
     }
 }
 
+/// A camera's frame rate, measured from the capture stamps and sequence numbers of the frames
+/// it delivered: the mean capture interval per sequence step (so dropped frames do not lower
+/// it), smoothed over about the last ten intervals. A gap of more than 10 sequence numbers or
+/// a stamp that does not advance (a restart) starts the measure over.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FrameRate {
+    last: Option<(u64, u64)>,
+    period_ns: Option<f64>,
+    intervals: u64,
+}
+
+impl FrameRate {
+    /// Intervals measured before [`FrameRate::off_by`] judges the rate.
+    pub const SETTLED: u64 = 20;
+
+    /// Takes a delivered frame.
+    pub fn observe(&mut self, capture_ns: u64, seq: u64) {
+        if let Some((t0, s0)) = self.last {
+            let steps = seq.wrapping_sub(s0);
+            if (1..=10).contains(&steps) && capture_ns > t0 {
+                let period = (capture_ns - t0) as f64 / steps as f64;
+                self.period_ns = Some(self.period_ns.map_or(period, |p| p * 0.9 + period * 0.1));
+                self.intervals += 1;
+            } else {
+                *self = Self::default();
+            }
+        }
+        self.last = Some((capture_ns, seq));
+    }
+
+    /// Frames per second, once an interval was measured.
+    pub fn hz(&self) -> Option<f64> {
+        self.period_ns.map(|p| 1e9 / p)
+    }
+
+    /// Once settled, how far the rate is from `expected_hz` as a ratio (0.25 = 25 % off).
+    pub fn off_by(&self, expected_hz: f64) -> Option<f64> {
+        let hz = self.hz().filter(|_| self.intervals >= Self::SETTLED)?;
+        Some((hz / expected_hz - 1.0).abs())
+    }
+}
+
 /// A synchronized set: one slot per camera, in the order the synchronizer was given.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SyncSet<T> {
@@ -610,6 +652,30 @@ mod tests {
         assert_eq!(at_10hz(1100), (91, 0, 1000));
         assert_eq!(at_10hz(60_000), (91, 0, 1000));
         assert_eq!(at_10hz(500).0, 95);
+    }
+
+    #[test]
+    fn frame_rates_follow_the_stamps_through_drops_and_restarts() {
+        let mut r = FrameRate::default();
+        assert_eq!(r.hz(), None);
+        // 30 Hz with every third frame lost: still 30 Hz.
+        let mut seq = 0;
+        for k in 0..40u64 {
+            if k % 3 != 2 {
+                r.observe(1_000 * MS + k * 33_333_333, seq + k);
+            }
+        }
+        let hz = r.hz().unwrap();
+        assert!((hz - 30.0).abs() < 0.01, "{hz}");
+        assert!(r.off_by(10.0).unwrap() > 1.9);
+        // A restart (the sequence starts over) measures afresh: not settled yet.
+        seq = 0;
+        r.observe(5_000 * MS, seq);
+        assert_eq!(r.hz(), None);
+        for k in 1..=25u64 {
+            r.observe(5_000 * MS + k * 100 * MS, seq + k);
+        }
+        assert!(r.off_by(10.0).unwrap() < 1e-9);
     }
 
     #[test]

@@ -331,6 +331,15 @@ async fn frames_that_show_nothing_are_absent_views_counted_per_camera() -> anyho
         .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
         .sum();
     assert_eq!(refused, 0, "{text}");
+    // The agents' paced 10 Hz, measured from their stamps, is a gauge per camera.
+    for camera in ["side", "top"] {
+        let gauge = format!("mvsa_camera_frame_rate_hz{{camera=\"{camera}\"}} ");
+        let hz: f64 = text
+            .lines()
+            .find_map(|l| l.strip_prefix(gauge.as_str())?.parse().ok())
+            .unwrap_or_else(|| panic!("no {gauge}in {text}"));
+        assert!((9.5..10.5).contains(&hz), "{camera}: {hz}");
+    }
     let st = status().await.unwrap();
     let cam = st["cameras"]
         .as_array()

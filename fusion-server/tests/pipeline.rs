@@ -59,6 +59,9 @@ async fn steps_flow_survive_a_lost_camera_and_a_server_restart() -> anyhow::Resu
     for cam in status["cameras"].as_array().unwrap() {
         assert_eq!(cam["alive"], true, "{cam}");
         assert!(cam["last_frame_age_ms"].as_f64().unwrap() < 1000.0, "{cam}");
+        // The agents capture at the domain's 10 Hz, measured from the frames' stamps.
+        let hz = cam["frame_rate_hz"].as_f64().unwrap();
+        assert!((9.5..10.5).contains(&hz), "{cam}");
     }
 
     // Lose the top camera: steps keep coming, without it, within the max wait.
