@@ -425,6 +425,12 @@ impl StepStore {
             // bytes mid-segment would end the scan at the next open, and every step after
             // them with it).
             if file.set_len(seg.bytes).is_err() {
+                // The steps before it that an interval policy has not synced yet are synced
+                // now, the handle being dropped (the torn tail goes at the next append or
+                // start, where a torn tail of the newest segment is cut).
+                if file.sync_data().is_ok() {
+                    log.dirty = false;
+                }
                 log.file = None;
                 log.torn = true;
             }
