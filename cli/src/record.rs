@@ -59,6 +59,9 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
         .with_context(|| format!("--domain {}", args.domain))?;
     let prefix = CamPrefix::new(&args.cams_prefix).context("--cams-prefix")?;
     let cameras: Vec<String> = spec.views.iter().map(|v| v.camera.clone()).collect();
+    // Before waiting for the cameras: a recording with nowhere to go is refused at once.
+    DatasetWriter::check_root(&args.out)
+        .with_context(|| format!("--out {}", args.out.display()))?;
     let session = zenoh::open(args.zenoh.to_config()?)
         .await
         .map_err(|e| anyhow!("zenoh: {e}"))?;

@@ -98,31 +98,31 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
     router.close().await
 }
 
+/// No camera answers: the error names them. An `--out` that is not empty is refused before
+/// the wait (it was refused only once every camera had answered).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn names_the_cameras_it_never_heard_from() {
     let router = TestRouter::start().await.unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let args = Cli::try_parse_from([
-        "record",
-        "--domain",
-        "patrol",
-        "--out",
-        dir.path().join("r").to_str().unwrap(),
-        "--wait-s",
-        "0.5",
-        "-m",
-        "client",
-        "-e",
-        router.endpoint(),
-        "--no-multicast-scouting",
-    ])
-    .unwrap()
-    .record;
-    let err = run(args, std::future::pending())
-        .await
-        .unwrap_err()
-        .to_string();
+    let record = |out: &std::path::Path| {
+        let mut argv = vec!["record", "--domain", "patrol", "--wait-s", "0.5", "--out"];
+        argv.push(out.to_str().unwrap());
+        argv.extend(router.client_flags());
+        run(
+            Cli::try_parse_from(argv).unwrap().record,
+            std::future::pending(),
+        )
+    };
+    let err = record(&dir.path().join("r")).await.unwrap_err().to_string();
     assert!(err.contains("cam1, cam2"), "{err}");
+    std::fs::write(dir.path().join("taken"), "").unwrap();
+    let started = std::time::Instant::now();
+    let err = format!("{:#}", record(dir.path()).await.unwrap_err());
+    assert!(err.contains("--out") && err.contains("non-empty"), "{err}");
+    assert!(
+        started.elapsed() < Duration::from_millis(400),
+        "it waited first"
+    );
     router.close().await.unwrap();
 }
 

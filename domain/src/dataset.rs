@@ -425,14 +425,7 @@ impl DatasetWriter {
             source,
         })?;
         check_cameras(spec, &cameras, &root.join(MANIFEST))?;
-        if root.exists() {
-            let mut entries = std::fs::read_dir(root).map_err(io(root))?;
-            if entries.next().is_some() {
-                return Err(DatasetError::NotEmpty {
-                    path: root.to_owned(),
-                });
-            }
-        }
+        Self::check_root(root)?;
         let episodes = root.join("episodes");
         std::fs::create_dir_all(&episodes).map_err(io(&episodes))?;
         Ok(DatasetWriter {
@@ -443,6 +436,20 @@ impl DatasetWriter {
             created_by: created_by.to_owned(),
             finished: Mutex::new(BTreeSet::new()),
         })
+    }
+
+    /// Refuses a `root` that exists and is not an empty folder, as [`DatasetWriter::create`]
+    /// does: a recorder checks it before it waits for its cameras.
+    pub fn check_root(root: &Path) -> Result<(), DatasetError> {
+        if root.exists() {
+            let mut entries = std::fs::read_dir(root).map_err(io(root))?;
+            if entries.next().is_some() {
+                return Err(DatasetError::NotEmpty {
+                    path: root.to_owned(),
+                });
+            }
+        }
+        Ok(())
     }
 
     /// The spec labels are written against.
