@@ -115,14 +115,10 @@ async fn names_the_cameras_it_never_heard_from() {
     };
     let err = record(&dir.path().join("r")).await.unwrap_err().to_string();
     assert!(err.contains("cam1, cam2"), "{err}");
+    // Had it waited first, no camera answering, the error would name the cameras.
     std::fs::write(dir.path().join("taken"), "").unwrap();
-    let started = std::time::Instant::now();
     let err = format!("{:#}", record(dir.path()).await.unwrap_err());
     assert!(err.contains("--out") && err.contains("non-empty"), "{err}");
-    assert!(
-        started.elapsed() < Duration::from_millis(400),
-        "it waited first"
-    );
     router.close().await.unwrap();
 }
 
