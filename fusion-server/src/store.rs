@@ -748,6 +748,19 @@ mod tests {
         }
     }
 
+    /// A store of three steps of `sorter`, closed: its folder, config and only segment.
+    fn three_steps_stored() -> (tempfile::TempDir, StoreConfig, PathBuf) {
+        let dir = tempfile::tempdir().unwrap();
+        let config = StoreConfig::new(dir.path());
+        let mut store = StepStore::open(config.clone()).unwrap();
+        for seq in 0..3 {
+            store.append(&step("sorter", seq)).unwrap();
+        }
+        drop(store);
+        let seg = dir.path().join("steps/sorter/seg-00000000000000000000.log");
+        (dir, config, seg)
+    }
+
     fn all(range_limit: usize) -> Range {
         Range {
             since_ns: 0,
@@ -827,15 +840,7 @@ mod tests {
 
     #[test]
     fn torn_tail_is_cut_and_appends_continue() {
-        let dir = tempfile::tempdir().unwrap();
-        let config = StoreConfig::new(dir.path());
-        {
-            let mut store = StepStore::open(config.clone()).unwrap();
-            for seq in 0..3 {
-                store.append(&step("sorter", seq)).unwrap();
-            }
-        }
-        let seg = dir.path().join("steps/sorter/seg-00000000000000000000.log");
+        let (_dir, config, seg) = three_steps_stored();
         let good = fs::metadata(&seg).unwrap().len();
         let mut f = OpenOptions::new().append(true).open(&seg).unwrap();
         f.write_all(&[9, 0, 0, 0, 1, 2]).unwrap();
@@ -933,15 +938,7 @@ mod tests {
 
     #[test]
     fn flipped_byte_is_detected_by_checksum() {
-        let dir = tempfile::tempdir().unwrap();
-        let config = StoreConfig::new(dir.path());
-        {
-            let mut store = StepStore::open(config.clone()).unwrap();
-            for seq in 0..3 {
-                store.append(&step("sorter", seq)).unwrap();
-            }
-        }
-        let seg = dir.path().join("steps/sorter/seg-00000000000000000000.log");
+        let (_dir, config, seg) = three_steps_stored();
         let mut bytes = fs::read(&seg).unwrap();
         let last = bytes.len() - 3;
         bytes[last] ^= 0xff;
