@@ -20,6 +20,13 @@ pub enum GenerateError {
     Sim(#[from] SimError),
     #[error("a generator thread panicked")]
     Thread,
+    /// Generation failed after it began writing; what it wrote is gone, so the same command
+    /// can run again (it refuses a folder that is not empty).
+    #[error("{source} (the incomplete output was removed)")]
+    Removed {
+        #[source]
+        source: Box<GenerateError>,
+    },
     #[error("no episodes asked for: a dataset needs at least one")]
     NoEpisodes,
     #[error(
@@ -279,6 +286,7 @@ pub fn generate(
     cfg: &GenerateConfig,
 ) -> Result<DatasetMeta, GenerateError> {
     let episodes = episode_range(world, cfg)?;
+    let existed = out.exists();
     let writer = DatasetWriter::create(
         out,
         world.spec(),
@@ -286,6 +294,35 @@ pub fn generate(
         generator_table(world, cfg),
         concat!("mvsa-sim ", env!("CARGO_PKG_VERSION")),
     )?;
+    write_all(world, writer, episodes, cfg).map_err(|e| {
+        // `create` took `out` absent or empty: put it back so.
+        let removed = if existed {
+            let manifest = out.join(mvsa_domain::dataset::MANIFEST);
+            std::fs::remove_dir_all(out.join("episodes")).and_then(|()| match std::fs::remove_file(
+                manifest,
+            ) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+                _ => Ok(()),
+            })
+        } else {
+            std::fs::remove_dir_all(out)
+        };
+        match removed {
+            Ok(()) => GenerateError::Removed {
+                source: Box::new(e),
+            },
+            Err(_) => e,
+        }
+    })
+}
+
+/// The episodes of `episodes` into `writer`, then its manifest.
+fn write_all(
+    world: &World,
+    writer: DatasetWriter,
+    episodes: std::ops::Range<u64>,
+    cfg: &GenerateConfig,
+) -> Result<DatasetMeta, GenerateError> {
     let threads = cfg.threads.clamp(1, 64);
     let results: Vec<Result<(), GenerateError>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..threads)

@@ -140,3 +140,40 @@ fn bad_flags_fail_with_a_message() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("dataset.toml"));
 }
+
+/// A generation the disk stops (here a 32 KB file size limit: the same short write and error)
+/// removes what it wrote, so the same command runs again once there is room; the half-written
+/// folder used to stay, and the rerun refused it as not empty.
+#[test]
+fn a_generation_the_disk_stops_leaves_nothing_to_clear() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ds");
+    let args = [
+        "generate",
+        "--domain",
+        "onion_sorting",
+        "--episodes",
+        "2",
+        "--episode-s",
+        "10",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let stopped = mvsa_tests::with_file_size_limit(64, env!("CARGO_BIN_EXE_mvsa-sim"))
+        .args(args)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&stopped.stderr);
+    assert!(!stopped.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("os error 27") && stderr.contains("the incomplete output was removed"),
+        "{stderr}"
+    );
+    assert!(!out.exists());
+    let again = sim(&args);
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+}
