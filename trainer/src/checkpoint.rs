@@ -70,9 +70,26 @@ pub fn save(net: &MvsaNet, meta: &CheckpointMeta, path: &Path) -> Result<(), Che
     if let Some(dir) = weights.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e.to_string()))?;
     }
-    let mut store = BurnpackStore::from_file(&weights).overwrite(true);
-    net.save_into(&mut store)
-        .map_err(|e| write_err(&weights, e.to_string()))?;
+    // Each file whole or not at all: the weights are staged and synced, then renamed over the
+    // old ones, then the metadata that describes them (`write_atomic`). A save that fails or is
+    // stopped leaves a checkpoint already at `path` readable.
+    let staged = crate::with_suffix(&weights, crate::export::STAGING_SUFFIX);
+    let mut store = BurnpackStore::from_file(&staged)
+        .auto_extension(false)
+        .overwrite(true);
+    let saved = net
+        .save_into(&mut store)
+        .map_err(|e| write_err(&weights, e.to_string()))
+        .and_then(|()| {
+            std::fs::File::open(&staged)
+                .and_then(|f| f.sync_all())
+                .and_then(|()| std::fs::rename(&staged, &weights))
+                .map_err(|e| write_err(&weights, e.to_string()))
+        });
+    if saved.is_err() {
+        let _ = std::fs::remove_file(&staged);
+    }
+    saved?;
     let text = serde_json::to_string_pretty(meta).map_err(|e| write_err(&json, e.to_string()))?;
     crate::write_atomic(&json, text.as_bytes()).map_err(|e| write_err(&json, e.to_string()))
 }

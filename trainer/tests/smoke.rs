@@ -164,6 +164,15 @@ fn train_evaluate_export_and_load() {
     let err = ModelDir::open_for(&out, &patrol).unwrap_err().to_string();
     assert!(err.contains("views: model has [front, side, top]"), "{err}");
 
+    // The checkpoint's files were staged and renamed into place: none is left staged.
+    let ckpt_dir = ckpt.parent().unwrap();
+    let staged: Vec<_> = std::fs::read_dir(ckpt_dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".partial"))
+        .collect();
+    assert!(staged.is_empty(), "{staged:?}");
+
     // `score` on the checkpoint reproduces the held-out figures train wrote, and scores each
     // view degraded; a dead view is present in no sample.
     let score_args = |domain: &str| mvsa_trainer::cli::ScoreArgs {
