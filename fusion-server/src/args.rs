@@ -138,6 +138,11 @@ impl Args {
                             .join(", ")
                     )
                 })?;
+                if cams[index].is_some() {
+                    return Err(anyhow!(
+                        "--camera {pair}: view {view} is given a camera twice"
+                    ));
+                }
                 cams[index] =
                     Some(CameraId::new(camera).map_err(|e| anyhow!("--camera {pair}: {e}"))?);
             }
@@ -327,6 +332,10 @@ mod tests {
             ),
             (&["--intra-threads", "0"], "cores, got 0"),
             (&["--intra-threads", "100000"], "cores, got 100000"),
+            (
+                &["--camera", "front=a", "--camera", "front=b"],
+                "view front is given a camera twice",
+            ),
         ] {
             let err = parse(bad).unwrap_err().to_string();
             let flag = bad[0].split('=').next().unwrap_or_default();

@@ -257,6 +257,19 @@ impl Server {
                 }
             })
             .collect::<Result<_>>()?;
+        // One camera feeding two views would give the second none of its frames (a frame goes
+        // to the first view of its camera), silently.
+        for (i, c) in cameras.iter().enumerate() {
+            if let Some(j) = cameras[..i].iter().position(|d| d == c) {
+                return Err(anyhow!(
+                    "camera {} feeds both view {} and view {}: each view needs a camera of its \
+                     own (--camera VIEW=CAMERA)",
+                    c.as_str(),
+                    views[j],
+                    views[i]
+                ));
+            }
+        }
         let preprocessing = engine.manifest().preprocessing.clone();
         let splitter = match (&config.experts, multi) {
             (Some(experts), true) => Some(

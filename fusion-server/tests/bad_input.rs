@@ -273,6 +273,15 @@ async fn model_directories_that_do_not_match_are_refused_by_name() -> anyhow::Re
     let err = chain(Server::start(config).await.unwrap_err());
     assert!(err.contains("rgbd_front") && err.contains("61"), "{err}");
 
+    // One camera for two views: `--camera front=side` leaves side's own camera to it as well.
+    let mut config = server_config(&router, data.path())?;
+    config.camera_overrides = vec![Some(mvsa_proto::CameraId::new("side")?), None, None];
+    let err = chain(Server::start(config).await.unwrap_err());
+    assert!(
+        err.contains("camera side feeds both view front and view side"),
+        "{err}"
+    );
+
     // No model directory at all.
     let missing = start_with(data.path().join("nowhere"), spec()).await;
     assert!(
