@@ -933,7 +933,7 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<serde_json::Value> {
 
 fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
     let spec = DomainSpec::builtin_or_path(&args.domain).context("--domain")?;
-    let variants = if args.variants == "all" {
+    let variants: Vec<_> = if args.variants == "all" {
         crate::variants::all_variants(&spec)
     } else {
         args.variants
@@ -942,6 +942,15 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
             .collect::<Result<_, _>>()
             .context("--variants")?
     };
+    // A variant named twice was trained twice, both runs writing the same fold results.
+    if let Some((i, _)) = variants
+        .iter()
+        .enumerate()
+        .find(|(i, v)| variants[..*i].contains(v))
+    {
+        let name = args.variants.split(',').nth(i).unwrap_or_default().trim();
+        anyhow::bail!("--variants: {name} is named twice");
+    }
     let dataset = open_dataset(&args.data)?;
     let cfg = crate::cv::CvConfig {
         folds: args.folds,
@@ -1277,6 +1286,10 @@ mod tests {
         }
         let err = evaluate(&["--jobs", "0"]).unwrap_err().to_string();
         assert!(err.contains("must be at least 1"), "{err}");
+        // Refused before the dataset is opened (there is none here).
+        let twice = evaluate(&["--variants", "mvsa,no_depth, mvsa"]).unwrap();
+        let err = run(twice).unwrap_err().to_string();
+        assert_eq!(err, "--variants: mvsa is named twice");
         let detector = |extra: &[&str]| {
             let mut args = vec!["mvsa-trainer", "detector", "--domain", "patrol"];
             args.extend_from_slice(&["--data", "d", "--out", "o"]);
