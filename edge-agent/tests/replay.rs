@@ -143,17 +143,11 @@ fn a_broken_dataset_is_refused_at_start_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");
     let dataset = make_dataset(&root);
-    let open = |root: &Path| {
-        let args = Args::try_parse_from([
-            "edge-agent",
-            "--source",
-            "replay",
-            "--camera",
-            "front",
-            "--dataset",
-            root.to_str().unwrap(),
-        ])
-        .unwrap();
+    let open_with = |root: &Path, extra: &[&str]| {
+        let mut argv = vec!["edge-agent", "--source", "replay", "--camera", "front"];
+        argv.extend(["--dataset", root.to_str().unwrap()]);
+        argv.extend_from_slice(extra);
+        let args = Args::try_parse_from(argv).unwrap();
         Config::from_args(&args)
             .unwrap()
             .open_source()
@@ -161,6 +155,20 @@ fn a_broken_dataset_is_refused_at_start_naming_the_file() {
             .unwrap_err()
             .to_string()
     };
+
+    let open = |root: &Path| open_with(root, &[]);
+
+    // An episode the dataset does not have is named as such, with the ones it has (it was
+    // "no frames of camera front in episode ...").
+    let ids: Vec<&str> = dataset.episodes().iter().map(|e| e.id.as_str()).collect();
+    let err = open_with(&root, &["--episode", "nope"]);
+    assert!(
+        err.contains(&format!(
+            "no episode \"nope\" in the dataset (it has {})",
+            ids.join(", ")
+        )),
+        "{err}"
+    );
 
     // A missing depth file.
     let depth = dataset.episodes()[0].frames[1][3].depth.clone().unwrap();

@@ -47,6 +47,16 @@ impl ReplaySource {
                 ))
             })?;
         let meta = cameras[camera_index].clone();
+        if let Some(id) = episode
+            && !dataset.episodes().iter().any(|ep| ep.id == id)
+        {
+            let known: Vec<&str> = dataset.episodes().iter().map(|ep| ep.id.as_str()).collect();
+            return Err(SourceError::Setup(format!(
+                "no episode {id:?} in the dataset (it has {}): {}",
+                known.join(", "),
+                root.display()
+            )));
+        }
         let mut order = Vec::new();
         for (ei, ep) in dataset.episodes().iter().enumerate() {
             if episode.is_some_and(|id| id != ep.id) {
