@@ -1846,7 +1846,12 @@ mod tests {
         let cfg = net_config(Fusion::Gated);
         let data = random_episode_data(80);
         let autodiff = Device::default().autodiff();
+        // Seeded: unseeded, the weights came from the process's generator and the ratio below
+        // varied from run to run (it failed once in six suite runs at 0.404; seeds 1-7 give
+        // 0.285-0.339, seed 5 0.296).
+        let init = SeededInit::new(&autodiff, 5);
         let net = MvsaNet::new(&cfg, &autodiff);
+        init.finish(&net);
         let starts: Vec<usize> = (0..32).map(|i| i * 2).collect();
         let distance = |net: &MvsaNet| {
             let train = window_logits(net, &data, &starts, &autodiff);
