@@ -45,7 +45,7 @@ impl SyncConfig {
     /// refused), two periods of wait, a second of queue, and frames
     /// assumed at least half a period apart.
     pub fn for_rate(frame_rate_hz: f64) -> Self {
-        let period_ns = (1e9 / frame_rate_hz.max(1e-3)) as u64;
+        let period_ns = period_ns(frame_rate_hz) as u64;
         Self {
             tolerance_ns: period_ns * 3 / 4,
             max_wait_ns: period_ns * 2,
@@ -57,9 +57,13 @@ impl SyncConfig {
     /// How long a camera's queue holds frames arriving at `frame_rate_hz`: a frame that waits
     /// longer is pushed out by the ones behind it.
     pub fn queue_span_ns(&self, frame_rate_hz: f64) -> u64 {
-        let period_ns = 1e9 / frame_rate_hz.max(1e-3);
-        (self.queue_per_camera as f64 * period_ns) as u64
+        (self.queue_per_camera as f64 * period_ns(frame_rate_hz)) as u64
     }
+}
+
+/// A frame period in ns (rates below 1 mHz count as 1 mHz).
+fn period_ns(frame_rate_hz: f64) -> f64 {
+    1e9 / frame_rate_hz.max(1e-3)
 }
 
 /// A camera's frame rate, measured from the capture stamps and sequence numbers of the frames
@@ -659,21 +663,19 @@ mod tests {
         let mut r = FrameRate::default();
         assert_eq!(r.hz(), None);
         // 30 Hz with every third frame lost: still 30 Hz.
-        let mut seq = 0;
         for k in 0..40u64 {
             if k % 3 != 2 {
-                r.observe(1_000 * MS + k * 33_333_333, seq + k);
+                r.observe(1_000 * MS + k * 33_333_333, k);
             }
         }
         let hz = r.hz().unwrap();
         assert!((hz - 30.0).abs() < 0.01, "{hz}");
         assert!(r.off_by(10.0).unwrap() > 1.9);
         // A restart (the sequence starts over) measures afresh: not settled yet.
-        seq = 0;
-        r.observe(5_000 * MS, seq);
+        r.observe(5_000 * MS, 0);
         assert_eq!(r.hz(), None);
         for k in 1..=25u64 {
-            r.observe(5_000 * MS + k * 100 * MS, seq + k);
+            r.observe(5_000 * MS + k * 100 * MS, k);
         }
         assert!(r.off_by(10.0).unwrap() < 1e-9);
     }

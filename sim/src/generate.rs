@@ -294,26 +294,24 @@ pub fn generate(
         generator_table(world, cfg),
         concat!("mvsa-sim ", env!("CARGO_PKG_VERSION")),
     )?;
-    write_all(world, writer, episodes, cfg).map_err(|e| {
-        // `create` took `out` absent or empty: put it back so.
-        let removed = if existed {
-            let manifest = out.join(mvsa_domain::dataset::MANIFEST);
-            std::fs::remove_dir_all(out.join("episodes")).and_then(|()| match std::fs::remove_file(
-                manifest,
-            ) {
-                Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
-                _ => Ok(()),
-            })
-        } else {
-            std::fs::remove_dir_all(out)
-        };
-        match removed {
-            Ok(()) => GenerateError::Removed {
-                source: Box::new(e),
-            },
-            Err(_) => e,
-        }
+    write_all(world, writer, episodes, cfg).map_err(|e| match remove_output(out, existed) {
+        Ok(()) => GenerateError::Removed {
+            source: Box::new(e),
+        },
+        Err(_) => e,
     })
+}
+
+/// Puts `out` back as `DatasetWriter::create` took it: absent, or (when it `existed`) empty.
+fn remove_output(out: &Path, existed: bool) -> std::io::Result<()> {
+    if !existed {
+        return std::fs::remove_dir_all(out);
+    }
+    std::fs::remove_dir_all(out.join("episodes"))?;
+    match std::fs::remove_file(out.join(mvsa_domain::dataset::MANIFEST)) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+        _ => Ok(()),
+    }
 }
 
 /// The episodes of `episodes` into `writer`, then its manifest.

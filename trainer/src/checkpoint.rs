@@ -73,23 +73,13 @@ pub fn save(net: &MvsaNet, meta: &CheckpointMeta, path: &Path) -> Result<(), Che
     // Each file whole or not at all: the weights are staged and synced, then renamed over the
     // old ones, then the metadata that describes them (`write_atomic`). A save that fails or is
     // stopped leaves a checkpoint already at `path` readable.
-    let staged = crate::with_suffix(&weights, crate::export::STAGING_SUFFIX);
-    let mut store = BurnpackStore::from_file(&staged)
-        .auto_extension(false)
-        .overwrite(true);
-    let saved = net
-        .save_into(&mut store)
-        .map_err(|e| write_err(&weights, e.to_string()))
-        .and_then(|()| {
-            std::fs::File::open(&staged)
-                .and_then(|f| f.sync_all())
-                .and_then(|()| std::fs::rename(&staged, &weights))
-                .map_err(|e| write_err(&weights, e.to_string()))
-        });
-    if saved.is_err() {
-        let _ = std::fs::remove_file(&staged);
-    }
-    saved?;
+    crate::replace_atomically(&weights, |staged| {
+        let mut store = BurnpackStore::from_file(staged)
+            .auto_extension(false)
+            .overwrite(true);
+        net.save_into(&mut store).map_err(std::io::Error::other)
+    })
+    .map_err(|e| write_err(&weights, e.to_string()))?;
     let text = serde_json::to_string_pretty(meta).map_err(|e| write_err(&json, e.to_string()))?;
     crate::write_atomic(&json, text.as_bytes()).map_err(|e| write_err(&json, e.to_string()))
 }

@@ -27,10 +27,18 @@ pub(crate) fn with_suffix(path: &std::path::Path, suffix: &str) -> std::path::Pa
 /// leaves the file as it was or absent, never torn: `evaluate` resumes from its fold results
 /// and `runs.json`, and a torn one stopped the resume at a JSON error.
 pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
-    use std::io::Write as _;
+    replace_atomically(path, |tmp| std::fs::write(tmp, bytes))
+}
+
+/// Replaces `path` whole or not at all with what `write` puts at the staging path it is given
+/// (`<path>.partial`): synced, then renamed over `path`; on any error the staged file is removed.
+pub(crate) fn replace_atomically(
+    path: &std::path::Path,
+    write: impl FnOnce(&std::path::Path) -> std::io::Result<()>,
+) -> std::io::Result<()> {
     let tmp = with_suffix(path, export::STAGING_SUFFIX);
-    let written = std::fs::File::create(&tmp)
-        .and_then(|mut f| f.write_all(bytes).and_then(|()| f.sync_all()))
+    let written = write(&tmp)
+        .and_then(|()| std::fs::File::open(&tmp)?.sync_all())
         .and_then(|()| std::fs::rename(&tmp, path));
     if written.is_err() {
         let _ = std::fs::remove_file(&tmp);
