@@ -39,8 +39,8 @@ async fn main() -> ExitCode {
         .await
         .map(|s| {
             println!(
-                "recorded {} steps ({} partial); frames {:?}; rejected {:?}",
-                s.steps, s.partial_steps, s.frames, s.rejected
+                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}",
+                s.steps, s.partial_steps, s.frames, s.rejected, s.thinned
             );
         }),
     };

@@ -13,7 +13,7 @@ use mvsa_domain::dataset::{
     CameraMeta, CameraStep, DatasetWriter, RgbFormat, StepRecord, unlabelled_experts,
 };
 use mvsa_edge_agent::encode::decode_pixels;
-use mvsa_fusion_server::sync::{SyncConfig, Synchronizer};
+use mvsa_fusion_server::sync::{Pacer, SyncConfig, Synchronizer};
 use mvsa_proto::keys::CamPrefix;
 use mvsa_proto::{DecodeLimits, Frame, decode_frame};
 use mvsa_transport::ZenohArgs;
@@ -51,6 +51,9 @@ pub struct RecordSummary {
     pub frames: BTreeMap<String, u64>,
     /// Frames refused (undecodable, unknown camera, wrong size, out of order), by cause.
     pub rejected: BTreeMap<String, u64>,
+    /// Frames left out, by camera, to record a camera faster than the domain's frame rate at
+    /// that rate (the rate the dataset declares and the networks train at; see [`Pacer`]).
+    pub thinned: BTreeMap<String, u64>,
 }
 
 /// Records until `stop` resolves or `--seconds` pass.
@@ -144,9 +147,11 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     let mut episode = writer.episode("ep000000")?;
 
     let mut sync = Synchronizer::new(cameras.len(), SyncConfig::for_rate(spec.frame_rate_hz));
+    let mut pacers = vec![Pacer::default(); cameras.len()];
     let now_ns = mvsa_edge_agent::unix_now_ns;
     for (view, frame) in std::mem::take(&mut first) {
         let (t, seq) = (frame.capture_ns, frame.seq);
+        pacers[view].admit(t, seq, spec.frame_rate_hz);
         // The first frames are in order per camera by construction.
         let _ = sync.push(view, t, seq, now_ns(), frame);
     }
@@ -179,7 +184,10 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     }
                     Ok((view, frame)) => {
                         let (t, seq) = (frame.capture_ns, frame.seq);
-                        if sync.push(view, t, seq, now_ns(), frame).is_err() {
+                        if !pacers[view].admit(t, seq, spec.frame_rate_hz) {
+                            sync.skip(view, seq);
+                            *summary.thinned.entry(cameras[view].clone()).or_default() += 1;
+                        } else if sync.push(view, t, seq, now_ns(), frame).is_err() {
                             reject(&mut summary, "out_of_order_or_late");
                         }
                     }

@@ -18,12 +18,15 @@ struct Cli {
     record: RecordArgs,
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()> {
-    init_tracing();
-    let router = TestRouter::start().await?;
-    let dir = tempfile::tempdir()?;
-    let out = dir.path().join("recording");
+/// Records `seconds` of three sim agents (world seed 9) capturing `frames` frames at `fps`.
+async fn record_agents(
+    router: &TestRouter,
+    out: &std::path::Path,
+    fps: f64,
+    frames: u64,
+    seconds: f64,
+) -> anyhow::Result<mvsa_cli::record::RecordSummary> {
+    let seconds = seconds.to_string();
     let args = Cli::try_parse_from([
         "record",
         "--domain",
@@ -31,7 +34,7 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
         "--out",
         out.to_str().unwrap(),
         "--seconds",
-        "3",
+        &seconds,
         "-m",
         "client",
         "-e",
@@ -46,8 +49,8 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
     for camera in ["front", "side", "top"] {
         let mut flags = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
         flags.seed = 9;
-        flags.fps = Some(10.0);
-        flags.max_frames = Some(45);
+        flags.fps = Some(fps);
+        flags.max_frames = Some(frames);
         flags.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;
         let config = mvsa_edge_agent::Config::from_args(&flags)?;
         agents.push(tokio::spawn(mvsa_edge_agent::run(
@@ -59,6 +62,16 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
     for agent in agents {
         agent.await??;
     }
+    Ok(summary)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    let summary = record_agents(&router, &out, 10.0, 45, 3.0).await?;
     assert!(summary.steps >= 25, "{summary:?}");
     assert!(summary.rejected.is_empty(), "{summary:?}");
 
@@ -95,6 +108,39 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
         summary.steps
     );
     assert!(checked >= 75);
+    router.close().await
+}
+
+/// Cameras at 30 FPS are recorded at the domain's 10 Hz, the rate the dataset declares and
+/// the networks train at: two of every three frames are left out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_faster_than_the_domain_is_recorded_at_its_rate() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    let summary = record_agents(&router, &out, 30.0, 120, 3.0).await?;
+    assert!(summary.rejected.is_empty(), "{summary:?}");
+    for camera in ["front", "side", "top"] {
+        let written = summary.frames.get(camera).copied().unwrap_or(0);
+        let thinned = summary.thinned.get(camera).copied().unwrap_or(0);
+        assert!(written > 0 && thinned >= written * 3 / 2, "{summary:?}");
+    }
+    let dataset = Dataset::open(&out)?;
+    let times: Vec<i64> = dataset
+        .steps(0)
+        .map(|s| s.map(|s| s.record.t_ns))
+        .collect::<Result<_, _>>()?;
+    // After the few frames kept while the rates are measured: steps a domain period apart.
+    let gaps_ms: Vec<f64> = times[8..]
+        .windows(2)
+        .map(|w| (w[1] - w[0]) as f64 * 1e-6)
+        .collect();
+    let mean = gaps_ms.iter().sum::<f64>() / gaps_ms.len() as f64;
+    assert!(
+        gaps_ms.len() >= 15 && (95.0..105.0).contains(&mean),
+        "{gaps_ms:?}"
+    );
     router.close().await
 }
 

@@ -3,11 +3,12 @@
 //!
 //! 1. Inference-only bound: the shipped model on preprocessed simulator frames, no Zenoh,
 //!    decode or sync, with the cached action encoder and with all 5 frames re-encoded.
-//! 2. Live: three sim edge agents at 30 FPS (default sim resolution) -> router -> server:
-//!    sets dropped, capture -> step latency p50/p99 (measured at a subscriber of the live
-//!    steps), and the server's resident memory over the run (`--rss-minutes` for the long one).
-//! 3. Ceiling: pre-encoded frames of three cameras pushed faster than the server can keep up;
-//!    the step rate it sustains against the inference-only bound.
+//! 2. Live: three sim edge agents at 30 FPS (default sim resolution) -> router -> server with
+//!    its defaults, so paced to the domain's 10 Hz: sets dropped, capture -> step latency
+//!    p50/p99 (measured at a subscriber of the live steps), and the server's resident memory
+//!    over the run (`--rss-minutes` for the long one).
+//! 3. Ceiling: pre-encoded frames of three cameras pushed faster than the server can keep up,
+//!    pacing off; the step rate it sustains against the inference-only bound.
 
 // A benchmark should stop loudly at the first surprise.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -146,18 +147,11 @@ async fn status(client: &zenoh::Session) -> Result<serde_json::Value> {
 async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
     let router = TestRouter::start().await?;
     let data = tempfile::tempdir()?;
-    let period_ms = 1e3 / fps;
     let mut server = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-server"))
         .args(["--domain", "onion_sorting", "--models"])
         .arg(models())
         .arg("--data-dir")
         .arg(data.path())
-        .args([
-            "--tolerance-ms",
-            &format!("{}", period_ms * 0.75),
-            "--max-wait-ms",
-            &format!("{}", period_ms * 2.0),
-        ])
         .args(router.client_flags())
         .env("RUST_LOG", "warn")
         .spawn()?;
@@ -238,9 +232,15 @@ async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
         pct(0.99),
         pct(1.0)
     );
+    // Cameras faster than the domain's rate are paced to it: the frames left out make no step.
+    let thinned = status["cameras"]
+        .as_array()
+        .and_then(|c| c.iter().filter_map(|c| c["frames_thinned"].as_u64()).min())
+        .unwrap_or(0);
+    let expected = (captured / 3).saturating_sub(thinned);
     println!(
-        "  sets dropped (frames per camera - steps): {}",
-        (captured / 3).saturating_sub(steps)
+        "  sets dropped (frames per camera, less the {thinned} thinned to the domain's rate, = {expected}, - steps): {}",
+        expected.saturating_sub(steps)
     );
     let line: Vec<String> = rss
         .iter()
@@ -269,6 +269,8 @@ async fn ceiling(spec: &DomainSpec, seconds: f64, bound: f64) -> Result<()> {
         router.client_args().to_config()?,
     );
     config.sync = SyncConfig::for_rate(rate);
+    // Every set offered is inferred: not paced to the domain's rate.
+    config.pace_hz = None;
     let server = Server::start(config).await?;
     let client = router.client().await?;
     let (sub, live) = subscribe_live(&client, 0).await?;

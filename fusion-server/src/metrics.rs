@@ -103,6 +103,8 @@ pub struct Metrics {
     pub cameras: Vec<String>,
     pub received: Vec<AtomicU64>,
     pub accepted: Vec<AtomicU64>,
+    /// Valid frames left out, not decoded, to pace a camera faster than the domain's rate.
+    pub thinned: Vec<AtomicU64>,
     /// (camera or "-", cause) -> count.
     pub rejected: Mutex<BTreeMap<(String, &'static str), u64>>,
     /// (camera, cause) -> accepted frames the view-health check treated as absent views.
@@ -129,6 +131,7 @@ impl Metrics {
         Self {
             received: (0..n).map(|_| AtomicU64::new(0)).collect(),
             accepted: (0..n).map(|_| AtomicU64::new(0)).collect(),
+            thinned: (0..n).map(|_| AtomicU64::new(0)).collect(),
             cameras,
             rejected: Mutex::new(BTreeMap::new()),
             unfit: Mutex::new(BTreeMap::new()),
@@ -190,7 +193,7 @@ impl Metrics {
 pub struct Snapshot {
     pub alive: Vec<bool>,
     pub last_frame_age_s: Vec<Option<f64>>,
-    /// Measured per camera from its accepted frames' stamps.
+    /// Measured per camera from its valid frames' stamps.
     pub frame_rate_hz: Vec<Option<f64>>,
     pub intake_dropped: Vec<u64>,
     pub sync: crate::sync::SyncCounters,
@@ -224,6 +227,11 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "mvsa_frames_accepted_total",
         "Frames decoded, validated and given to the synchronizer.",
         per_cam(&m.accepted),
+    );
+    counter(
+        "mvsa_frames_thinned_total",
+        "Valid frames left out (not decoded) to pace a camera faster than the domain's frame rate to it.",
+        per_cam(&m.thinned),
     );
     counter(
         "mvsa_intake_dropped_total",
@@ -380,7 +388,7 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
     }
     let _ = writeln!(
         out,
-        "# HELP mvsa_camera_frame_rate_hz The camera's frame rate, measured from its accepted frames' capture stamps.\n# TYPE mvsa_camera_frame_rate_hz gauge"
+        "# HELP mvsa_camera_frame_rate_hz The camera's frame rate, measured from its valid frames' capture stamps.\n# TYPE mvsa_camera_frame_rate_hz gauge"
     );
     for (c, hz) in m.cameras.iter().zip(&s.frame_rate_hz) {
         if let Some(hz) = hz {

@@ -14,7 +14,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Context, Result, anyhow, bail};
 use mvsa_domain::DomainSpec;
 use mvsa_model::decision::Fused;
 use mvsa_model::health::{self, HealthLimits};
@@ -35,7 +35,7 @@ use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
-use crate::sync::{FrameRate, PushError, SyncConfig, SyncSet, Synchronizer};
+use crate::sync::{Pacer, PushError, SyncConfig, SyncSet, Synchronizer};
 
 /// Everything the server needs to start.
 #[derive(Debug, Clone)]
@@ -47,6 +47,10 @@ pub struct Config {
     /// Camera feeding each spec view (spec order); `None` or missing = the spec's default.
     pub camera_overrides: Vec<Option<CameraId>>,
     pub sync: SyncConfig,
+    /// The rate a camera faster than it is thinned to (see [`Pacer`]): the domain's, the rate
+    /// the networks were trained at. `None` keeps every frame (the benchmark's raw-throughput
+    /// run); the action window then spans fewer seconds at higher camera rates.
+    pub pace_hz: Option<f64>,
     pub intake_queue: usize,
     pub max_clock_skew_ns: u64,
     pub durability: Durability,
@@ -67,6 +71,7 @@ impl Config {
     pub fn new(spec: DomainSpec, models: PathBuf, data_dir: PathBuf, zenoh: zenoh::Config) -> Self {
         Self {
             sync: SyncConfig::for_rate(spec.frame_rate_hz),
+            pace_hz: Some(spec.frame_rate_hz),
             spec,
             models,
             data_dir,
@@ -104,13 +109,15 @@ struct CameraState {
     last_frame: Option<Instant>,
     last_capture_ns: Option<u64>,
     last_seq: Option<u64>,
-    /// Measured from the accepted frames' stamps.
-    rate: FrameRate,
+    /// Measures the camera's rate from its valid frames' stamps and thins it to the domain's.
+    pace: Pacer,
     /// A warning that the rate is off the domain's is out (re-armed once it is back).
     rate_warned: bool,
+    /// The camera is known to be thinned (logged once each time it starts).
+    thinning_logged: bool,
 }
 
-/// A camera more than this far off the domain's frame rate (as a ratio) is warned about.
+/// A camera more than this far below the domain's frame rate (as a ratio) is warned about.
 const RATE_WARN_OFF: f64 = 0.25;
 
 /// One camera's frame, ready for inference: per expert (domain order) its preprocessed frame,
@@ -122,6 +129,7 @@ struct Prepared {
 
 struct Shared {
     spec: DomainSpec,
+    pace_hz: Option<f64>,
     /// The domain's experts, in its order.
     experts: Vec<ExpertId>,
     cameras: Vec<CameraId>,
@@ -173,7 +181,7 @@ impl Shared {
                 .iter()
                 .map(|s| s.last_frame.map(|t| t.elapsed().as_secs_f64()))
                 .collect(),
-            frame_rate_hz: states.iter().map(|s| s.rate.hz()).collect(),
+            frame_rate_hz: states.iter().map(|s| s.pace.rate().hz()).collect(),
             intake_dropped: lock(&self.intake).dropped().to_vec(),
             sync: lock(&self.sync).counters(),
             steps_stored: store
@@ -296,7 +304,13 @@ impl Server {
             .iter()
             .map(|c| Validator::new(c.as_str(), &preprocessing, config.max_clock_skew_ns))
             .collect();
+        if let Some(hz) = config.pace_hz
+            && !(hz.is_finite() && hz > 0.0)
+        {
+            bail!("the pacing rate must be a positive number of frames per second, got {hz}");
+        }
         let shared = Arc::new(Shared {
+            pace_hz: config.pace_hz,
             experts: experts.clone(),
             views: views.clone(),
             prefix: config.cams_prefix.clone(),
@@ -649,31 +663,78 @@ fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
     s.sync_ready.notify_one();
 }
 
-/// Warns, once until it is back, about a camera off the domain's frame rate: the networks'
-/// action window is a number of frames, trained at the domain's rate, so at another rate it
-/// spans another stretch of the task.
+/// Warns, once until it is back, about a camera slower than the domain's frame rate: the
+/// networks' action window is a number of frames, trained at the domain's rate, so at a lower
+/// rate it spans a longer stretch of the task. (A faster camera is thinned to the rate, see
+/// [`Pacer`]; that is logged once when it starts.)
 fn check_rate(s: &Shared, camera: &str, st: &mut CameraState) {
     let expected = s.spec.frame_rate_hz;
-    let Some(off) = st.rate.off_by(expected) else {
+    if st.pace.thinning() != st.thinning_logged {
+        st.thinning_logged = st.pace.thinning();
+        let hz = st.pace.rate().hz().unwrap_or(0.0);
+        if st.thinning_logged {
+            tracing::info!(
+                camera,
+                measured_hz = format!("{hz:.1}"),
+                domain_hz = expected,
+                "camera runs faster than the domain's frame rate: its frames are thinned to \
+                 {expected} per second (counted as thinned, not decoded)"
+            );
+        } else {
+            tracing::info!(
+                camera,
+                measured_hz = format!("{hz:.1}"),
+                "camera no longer thinned"
+            );
+        }
+    }
+    let Some(off) = st.pace.rate().off_by(expected) else {
         return;
     };
-    if off > RATE_WARN_OFF && !st.rate_warned {
+    let slow = st.pace.rate().hz().is_some_and(|hz| hz < expected);
+    if slow && off > RATE_WARN_OFF && !st.rate_warned {
         st.rate_warned = true;
-        let hz = st.rate.hz().unwrap_or(0.0);
+        let hz = st.pace.rate().hz().unwrap_or(0.0);
         let window = s.spec.window as f64;
         tracing::warn!(
             camera,
             measured_hz = format!("{hz:.1}"),
             domain_hz = expected,
-            "camera is off the domain's frame rate: the {}-frame action window spans {:.2} s \
-             instead of the {:.2} s it was trained on; set the camera to {expected} FPS",
+            "camera is slower than the domain's frame rate: the {}-frame action window spans \
+             {:.2} s instead of the {:.2} s it was trained on; set the camera to {expected} FPS",
             s.spec.window,
             window / hz,
             window / expected
         );
-    } else if off < RATE_WARN_OFF / 2.0 {
+    } else if !slow || off < RATE_WARN_OFF / 2.0 {
         st.rate_warned = false;
     }
+}
+
+/// Notes a valid frame of camera `index` (its rate, last frame, liveness) and whether it is
+/// kept; a frame left out to pace the camera is counted and its sequence number passed on.
+fn admit(s: &Shared, index: usize, capture_ns: u64, seq: u64) -> bool {
+    let mut st = lock(&s.camera_state);
+    let st = &mut st[index];
+    let keep = match s.pace_hz {
+        Some(hz) => st.pace.admit(capture_ns, seq, hz),
+        None => {
+            st.pace.observe(capture_ns, seq);
+            true
+        }
+    };
+    check_rate(s, s.cameras[index].as_str(), st);
+    if !keep {
+        st.last_frame = Some(Instant::now());
+        st.last_capture_ns = Some(capture_ns);
+        st.last_seq = Some(seq);
+        if !st.token_gone {
+            st.alive = true;
+        }
+        s.metrics.thinned[index].fetch_add(1, Ordering::Relaxed);
+        lock(&s.sync).skip(index, seq);
+    }
+    keep
 }
 
 fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
@@ -698,6 +759,12 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
         let camera = s.cameras[index].as_str();
         let key = s.prefix.frame(&s.cameras[index]);
         let checked = lock(&s.validators)[index].check(&key, &raw.bytes, raw.received_ns);
+        // A camera faster than the domain's rate is thinned before its pixels are decoded.
+        if let Ok(frame) = &checked
+            && !admit(s, index, frame.capture_ns, frame.seq)
+        {
+            continue;
+        }
         let prepared = checked.and_then(|frame| {
             let pixels = decode_pixels(&frame)?;
             let inputs = match splitter.as_mut() {
@@ -762,8 +829,6 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                 st[index].last_frame = Some(Instant::now());
                 st[index].last_capture_ns = Some(capture_ns);
                 st[index].last_seq = Some(seq);
-                st[index].rate.observe(capture_ns, seq);
-                check_rate(s, camera, &mut st[index]);
                 // Frames make a camera without a token alive (its token may arrive after its
                 // first frames); once its token is withdrawn only a new token does.
                 if !st[index].token_gone {
@@ -1006,10 +1071,12 @@ struct CameraStatus {
     last_frame_age_ms: Option<f64>,
     last_capture_ns: Option<u64>,
     last_seq: Option<u64>,
-    /// Measured from the accepted frames' capture stamps; the domain's rate is the model's.
+    /// Measured from the valid frames' capture stamps; the domain's rate is the model's.
     frame_rate_hz: Option<f64>,
     frames_received: u64,
     frames_accepted: u64,
+    /// Valid frames left out (not decoded) to pace a camera faster than the domain's rate.
+    frames_thinned: u64,
     /// Accepted frames the view-health check judged unfit (treated as absent), by cause.
     frames_unfit: BTreeMap<String, u64>,
     intake_dropped: u64,
@@ -1112,7 +1179,12 @@ fn status(s: &Shared) -> Status {
                     .map(|t| t.elapsed().as_secs_f64() * 1e3),
                 last_capture_ns: states[i].last_capture_ns,
                 last_seq: states[i].last_seq,
-                frame_rate_hz: states[i].rate.hz().map(|hz| (hz * 100.0).round() / 100.0),
+                frame_rate_hz: states[i]
+                    .pace
+                    .rate()
+                    .hz()
+                    .map(|hz| (hz * 100.0).round() / 100.0),
+                frames_thinned: s.metrics.thinned[i].load(Ordering::Relaxed),
                 frames_received: s.metrics.received[i].load(Ordering::Relaxed),
                 frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
                 frames_unfit: s.metrics.unfit_of(c.as_str()),

@@ -108,6 +108,83 @@ impl FrameRate {
     }
 }
 
+/// Paces one camera to the domain's frame rate, so the sets it joins (the trajectory's steps)
+/// come at that rate and the networks' action window, a number of frames trained at that
+/// rate, spans the stretch of the task it was trained on.
+///
+/// A camera measured (see [`FrameRate`]) more than [`Pacer::START`] times the domain's rate
+/// is thinned until it is back under [`Pacer::STOP`] times: time is cut into slots of one
+/// domain period, the same for every camera (capture stamps share a clock), and only each
+/// slot's first frame at least half a period after the last kept one is kept. So kept frames
+/// are a period apart on average at any faster rate (30 FPS: every third; 15 FPS: alternately
+/// one and two camera periods), never closer than half a period (what
+/// [`SyncConfig::min_interval_ns`] assumes), and without losses two cameras' kept frames of one
+/// slot are less than a camera period apart. A camera at about
+/// the domain's rate is not thinned: jitter would carry two of its frames into one slot. A
+/// frame not after the last kept one is kept, for the synchronizer to refuse.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Pacer {
+    rate: FrameRate,
+    thinning: bool,
+    /// The last kept frame's slot and capture time.
+    last: Option<(u64, u64)>,
+}
+
+impl Pacer {
+    /// Thinning starts above this ratio of the measured to the domain's rate...
+    pub const START: f64 = 1.25;
+    /// ...and stops below this one.
+    pub const STOP: f64 = 1.1;
+    /// Intervals measured before the rate decides (a few camera periods).
+    pub const MEASURED: u64 = 5;
+
+    /// Takes the camera's next delivered frame, only to measure its rate (pacing off).
+    pub fn observe(&mut self, capture_ns: u64, seq: u64) {
+        self.rate.observe(capture_ns, seq);
+    }
+
+    /// Takes the camera's next delivered frame; false when it is to be left out.
+    pub fn admit(&mut self, capture_ns: u64, seq: u64, domain_hz: f64) -> bool {
+        self.rate.observe(capture_ns, seq);
+        if let Some(hz) = self
+            .rate
+            .hz()
+            .filter(|_| self.rate.intervals >= Self::MEASURED)
+        {
+            let ratio = hz / domain_hz;
+            if ratio > Self::START {
+                self.thinning = true;
+            } else if ratio < Self::STOP {
+                self.thinning = false;
+            }
+        }
+        let period = (period_ns(domain_hz) as u64).max(1);
+        let slot = capture_ns / period;
+        match self.last {
+            Some((_, last_ns)) if capture_ns <= last_ns => true,
+            Some((last_slot, last_ns))
+                if self.thinning && (slot == last_slot || capture_ns - last_ns < period / 2) =>
+            {
+                false
+            }
+            _ => {
+                self.last = Some((slot, capture_ns));
+                true
+            }
+        }
+    }
+
+    /// The camera's measured rate (every delivered frame, kept or not).
+    pub fn rate(&self) -> &FrameRate {
+        &self.rate
+    }
+
+    /// Whether the camera is being thinned.
+    pub fn thinning(&self) -> bool {
+        self.thinning
+    }
+}
+
 /// A synchronized set: one slot per camera, in the order the synchronizer was given.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SyncSet<T> {
@@ -219,6 +296,18 @@ impl<T> Synchronizer<T> {
     pub fn set_alive(&mut self, camera: usize, alive: bool) {
         if let Some(s) = self.streams.get_mut(camera) {
             s.alive = alive;
+        }
+    }
+
+    /// Notes that frame `seq` of `camera` was left out on purpose (see [`Pacer`]): the next
+    /// frame does not follow a gap in the camera's sequence.
+    pub fn skip(&mut self, camera: usize, seq: u64) {
+        if let Some(stream) = self.streams.get_mut(camera)
+            && stream
+                .last_seq
+                .is_none_or(|last| (1..u64::MAX / 2).contains(&seq.wrapping_sub(last)))
+        {
+            stream.last_seq = Some(seq);
         }
     }
 
@@ -678,6 +767,115 @@ mod tests {
             r.observe(5_000 * MS + k * 100 * MS, k);
         }
         assert!(r.off_by(10.0).unwrap() < 1e-9);
+    }
+
+    /// The capture times (ms) a pacer keeps of frames at `times_ns` (seq = index).
+    fn kept(times_ns: impl IntoIterator<Item = u64>) -> Vec<u64> {
+        let mut pacer = Pacer::default();
+        times_ns
+            .into_iter()
+            .enumerate()
+            .filter(|&(seq, t)| pacer.admit(t, seq as u64, 10.0))
+            .map(|(_, t)| t / MS)
+            .collect()
+    }
+
+    fn gaps(kept: &[u64]) -> Vec<u64> {
+        kept.windows(2).map(|w| w[1] - w[0]).collect()
+    }
+
+    #[test]
+    fn a_faster_camera_is_thinned_to_the_domain_rate() {
+        // 30 FPS from 1 s on (stamps 33.3 ms apart): after the first five frames (kept while
+        // the rate is measured), one frame per 100 ms slot, every third: slots 12 to 109.
+        let at_30 = kept((0..300u64).map(|k| 1_000 * MS + k * 1_000 * MS / 30));
+        let settled = &at_30[5..];
+        assert!(
+            gaps(settled).iter().all(|&g| (99..=100).contains(&g)),
+            "{:?}",
+            gaps(settled)
+        );
+        assert_eq!(at_30.len(), 5 + 98);
+        // 15 FPS: alternately one and two camera periods, a domain period on average.
+        let at_15 = kept((0..150u64).map(|k| 1_000 * MS + k * 1_000 * MS / 15));
+        let settled = gaps(&at_15[6..]);
+        assert!(settled.iter().all(|&g| g == 67 || g == 133), "{settled:?}");
+        let mean = settled.iter().sum::<u64>() as f64 / settled.len() as f64;
+        assert!((mean - 100.0).abs() < 1.0, "{mean}");
+        // 60 FPS: every sixth.
+        let at_60 = kept((0..600u64).map(|k| 1_000 * MS + k * 1_000 * MS / 60));
+        assert!(gaps(&at_60[8..]).iter().all(|&g| (99..=101).contains(&g)));
+    }
+
+    #[test]
+    fn a_camera_at_the_domain_rate_is_never_thinned_however_it_jitters() {
+        // 10 FPS stamped right at the slot boundaries, jittering 20 ms either way: every frame
+        // is kept (two of them fall into one slot now and then).
+        let jitter = |k: u64| [0, 20, 0, 19, 0, 1][k as usize % 6] * MS;
+        let times: Vec<u64> = (0..200u64)
+            .map(|k| 1_000 * MS + k * 100 * MS + jitter(k) - 10 * MS)
+            .collect();
+        assert_eq!(kept(times.iter().copied()).len(), 200);
+        // And 12 FPS (20 % fast, under the start ratio).
+        assert_eq!(kept((0..120u64).map(|k| k * 1_000 * MS / 12)).len(), 120);
+    }
+
+    #[test]
+    fn thinning_stops_when_the_camera_slows_and_kept_frames_stay_half_a_period_apart() {
+        let mut pacer = Pacer::default();
+        let mut t = 1_000 * MS;
+        let mut seq = 0;
+        let mut frame = |pacer: &mut Pacer, step_ms: u64| {
+            t += step_ms * MS;
+            seq += 1;
+            pacer.admit(t, seq, 10.0).then_some(t / MS)
+        };
+        let fast: Vec<u64> = (0..60).filter_map(|_| frame(&mut pacer, 25)).collect();
+        assert!(pacer.thinning());
+        assert!(gaps(&fast[5..]).iter().all(|&g| g == 100), "{fast:?}");
+        // Frames lost so that a slot's first frame comes late and the next slot's early: the
+        // late one (90 ms into its slot) is kept, the next slot's is not, 35 ms on.
+        let (a, b) = (frame(&mut pacer, 190), frame(&mut pacer, 35));
+        assert_eq!((a.is_some(), b), (true, None), "{a:?}");
+        // Back to 10 FPS: measured under 1.1 times the rate within a few frames, then kept.
+        let slow: Vec<Option<u64>> = (0..30).map(|_| frame(&mut pacer, 100)).collect();
+        assert!(!pacer.thinning());
+        assert!(slow[20..].iter().all(Option::is_some));
+    }
+
+    #[test]
+    fn thinned_frames_are_not_gaps_and_paced_cameras_make_sets_at_the_domain_rate() {
+        // Two 30 FPS cameras, the second 20 ms out of phase: paced, they make one complete set
+        // per 100 ms, their frames less than a camera period apart, no sequence gap counted.
+        let mut s: Synchronizer<u64> = Synchronizer::new(2, SyncConfig::for_rate(10.0));
+        let mut pacers = [Pacer::default(); 2];
+        let mut sets = Vec::new();
+        for k in 0..90u64 {
+            for (c, phase) in [(0, 0), (1, 20 * MS)] {
+                let t = 1_000 * MS + phase + k * 1_000 * MS / 30;
+                if pacers[c].admit(t, k, 10.0) {
+                    s.push(c, t, k, t, k).unwrap();
+                } else {
+                    s.skip(c, k);
+                }
+                while let Some(set) = s.poll(t) {
+                    sets.push(set);
+                }
+            }
+        }
+        let settled = &sets[5..];
+        assert!(
+            settled
+                .iter()
+                .all(|set| !set.partial && set.span_ns < 34 * MS)
+        );
+        let steps: Vec<u64> = settled
+            .windows(2)
+            .map(|w| (w[1].time_ns - w[0].time_ns) / MS)
+            .collect();
+        assert!(steps.iter().all(|&g| (99..=100).contains(&g)), "{steps:?}");
+        assert_eq!(s.counters().seq_gaps, 0);
+        assert_eq!(s.counters().unmatched, 0);
     }
 
     #[test]

@@ -322,3 +322,91 @@ async fn live_accuracy_matches_the_trainers_held_out_figure() -> anyhow::Result<
     close_session(client).await?;
     router.close().await
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn cameras_faster_than_the_domain_are_paced_to_its_rate() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    // 30 FPS cameras of the 10 Hz domain: steps still come 100 ms apart, so the 5-frame action
+    // window spans the half second it was trained on.
+    let agents: Vec<Agent> = CAMERAS
+        .iter()
+        .map(|c| Agent::start_at(&router, c, 30.0))
+        .collect::<anyhow::Result<_>>()?;
+    let steps = eventually_async(Duration::from_secs(30), "40 steps stored", || async {
+        let steps = all_steps(&client).await.ok()?;
+        (steps.len() >= 40).then_some(steps)
+    })
+    .await?;
+    for a in agents {
+        a.stop().await?;
+    }
+    // Once the server has taken every frame received: each was accepted or left out.
+    let taken = |cam: &serde_json::Value| {
+        let n = |k: &str| cam[k].as_u64().unwrap_or(0);
+        n("frames_accepted") + n("frames_thinned") + n("intake_dropped") == n("frames_received")
+    };
+    let status = eventually_async(Duration::from_secs(10), "every frame taken", || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        status["cameras"]
+            .as_array()?
+            .iter()
+            .all(taken)
+            .then_some(status)
+    })
+    .await?;
+    let (body, _) = get(&client, "mvsa/metrics")
+        .await?
+        .map_err(anyhow::Error::msg)?;
+    let metrics = String::from_utf8(body)?;
+    server.stop().await?;
+    // The first few frames of each camera are kept while its rate is measured.
+    let gaps_ms: Vec<f64> = steps[10..]
+        .windows(2)
+        .map(|w| (w[1].time_ns - w[0].time_ns) as f64 * 1e-6)
+        .collect();
+    let mean = gaps_ms.iter().sum::<f64>() / gaps_ms.len() as f64;
+    assert!(
+        (95.0..105.0).contains(&mean),
+        "mean step {mean:.1} ms: {gaps_ms:?}"
+    );
+    assert!(gaps_ms.iter().all(|&g| g >= 50.0), "{gaps_ms:?}");
+    let complete = steps[10..]
+        .iter()
+        .filter(|s| s.views.iter().all(|v| v.present))
+        .count();
+    assert!(
+        complete * 10 >= (steps.len() - 10) * 9,
+        "{complete} complete: {status}"
+    );
+    let mut thinned_total = 0;
+    for cam in status["cameras"].as_array().unwrap() {
+        let hz = cam["frame_rate_hz"].as_f64().unwrap();
+        assert!((28.5..31.5).contains(&hz), "{cam}");
+        // Two of every three frames left out (not decoded).
+        let (received, thinned) = (
+            cam["frames_received"].as_u64().unwrap(),
+            cam["frames_thinned"].as_u64().unwrap(),
+        );
+        assert!(thinned * 10 >= received * 6, "{cam}");
+        let camera = cam["camera"].as_str().unwrap();
+        let row = format!("mvsa_frames_thinned_total{{camera=\"{camera}\"}} ");
+        let counted: u64 = metrics
+            .lines()
+            .find_map(|l| l.strip_prefix(row.as_str())?.parse().ok())
+            .unwrap_or_else(|| panic!("no {row}in {metrics}"));
+        assert_eq!(counted, thinned, "{camera}: {metrics}");
+        thinned_total += thinned;
+    }
+    // A frame left out is no gap in its camera's sequence.
+    let gaps = status["sync"]["seq_gaps"].as_u64().unwrap();
+    assert!(gaps * 20 < thinned_total, "{gaps} gaps: {status}");
+    assert!(
+        status["rejected"].as_object().unwrap().is_empty(),
+        "{status}"
+    );
+    Ok(())
+}

@@ -76,13 +76,29 @@ impl Agent {
         seed: u64,
         epoch_ns: u64,
     ) -> Result<Self> {
+        Self::start_full(router, domain, camera, seed, epoch_ns, 10.0)
+    }
+
+    /// An onion-sorting agent capturing at `fps` instead of the domain's 10 Hz.
+    pub fn start_at(router: &TestRouter, camera: &str, fps: f64) -> Result<Self> {
+        Self::start_full(router, "onion_sorting", camera, SEED, epoch_ns(), fps)
+    }
+
+    fn start_full(
+        router: &TestRouter,
+        domain: &str,
+        camera: &str,
+        seed: u64,
+        epoch_ns: u64,
+        fps: f64,
+    ) -> Result<Self> {
         let mut args = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
         args.domain = domain.to_owned();
         args.zenoh = router.client_args();
         args.seed = seed;
         args.epoch_ns = epoch_ns;
         args.episode_s = Some(episode_s(domain));
-        args.fps = Some(10.0);
+        args.fps = Some(fps);
         args.stats_interval_s = 0.0;
         // Lossless, as the training datasets are stored (the demo does the same).
         args.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;
