@@ -817,7 +817,25 @@ impl Dataset {
     /// Opens and validates a dataset; any defect is an error naming the file.
     pub fn open(root: &Path) -> Result<Self, DatasetError> {
         let manifest = root.join(MANIFEST);
-        let text = std::fs::read_to_string(&manifest).map_err(io(&manifest))?;
+        let text = std::fs::read_to_string(&manifest).map_err(|source| {
+            // A wrong path, not a damaged dataset: say which.
+            let reason = if !root.exists() {
+                Some("no such dataset folder".to_owned())
+            } else if !root.is_dir() {
+                Some("not a dataset: a dataset is a folder".to_owned())
+            } else if source.kind() == std::io::ErrorKind::NotFound {
+                Some(format!(
+                    "not a dataset: the folder has no {MANIFEST} (datasets are written by \
+                     `mvsa-sim generate` and `mvsa record`)"
+                ))
+            } else {
+                None
+            };
+            match reason {
+                Some(reason) => DatasetError::invalid(root, reason),
+                None => io(&manifest)(source),
+            }
+        })?;
         let meta: DatasetMeta = toml::from_str(&text).map_err(|source| DatasetError::Manifest {
             path: manifest.clone(),
             source,
@@ -1490,6 +1508,25 @@ mod tests {
         let err = result.expect_err("corrupt dataset accepted");
         let msg = err.to_string();
         assert!(msg.contains(file), "error {msg:?} does not name {file}");
+    }
+
+    #[test]
+    fn a_path_that_is_no_dataset_is_named_as_such() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("notes.txt");
+        std::fs::write(&file, "x").unwrap();
+        for (path, says) in [
+            (
+                dir.path().to_owned(),
+                "not a dataset: the folder has no dataset.toml",
+            ),
+            (dir.path().join("missing"), "no such dataset folder"),
+            (file, "not a dataset: a dataset is a folder"),
+        ] {
+            let msg = Dataset::open(&path).unwrap_err().to_string();
+            let named = format!(": {}", path.display());
+            assert!(msg.starts_with(says) && msg.ends_with(&named), "{msg}");
+        }
     }
 
     #[test]
