@@ -118,12 +118,21 @@ impl std::str::FromStr for Degradation {
                     .ok_or_else(|| bad("bad value")),
             }
         };
+        // Past 255 either saturates every pixel: a larger figure is a slip (and past f32's
+        // range it would make every pixel NaN).
+        let level = |default: f64, what: &str| -> Result<f32, SimError> {
+            let v = num(default)?;
+            if v > 255.0 {
+                return Err(bad(&format!("{what} must be in 0..255")));
+            }
+            Ok(v as f32)
+        };
         let kind = match kind {
             "noise" => DegradationKind::Noise {
-                sigma: num(25.0)? as f32,
+                sigma: level(25.0, "noise sigma (8-bit levels)")?,
             },
             "overexpose" | "overexposure" => DegradationKind::Overexposure {
-                gain: num(3.0)? as f32,
+                gain: level(3.0, "exposure gain")?,
             },
             "dead" => DegradationKind::Dead,
             "drop" | "drops" => {
@@ -1013,9 +1022,19 @@ mod tests {
             "front:drop=2",
             ":dead",
             "front:noise=-1",
+            "front:noise=1e30",
+            "front:overexpose=1e39",
+            "front:overexpose=256",
         ] {
             assert!(bad.parse::<Degradation>().is_err(), "{bad}");
         }
+        let d: Degradation = "front:noise=255".parse().unwrap();
+        assert_eq!(d.kind, DegradationKind::Noise { sigma: 255.0 });
+        let e = "front:overexpose=1e39".parse::<Degradation>().unwrap_err();
+        assert!(
+            e.to_string().contains("exposure gain must be in 0..255"),
+            "{e}"
+        );
     }
 
     #[test]
