@@ -512,6 +512,7 @@ fn onion_status_command(args: &OnionStatusArgs) -> anyhow::Result<()> {
         command: command_line(),
         dataset: describe(&args.data, &dataset),
     };
+    let _held = crate::lock_output(&args.out)?;
     let report =
         crate::detector::status::run(&dataset, &args.detector, &args.models, &cfg, &args.out)?;
     println!(
@@ -564,6 +565,7 @@ fn detector_command(args: &DetectorArgs) -> anyhow::Result<()> {
         command: command_line(),
         dataset: describe(&args.data, &dataset),
     };
+    let _held = crate::lock_output(&args.out)?;
     let card = crate::detector::run(&spec, &dataset, &cfg, &args.out)?;
     println!(
         "{}",
@@ -952,6 +954,7 @@ fn evaluate_command(args: &EvaluateArgs) -> anyhow::Result<()> {
         anyhow::bail!("--variants: {name} is named twice");
     }
     let dataset = open_dataset(&args.data)?;
+    let _held = crate::lock_output(&args.out)?;
     let cfg = crate::cv::CvConfig {
         folds: args.folds,
         variants,

@@ -46,9 +46,103 @@ pub(crate) fn replace_atomically(
     written
 }
 
+/// The file a trainer command locks in its output folder while it writes there.
+pub const OUTPUT_LOCK: &str = ".mvsa-trainer.lock";
+
+/// A trainer command's hold on its output folder; released when dropped, and by the system
+/// when the process ends however it ends (so never stale).
+#[derive(Debug)]
+pub struct OutputLock {
+    _file: std::fs::File,
+}
+
+/// Why an output folder could not be taken.
+#[derive(Debug, thiserror::Error)]
+pub enum LockError {
+    #[error(
+        "{} is in use by another mvsa-trainer command{}: two writing one folder would race on \
+         its files and on what a resumed run reuses; wait for it to finish or choose another \
+         --out",
+        dir.display(),
+        pid.map(|p| format!(" (pid {p})")).unwrap_or_default()
+    )]
+    Busy {
+        dir: std::path::PathBuf,
+        pid: Option<u32>,
+    },
+    #[error("cannot lock the output folder: {}: {source}", path.display())]
+    Io {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Takes the output folder `dir` (created if missing) for this command, or says which process
+/// has it: `evaluate` resumes from the fold results in its folder, so a second run on the same
+/// folder (a resume started while the first still runs) would train the same folds and write
+/// the same files. The lock is the folder's [`OUTPUT_LOCK`] file, holding the owner's pid.
+pub fn lock_output(dir: &std::path::Path) -> Result<OutputLock, LockError> {
+    use std::io::Write as _;
+    let path = dir.join(OUTPUT_LOCK);
+    let io = |source| LockError::Io {
+        path: path.clone(),
+        source,
+    };
+    std::fs::create_dir_all(dir).map_err(io)?;
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(io)?;
+    match file.try_lock() {
+        Ok(()) => {
+            file.set_len(0).map_err(io)?;
+            writeln!(file, "{}", std::process::id()).map_err(io)?;
+            Ok(OutputLock { _file: file })
+        }
+        Err(std::fs::TryLockError::WouldBlock) => Err(LockError::Busy {
+            dir: dir.to_owned(),
+            pid: std::fs::read_to_string(&path)
+                .ok()
+                .and_then(|t| t.trim().parse().ok()),
+        }),
+        Err(std::fs::TryLockError::Error(e)) => Err(io(e)),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_output_folder_is_held_by_one_command_at_a_time() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("report");
+        let held = lock_output(&dir).unwrap();
+        let err = lock_output(&dir).unwrap_err();
+        assert!(
+            matches!(err, LockError::Busy { pid: Some(p), .. } if p == std::process::id()),
+            "{err:?}"
+        );
+        assert!(
+            err.to_string().starts_with(&format!(
+                "{} is in use by another mvsa-trainer command (pid ",
+                dir.display()
+            )),
+            "{err}"
+        );
+        drop(held);
+        let again = lock_output(&dir).unwrap();
+        drop(again);
+        // A folder that cannot be made is an i/o error naming the lock file.
+        let file = tmp.path().join("file");
+        std::fs::write(&file, "x").unwrap();
+        let err = lock_output(&file.join("out")).unwrap_err();
+        assert!(matches!(err, LockError::Io { .. }), "{err:?}");
+    }
 
     /// The file [`a_write_the_disk_cuts_short_leaves_the_old_file_whole`]'s child writes.
     const CHILD: &str = "MVSA_TRAINER_WRITE_ATOMIC_CHILD";
