@@ -538,7 +538,8 @@ fn an_evaluation_into_a_folder_in_use_is_refused() {
     let held = mvsa_trainer::lock_output(&out).unwrap();
     let err = run(Cli::parse_from(args)).unwrap_err();
     assert!(
-        err.to_string().contains("is in use by another mvsa-trainer command (pid "),
+        err.to_string()
+            .contains("is in use by another mvsa-trainer command (pid "),
         "{err:#}"
     );
     let written: Vec<_> = std::fs::read_dir(&out)
