@@ -138,7 +138,8 @@ fn bad_flags_fail_with_a_message() {
         dir.path().join("missing").to_str().unwrap(),
     ]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("dataset.toml"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no such dataset folder"), "{err}");
 }
 
 /// A generation the disk stops (here a 32 KB file size limit: the same short write and error)
