@@ -195,6 +195,10 @@ pub struct Snapshot {
     pub last_frame_age_s: Vec<Option<f64>>,
     /// Measured per camera from its valid frames' stamps.
     pub frame_rate_hz: Vec<Option<f64>>,
+    /// Per camera: receipt minus capture stamp, smoothed.
+    pub capture_delay_s: Vec<Option<f64>>,
+    /// Per camera: its capture delay is further from the others' than the sync tolerance.
+    pub clock_suspect: Vec<bool>,
     pub intake_dropped: Vec<u64>,
     pub sync: crate::sync::SyncCounters,
     pub steps_stored: BTreeMap<String, u64>,
@@ -394,6 +398,29 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         if let Some(hz) = hz {
             let _ = writeln!(out, "mvsa_camera_frame_rate_hz{{camera=\"{c}\"}} {hz}");
         }
+    }
+    let _ = writeln!(
+        out,
+        "# HELP mvsa_camera_capture_delay_seconds Receipt minus capture stamp of the camera's valid frames, smoothed (about the same for every camera of one network; negative when its clock is ahead).\n# TYPE mvsa_camera_capture_delay_seconds gauge"
+    );
+    for (c, d) in m.cameras.iter().zip(&s.capture_delay_s) {
+        if let Some(d) = d {
+            let _ = writeln!(
+                out,
+                "mvsa_camera_capture_delay_seconds{{camera=\"{c}\"}} {d}"
+            );
+        }
+    }
+    let _ = writeln!(
+        out,
+        "# HELP mvsa_camera_clock_suspect 1 while the camera's capture delay is further from the other cameras' than the sync tolerance: its host clock is off.\n# TYPE mvsa_camera_clock_suspect gauge"
+    );
+    for (c, a) in m.cameras.iter().zip(&s.clock_suspect) {
+        let _ = writeln!(
+            out,
+            "mvsa_camera_clock_suspect{{camera=\"{c}\"}} {}",
+            u8::from(*a)
+        );
     }
     if let Ok(h) = m.step_latency.lock() {
         h.render(

@@ -35,7 +35,9 @@ use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
-use crate::sync::{Pacer, PushError, SyncConfig, SyncSet, Synchronizer};
+use crate::sync::{
+    CaptureDelay, Pacer, PushError, SyncConfig, SyncSet, Synchronizer, clock_outliers,
+};
 
 /// Everything the server needs to start.
 #[derive(Debug, Clone)]
@@ -115,6 +117,10 @@ struct CameraState {
     rate_warned: bool,
     /// The camera is known to be thinned (logged once each time it starts).
     thinning_logged: bool,
+    /// Receipt minus capture stamp of its valid frames.
+    delay: CaptureDelay,
+    /// Its delay is further from the other cameras' than the sync tolerance (its clock is off).
+    clock_suspect: bool,
 }
 
 /// A camera more than this far below the domain's frame rate (as a ratio) is warned about.
@@ -130,6 +136,8 @@ struct Prepared {
 struct Shared {
     spec: DomainSpec,
     pace_hz: Option<f64>,
+    /// The synchronizer's tolerance: a camera's clock further off than this misses the sets.
+    sync_tolerance_ns: u64,
     /// The domain's experts, in its order.
     experts: Vec<ExpertId>,
     cameras: Vec<CameraId>,
@@ -182,6 +190,11 @@ impl Shared {
                 .map(|s| s.last_frame.map(|t| t.elapsed().as_secs_f64()))
                 .collect(),
             frame_rate_hz: states.iter().map(|s| s.pace.rate().hz()).collect(),
+            capture_delay_s: states
+                .iter()
+                .map(|s| s.delay.ms().map(|ms| ms * 1e-3))
+                .collect(),
+            clock_suspect: states.iter().map(|s| s.clock_suspect).collect(),
             intake_dropped: lock(&self.intake).dropped().to_vec(),
             sync: lock(&self.sync).counters(),
             steps_stored: store
@@ -311,6 +324,7 @@ impl Server {
         }
         let shared = Arc::new(Shared {
             pace_hz: config.pace_hz,
+            sync_tolerance_ns: config.sync.tolerance_ns,
             experts: experts.clone(),
             views: views.clone(),
             prefix: config.cams_prefix.clone(),
@@ -711,11 +725,54 @@ fn check_rate(s: &Shared, camera: &str, st: &mut CameraState) {
     }
 }
 
-/// Notes a valid frame of camera `index` (its rate, last frame, liveness) and whether it is
-/// kept; a frame left out to pace the camera is counted and its sequence number passed on.
-fn admit(s: &Shared, index: usize, capture_ns: u64, seq: u64) -> bool {
-    let mut st = lock(&s.camera_state);
-    let st = &mut st[index];
+/// Flags, and warns once about until it is back, each camera whose capture delay is further
+/// from the other cameras' than the sync tolerance: its host clock is off, so its frames,
+/// though they arrive, rarely join a set.
+fn check_clocks(s: &Shared, states: &mut [CameraState]) {
+    let delays: Vec<CaptureDelay> = states.iter().map(|st| st.delay).collect();
+    let tolerance_ms = s.sync_tolerance_ns as f64 * 1e-6;
+    for ((st, off), camera) in states
+        .iter_mut()
+        .zip(clock_outliers(&delays))
+        .zip(&s.cameras)
+    {
+        let Some(off) = off else { continue };
+        if off.abs() > tolerance_ms && !st.clock_suspect {
+            st.clock_suspect = true;
+            tracing::warn!(
+                camera = camera.as_str(),
+                capture_delay_ms = format!("{:.0}", st.delay.ms().unwrap_or(0.0)),
+                "camera's frames reach the server {:.0} ms {} after their capture stamps than \
+                 the other cameras' do: its host clock is about that far {} theirs{}. A clock \
+                 off by more than the sync tolerance ({tolerance_ms:.0} ms) keeps its frames out \
+                 of the sets; synchronize the camera hosts' clocks (chrony, PTP)",
+                off.abs(),
+                if off > 0.0 { "longer" } else { "sooner" },
+                if off > 0.0 { "behind" } else { "ahead of" },
+                if off > 0.0 {
+                    ", or its frames take that much longer to arrive"
+                } else {
+                    ""
+                },
+            );
+        } else if off.abs() < tolerance_ms / 2.0 && st.clock_suspect {
+            st.clock_suspect = false;
+            tracing::info!(
+                camera = camera.as_str(),
+                "camera's clock agrees with the others' again"
+            );
+        }
+    }
+}
+
+/// Notes a valid frame of camera `index` (its rate, capture delay, last frame, liveness) and
+/// whether it is kept; a frame left out to pace the camera is counted and its sequence number
+/// passed on.
+fn admit(s: &Shared, index: usize, capture_ns: u64, seq: u64, received_ns: u64) -> bool {
+    let mut states = lock(&s.camera_state);
+    states[index].delay.observe(received_ns, capture_ns);
+    check_clocks(s, &mut states);
+    let st = &mut states[index];
     let keep = match s.pace_hz {
         Some(hz) => st.pace.admit(capture_ns, seq, hz),
         None => {
@@ -761,7 +818,7 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
         let checked = lock(&s.validators)[index].check(&key, &raw.bytes, raw.received_ns);
         // A camera faster than the domain's rate is thinned before its pixels are decoded.
         if let Ok(frame) = &checked
-            && !admit(s, index, frame.capture_ns, frame.seq)
+            && !admit(s, index, frame.capture_ns, frame.seq, raw.received_ns)
         {
             continue;
         }
@@ -1077,6 +1134,11 @@ struct CameraStatus {
     frames_accepted: u64,
     /// Valid frames left out (not decoded) to pace a camera faster than the domain's rate.
     frames_thinned: u64,
+    /// Receipt minus capture stamp, smoothed: about the same for every camera of one network.
+    capture_delay_ms: Option<f64>,
+    /// The capture delay is further from the other cameras' than the sync tolerance: this
+    /// camera's host clock is off (with two cameras, one of the two is).
+    clock_suspect: bool,
     /// Accepted frames the view-health check judged unfit (treated as absent), by cause.
     frames_unfit: BTreeMap<String, u64>,
     intake_dropped: u64,
@@ -1185,6 +1247,8 @@ fn status(s: &Shared) -> Status {
                     .hz()
                     .map(|hz| (hz * 100.0).round() / 100.0),
                 frames_thinned: s.metrics.thinned[i].load(Ordering::Relaxed),
+                capture_delay_ms: states[i].delay.ms().map(|ms| (ms * 10.0).round() / 10.0),
+                clock_suspect: states[i].clock_suspect,
                 frames_received: s.metrics.received[i].load(Ordering::Relaxed),
                 frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
                 frames_unfit: s.metrics.unfit_of(c.as_str()),

@@ -108,6 +108,60 @@ impl FrameRate {
     }
 }
 
+/// How long after its capture stamp a camera's frames reach the server (receipt minus
+/// capture, smoothed over about the last twenty frames; negative when the camera's clock is
+/// ahead of the server's). On one network every camera's delay is about the same, so one far
+/// from the others' is a camera whose host clock is off: see [`clock_outliers`].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CaptureDelay {
+    ms: Option<f64>,
+    samples: u64,
+}
+
+impl CaptureDelay {
+    /// Frames measured before the delay is compared with the other cameras'.
+    pub const SETTLED: u64 = 20;
+
+    pub fn observe(&mut self, received_ns: u64, capture_ns: u64) {
+        let ms = (received_ns as i128 - capture_ns as i128) as f64 * 1e-6;
+        self.ms = Some(self.ms.map_or(ms, |d| d * 0.95 + ms * 0.05));
+        self.samples += 1;
+    }
+
+    pub fn ms(&self) -> Option<f64> {
+        self.ms
+    }
+
+    fn settled_ms(&self) -> Option<f64> {
+        self.ms.filter(|_| self.samples >= Self::SETTLED)
+    }
+}
+
+/// For each camera, how far (ms) its capture delay is from the cameras' common one: the
+/// median over every settled camera, or with two the other's (`None` until it and at least one
+/// other are settled). A camera whose clock is off by more than the synchronizer's tolerance
+/// stamps frames that rarely join a set: its view is absent from most steps though every frame
+/// arrives. With two cameras each is that far from the other: the clocks differ, and which is
+/// off cannot be told; with three or more the median is the majority's.
+pub fn clock_outliers(delays: &[CaptureDelay]) -> Vec<Option<f64>> {
+    let mut settled: Vec<f64> = delays.iter().filter_map(CaptureDelay::settled_ms).collect();
+    settled.sort_by(f64::total_cmp);
+    let n = settled.len();
+    delays
+        .iter()
+        .map(|d| {
+            let own = d.settled_ms()?;
+            let reference = match n {
+                0 | 1 => return None,
+                2 => settled[0] + settled[1] - own,
+                _ if n % 2 == 1 => settled[n / 2],
+                _ => (settled[n / 2 - 1] + settled[n / 2]) / 2.0,
+            };
+            Some(own - reference)
+        })
+        .collect()
+}
+
 /// Paces one camera to the domain's frame rate, so the sets it joins (the trajectory's steps)
 /// come at that rate and the networks' action window, a number of frames trained at that
 /// rate, spans the stretch of the task it was trained on.
@@ -767,6 +821,46 @@ mod tests {
             r.observe(5_000 * MS + k * 100 * MS, k);
         }
         assert!(r.off_by(10.0).unwrap() < 1e-9);
+    }
+
+    #[test]
+    fn a_camera_whose_clock_is_off_stands_out_from_the_others_delays() {
+        let mut delays = [CaptureDelay::default(); 3];
+        for k in 0..30u64 {
+            let now = 10_000 * MS + k * 100 * MS;
+            // Front and side arrive 8-12 ms after capture; top's clock runs 300 ms behind.
+            delays[0].observe(now, now - 8 * MS - (k % 5) * MS);
+            delays[1].observe(now, now - 10 * MS);
+            delays[2].observe(now, now - 310 * MS);
+            if k == 5 {
+                assert_eq!(
+                    clock_outliers(&delays),
+                    vec![None, None, None],
+                    "not settled"
+                );
+            }
+        }
+        let off = clock_outliers(&delays);
+        assert!(
+            off[0].unwrap().abs() < 5.0 && off[1].unwrap().abs() < 5.0,
+            "{off:?}"
+        );
+        assert!((off[2].unwrap() - 300.0).abs() < 5.0, "{off:?}");
+        // A camera ahead of the server's clock has a negative delay, as far off.
+        let mut ahead = CaptureDelay::default();
+        for k in 0..30u64 {
+            ahead.observe(10_000 * MS + k * MS, 10_200 * MS + k * MS);
+        }
+        assert!((ahead.ms().unwrap() + 200.0).abs() < 1e-6);
+        // Two cameras: each is the difference off the other.
+        let pair = clock_outliers(&[delays[1], delays[2]]);
+        assert!((pair[0].unwrap() + 300.0).abs() < 1e-6 && (pair[1].unwrap() - 300.0).abs() < 1e-6);
+        // Alone, or beside cameras not yet heard from, a camera has nothing to be off from.
+        assert_eq!(clock_outliers(&delays[2..]), vec![None]);
+        assert_eq!(
+            clock_outliers(&[delays[2], CaptureDelay::default()]),
+            vec![None, None]
+        );
     }
 
     /// The capture times (ms) a pacer keeps of frames at `times_ns` (seq = index).

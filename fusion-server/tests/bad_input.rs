@@ -420,3 +420,97 @@ fn a_refused_start_names_each_cause_once() {
         assert_eq!(stderr.matches(cause).count(), 1, "{flags:?}: {stderr}");
     }
 }
+
+/// A camera whose host clock is 300 ms behind the others': every frame arrives, but its stamps
+/// put it outside the sync tolerance, so its view is absent from the steps. The server says why
+/// (`clock_suspect`, its capture delay against the others', a gauge), not only that sets are
+/// partial.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    let agents = agents(&router, &["front", "side"])?;
+    // The top camera is this test: the sim's pictures at 10 Hz, stamped 300 ms early.
+    let top = {
+        let client = client.clone();
+        tokio::spawn(async move {
+            let world = world();
+            let index = world.camera_index("top").unwrap();
+            let mut rendered = world.new_frame();
+            let encoder = mvsa_edge_agent::encode::Encoder::default();
+            for seq in 0u64.. {
+                let stamp = mvsa_fusion_server::server::unix_now_ns() - 300_000_000;
+                let world_ns = stamp.saturating_sub(epoch_ns()) as i64;
+                world.render(index, world_ns, &mut rendered).unwrap();
+                let meta = mvsa_edge_agent::encode::FrameMeta {
+                    camera: CameraId::new("top").unwrap(),
+                    seq,
+                    capture_ns: stamp,
+                    depth_units_per_m: 1000.0,
+                    intrinsics: None,
+                };
+                let bytes = encode_frame(&encoder.encode(&rendered, meta).unwrap()).unwrap();
+                if client.put("cams/top/rgbd", bytes).await.is_err() {
+                    return;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+    };
+    let camera = |status: &serde_json::Value, name: &str| {
+        status["cameras"]
+            .as_array()
+            .and_then(|c| c.iter().find(|c| c["camera"] == name).cloned())
+    };
+    let status = eventually_async(Duration::from_secs(30), "top flagged", || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        (camera(&status, "top")?["clock_suspect"] == true).then_some(status)
+    })
+    .await?;
+    let (body, _) = get(&client, "mvsa/metrics")
+        .await?
+        .map_err(anyhow::Error::msg)?;
+    let metrics = String::from_utf8(body)?;
+    let steps = all_steps(&client).await?;
+    top.abort();
+    for a in agents {
+        a.stop().await?;
+    }
+    server.stop().await?;
+    let top = camera(&status, "top").unwrap();
+    let delay = top["capture_delay_ms"].as_f64().unwrap();
+    assert!((280.0..450.0).contains(&delay), "{top}");
+    for name in ["front", "side"] {
+        let cam = camera(&status, name).unwrap();
+        assert_eq!(cam["clock_suspect"], false, "{cam}");
+        assert!(cam["capture_delay_ms"].as_f64().unwrap() < 150.0, "{cam}");
+    }
+    assert!(
+        metrics.contains("mvsa_camera_clock_suspect{camera=\"top\"} 1\n"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("mvsa_camera_clock_suspect{camera=\"front\"} 0\n"),
+        "{metrics}"
+    );
+    // What it explains: the top frames arrive (some refused as late, the rest unmatched), yet
+    // the view is absent.
+    assert!(top["frames_received"].as_u64().unwrap() >= 20, "{top}");
+    println!(
+        "top {top}; sync {}; refused {}",
+        status["sync"], status["rejected"]
+    );
+    let with_top = steps
+        .iter()
+        .filter(|s| s.views.iter().any(|v| v.view == "top" && v.present))
+        .count();
+    assert!(
+        with_top * 10 <= steps.len(),
+        "{with_top} of {} steps had top",
+        steps.len()
+    );
+    Ok(())
+}
