@@ -506,50 +506,6 @@ fn evaluation_scores_degraded_streams() {
     assert_eq!(seen.len(), 4);
 }
 
-/// A second `evaluate` on a folder another command is writing (a resume started while the
-/// first still runs) is refused before it trains anything (the lock's release:
-/// `mvsa_trainer::tests::an_output_folder_is_held_by_one_command_at_a_time`).
-#[test]
-fn an_evaluation_into_a_folder_in_use_is_refused() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data_dir = tmp.path().join("data");
-    tiny_dataset(&data_dir, 2);
-    let out = tmp.path().join("report");
-    let args = [
-        "mvsa-trainer",
-        "evaluate",
-        "--domain",
-        "onion_sorting",
-        "--data",
-        data_dir.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--folds",
-        "2",
-        "--variants",
-        "no_gating",
-        "--steps",
-        "1",
-        "--samples-per-run",
-        "2",
-        "--no-robustness",
-        "--quiet",
-    ];
-    let held = mvsa_trainer::lock_output(&out).unwrap();
-    let err = run(Cli::parse_from(args)).unwrap_err();
-    assert!(
-        err.to_string()
-            .contains("is in use by another mvsa-trainer command (pid "),
-        "{err:#}"
-    );
-    let written: Vec<_> = std::fs::read_dir(&out)
-        .unwrap()
-        .map(|e| e.unwrap().file_name())
-        .collect();
-    assert_eq!(written, [mvsa_trainer::OUTPUT_LOCK], "nothing but the lock");
-    drop(held);
-}
-
 #[test]
 fn cross_validation_writes_a_resumable_report() {
     let tmp = tempfile::tempdir().unwrap();
@@ -575,6 +531,22 @@ fn cross_validation_writes_a_resumable_report() {
         "4",
         "--quiet",
     ];
+    // While another command writes the folder (a resume started while the first still runs)
+    // the evaluation is refused before it trains anything. (The lock's release:
+    // `mvsa_trainer::tests::an_output_folder_is_held_by_one_command_at_a_time`.)
+    let held = mvsa_trainer::lock_output(&out).unwrap();
+    let err = run(Cli::parse_from(args)).unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("is in use by another mvsa-trainer command (pid "),
+        "{err:#}"
+    );
+    let written: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(written, [mvsa_trainer::OUTPUT_LOCK], "nothing but the lock");
+    drop(held);
     run(Cli::parse_from(args)).unwrap();
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
