@@ -371,57 +371,42 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
     for (e, n) in &s.steps_stored {
         let _ = writeln!(out, "mvsa_steps_stored{{expert=\"{e}\"}} {n}");
     }
-    let _ = writeln!(
-        out,
-        "# HELP mvsa_camera_alive 1 while the camera's liveliness token is up.\n# TYPE mvsa_camera_alive gauge"
-    );
-    for (c, a) in m.cameras.iter().zip(&s.alive) {
-        let _ = writeln!(out, "mvsa_camera_alive{{camera=\"{c}\"}} {}", u8::from(*a));
-    }
-    let _ = writeln!(
-        out,
-        "# HELP mvsa_camera_last_frame_age_seconds Time since the camera's last accepted frame.\n# TYPE mvsa_camera_last_frame_age_seconds gauge"
-    );
-    for (c, a) in m.cameras.iter().zip(&s.last_frame_age_s) {
-        if let Some(a) = a {
-            let _ = writeln!(
-                out,
-                "mvsa_camera_last_frame_age_seconds{{camera=\"{c}\"}} {a}"
-            );
+    let mut camera_gauge = |name: &str, help: &str, values: Vec<Option<f64>>| {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge");
+        for (c, v) in m.cameras.iter().zip(values) {
+            if let Some(v) = v {
+                let _ = writeln!(out, "{name}{{camera=\"{c}\"}} {v}");
+            }
         }
-    }
-    let _ = writeln!(
-        out,
-        "# HELP mvsa_camera_frame_rate_hz The camera's frame rate, measured from its valid frames' capture stamps.\n# TYPE mvsa_camera_frame_rate_hz gauge"
+    };
+    let flag = |v: &[bool]| v.iter().map(|&a| Some(f64::from(u8::from(a)))).collect();
+    camera_gauge(
+        "mvsa_camera_alive",
+        "1 while the camera's liveliness token is up.",
+        flag(&s.alive),
     );
-    for (c, hz) in m.cameras.iter().zip(&s.frame_rate_hz) {
-        if let Some(hz) = hz {
-            let _ = writeln!(out, "mvsa_camera_frame_rate_hz{{camera=\"{c}\"}} {hz}");
-        }
-    }
-    let _ = writeln!(
-        out,
-        "# HELP mvsa_camera_capture_delay_seconds Receipt minus capture stamp of the camera's valid frames, smoothed (about the same for every camera of one network; negative when its clock is ahead).\n# TYPE mvsa_camera_capture_delay_seconds gauge"
+    camera_gauge(
+        "mvsa_camera_last_frame_age_seconds",
+        "Time since the camera's last accepted frame.",
+        s.last_frame_age_s.clone(),
     );
-    for (c, d) in m.cameras.iter().zip(&s.capture_delay_s) {
-        if let Some(d) = d {
-            let _ = writeln!(
-                out,
-                "mvsa_camera_capture_delay_seconds{{camera=\"{c}\"}} {d}"
-            );
-        }
-    }
-    let _ = writeln!(
-        out,
-        "# HELP mvsa_camera_clock_suspect 1 while the camera's capture delay is further from the other cameras' than the sync tolerance: its host clock is off.\n# TYPE mvsa_camera_clock_suspect gauge"
+    camera_gauge(
+        "mvsa_camera_frame_rate_hz",
+        "The camera's frame rate, measured from its valid frames' capture stamps.",
+        s.frame_rate_hz.clone(),
     );
-    for (c, a) in m.cameras.iter().zip(&s.clock_suspect) {
-        let _ = writeln!(
-            out,
-            "mvsa_camera_clock_suspect{{camera=\"{c}\"}} {}",
-            u8::from(*a)
-        );
-    }
+    camera_gauge(
+        "mvsa_camera_capture_delay_seconds",
+        "Receipt minus capture stamp of the camera's valid frames, smoothed (about the same for \
+         every camera of one network; negative when its clock is ahead).",
+        s.capture_delay_s.clone(),
+    );
+    camera_gauge(
+        "mvsa_camera_clock_suspect",
+        "1 while the camera's capture delay is further from the other cameras' than the sync \
+         tolerance: its host clock is off.",
+        flag(&s.clock_suspect),
+    );
     if let Ok(h) = m.step_latency.lock() {
         h.render(
             &mut out,
