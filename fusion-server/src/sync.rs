@@ -914,6 +914,48 @@ mod tests {
         assert_eq!(kept((0..120u64).map(|k| k * 1_000 * MS / 12)).len(), 120);
     }
 
+    /// Capture stamps (ns) of a camera at `fps` starting at `start_ms`, each jittered by up to
+    /// ±3 ms (a fixed pseudo-random sequence).
+    fn jittered(fps: f64, start_ms: f64, frames: usize, seed: u64) -> Vec<u64> {
+        let mut state = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+        (0..frames)
+            .map(|k| {
+                state = state
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                let jitter_ms = ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 6.0;
+                ((start_ms + k as f64 * 1e3 / fps + jitter_ms) * 1e6) as u64
+            })
+            .collect()
+    }
+
+    #[test]
+    fn paced_frames_average_a_period_and_stay_with_the_other_cameras_at_any_rate_and_phase() {
+        for fps in [12.5, 15.0, 20.0, 25.0, 30.0, 60.0] {
+            let camera_ms = 1e3 / fps;
+            for (phase_a, phase_b) in [(0.0, 20.0), (0.0, 50.0), (12.0, 12.0), (5.0, 83.0)] {
+                let frames = (fps * 120.0) as usize;
+                let a = kept(jittered(fps, 1_000.0 + phase_a, frames, 1));
+                let b = kept(jittered(fps, 1_000.0 + phase_b, frames, 2));
+                for kept in [&a, &b] {
+                    let g = gaps(&kept[10..]);
+                    let mean = g.iter().sum::<u64>() as f64 / g.len() as f64;
+                    assert!((mean - 100.0).abs() < 1.0, "{fps} FPS: mean {mean}");
+                    assert!(g.iter().all(|&g| g >= 50), "{fps} FPS: {g:?}");
+                }
+                // Each step's frames of the two cameras: less than a camera period (plus the
+                // jitter) apart, since they share the slots.
+                for &t in &a[10..a.len() - 10] {
+                    let nearest = b.iter().map(|&u| u.abs_diff(t)).min().unwrap();
+                    assert!(
+                        (nearest as f64) < camera_ms + 7.0,
+                        "{fps} FPS, phases {phase_a}/{phase_b}: {nearest} ms at {t}"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn thinning_stops_when_the_camera_slows_and_kept_frames_stay_half_a_period_apart() {
         let mut pacer = Pacer::default();
