@@ -39,8 +39,17 @@ async fn main() -> ExitCode {
         .await
         .map(|s| {
             println!(
-                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}",
-                s.steps, s.partial_steps, s.frames, s.rejected, s.thinned
+                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}{}",
+                s.steps,
+                s.partial_steps,
+                s.frames,
+                s.rejected,
+                s.thinned,
+                if s.clock_suspects.is_empty() {
+                    String::new()
+                } else {
+                    format!("; clock off (ms) {:?}", s.clock_suspects)
+                }
             );
         }),
     };

@@ -13,7 +13,7 @@ use mvsa_domain::dataset::{
     CameraMeta, CameraStep, DatasetWriter, RgbFormat, StepRecord, unlabelled_experts,
 };
 use mvsa_edge_agent::encode::decode_pixels;
-use mvsa_fusion_server::sync::{Pacer, SyncConfig, Synchronizer};
+use mvsa_fusion_server::sync::{CaptureDelay, Pacer, SyncConfig, Synchronizer, clock_outliers};
 use mvsa_proto::keys::CamPrefix;
 use mvsa_proto::{DecodeLimits, Frame, decode_frame};
 use mvsa_transport::ZenohArgs;
@@ -43,7 +43,7 @@ pub struct RecordArgs {
 }
 
 /// What a recording wrote.
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct RecordSummary {
     pub steps: u64,
     pub partial_steps: u64,
@@ -54,6 +54,9 @@ pub struct RecordSummary {
     /// Frames left out, by camera, to record a camera faster than the domain's frame rate at
     /// that rate (the rate the dataset declares and the networks train at; see [`Pacer`]).
     pub thinned: BTreeMap<String, u64>,
+    /// Cameras whose capture delay was further from the others' than the sync tolerance (their
+    /// host clock is off, so they are absent from most steps), with that offset in ms.
+    pub clock_suspects: BTreeMap<String, f64>,
 }
 
 /// Records until `stop` resolves or `--seconds` pass.
@@ -148,6 +151,8 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
 
     let mut sync = Synchronizer::new(cameras.len(), SyncConfig::for_rate(spec.frame_rate_hz));
     let mut pacers = vec![Pacer::default(); cameras.len()];
+    let mut delays = vec![CaptureDelay::default(); cameras.len()];
+    let tolerance_ms = sync.config().tolerance_ns as f64 * 1e-6;
     let now_ns = mvsa_edge_agent::unix_now_ns;
     for (view, frame) in std::mem::take(&mut first) {
         let (t, seq) = (frame.capture_ns, frame.seq);
@@ -184,6 +189,21 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     }
                     Ok((view, frame)) => {
                         let (t, seq) = (frame.capture_ns, frame.seq);
+                        delays[view].observe(now_ns(), t);
+                        if let Some(off) = clock_outliers(&delays)[view]
+                            && off.abs() > tolerance_ms
+                            && !summary.clock_suspects.contains_key(&cameras[view])
+                        {
+                            tracing::warn!(
+                                camera = cameras[view].as_str(),
+                                "camera's frames arrive {off:.0} ms off the other cameras' after \
+                                 their capture stamps: its host clock is about that far off \
+                                 theirs, more than the sync tolerance ({tolerance_ms:.0} ms), so \
+                                 it is absent from most steps; synchronize the camera hosts' \
+                                 clocks (chrony, PTP)"
+                            );
+                            summary.clock_suspects.insert(cameras[view].clone(), off);
+                        }
                         if !pacers[view].admit(t, seq, spec.frame_rate_hz) {
                             sync.skip(view, seq);
                             *summary.thinned.entry(cameras[view].clone()).or_default() += 1;

@@ -12,16 +12,20 @@ use mvsa_domain::dataset::Dataset;
 use mvsa_sim::{World, WorldParams};
 use mvsa_tests::{TestRouter, init_tracing, within};
 
+const CAMERAS: [&str; 3] = ["front", "side", "top"];
+
 #[derive(clap::Parser)]
 struct Cli {
     #[command(flatten)]
     record: RecordArgs,
 }
 
-/// Records `seconds` of three sim agents (world seed 9) capturing `frames` frames at `fps`.
+/// Records `seconds` of the sim agents of `cameras` (world seed 9) capturing `frames` frames
+/// at `fps`.
 async fn record_agents(
     router: &TestRouter,
     out: &std::path::Path,
+    cameras: &[&str],
     fps: f64,
     frames: u64,
     seconds: f64,
@@ -46,7 +50,7 @@ async fn record_agents(
     tokio::time::sleep(Duration::from_millis(300)).await;
 
     let mut agents = Vec::new();
-    for camera in ["front", "side", "top"] {
+    for &camera in cameras {
         let mut flags = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
         flags.seed = 9;
         flags.fps = Some(fps);
@@ -71,7 +75,7 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
     let router = TestRouter::start().await?;
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
-    let summary = record_agents(&router, &out, 10.0, 45, 3.0).await?;
+    let summary = record_agents(&router, &out, &CAMERAS, 10.0, 45, 3.0).await?;
     assert!(summary.steps >= 25, "{summary:?}");
     assert!(summary.rejected.is_empty(), "{summary:?}");
 
@@ -119,7 +123,7 @@ async fn a_camera_faster_than_the_domain_is_recorded_at_its_rate() -> anyhow::Re
     let router = TestRouter::start().await?;
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
-    let summary = record_agents(&router, &out, 30.0, 120, 3.0).await?;
+    let summary = record_agents(&router, &out, &CAMERAS, 30.0, 120, 3.0).await?;
     assert!(summary.rejected.is_empty(), "{summary:?}");
     for camera in ["front", "side", "top"] {
         let written = summary.frames.get(camera).copied().unwrap_or(0);
@@ -140,6 +144,57 @@ async fn a_camera_faster_than_the_domain_is_recorded_at_its_rate() -> anyhow::Re
     assert!(
         gaps_ms.len() >= 15 && (95.0..105.0).contains(&mean),
         "{gaps_ms:?}"
+    );
+    router.close().await
+}
+
+/// A camera whose host clock is 300 ms behind the others' is named in the summary, with
+/// that offset, while the recording goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    let client = router.client().await?;
+    // The top camera is this test: grey 160x96 frames at 10 Hz, stamped 300 ms early.
+    let top = tokio::spawn(async move {
+        for seq in 0u64..60 {
+            let (w, h) = (160u32, 96u32);
+            let frame = mvsa_proto::Frame {
+                camera: mvsa_proto::CameraId::new("top").unwrap(),
+                seq,
+                capture_ns: mvsa_edge_agent::unix_now_ns() - 300_000_000,
+                width: w,
+                height: h,
+                rgb_encoding: mvsa_proto::RgbEncoding::RawRgb8,
+                rgb: vec![90; (w * h * 3) as usize],
+                depth: Some(mvsa_proto::Depth {
+                    encoding: mvsa_proto::DepthEncoding::RawU16,
+                    units_per_m: 1000.0,
+                    data: vec![0; (w * h * 2) as usize],
+                }),
+                intrinsics: None,
+            };
+            let bytes = mvsa_proto::encode_frame(&frame).unwrap();
+            if client.put("cams/top/rgbd", bytes).await.is_err() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        client
+    });
+    let summary = record_agents(&router, &out, &["front", "side"], 10.0, 45, 4.0).await?;
+    mvsa_tests::close_session(top.await?).await?;
+    let off = summary.clock_suspects.get("top").copied();
+    assert!(
+        off.is_some_and(|ms| (250.0..400.0).contains(&ms)),
+        "{summary:?}"
+    );
+    assert_eq!(summary.clock_suspects.len(), 1, "{summary:?}");
+    assert!(
+        summary.frames.get("top").copied().unwrap_or(0) * 2 < summary.steps,
+        "{summary:?}"
     );
     router.close().await
 }

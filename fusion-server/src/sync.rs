@@ -138,8 +138,9 @@ impl CaptureDelay {
 }
 
 /// For each camera, how far (ms) its capture delay is from the cameras' common one: the
-/// median over every settled camera, or with two the other's (`None` until it and at least one
-/// other are settled). A camera whose clock is off by more than the synchronizer's tolerance
+/// median over every settled camera, or with two cameras the other's (`None` until it and at
+/// least two others, or every camera, are settled: two of three cameras would each seem off
+/// by their difference). A camera whose clock is off by more than the synchronizer's tolerance
 /// stamps frames that rarely join a set: its view is absent from most steps though every frame
 /// arrives. With two cameras each is that far from the other: the clocks differ, and which is
 /// off cannot be told; with three or more the median is the majority's.
@@ -152,6 +153,7 @@ pub fn clock_outliers(delays: &[CaptureDelay]) -> Vec<Option<f64>> {
         .map(|d| {
             let own = d.settled_ms()?;
             let reference = match n {
+                _ if n < 3 && n < delays.len() => return None,
                 0 | 1 => return None,
                 2 => settled[0] + settled[1] - own,
                 _ if n % 2 == 1 => settled[n / 2],
@@ -861,6 +863,9 @@ mod tests {
             clock_outliers(&[delays[2], CaptureDelay::default()]),
             vec![None, None]
         );
+        // Two settled of three cameras: which differs from the third is not known yet.
+        let partial = [delays[1], delays[2], CaptureDelay::default()];
+        assert_eq!(clock_outliers(&partial), vec![None, None, None]);
     }
 
     /// The capture times (ms) a pacer keeps of frames at `times_ns` (seq = index).
