@@ -13,7 +13,7 @@ use mvsa_domain::dataset::{
     CameraMeta, CameraStep, DatasetWriter, RgbFormat, StepRecord, unlabelled_experts,
 };
 use mvsa_edge_agent::encode::decode_pixels;
-use mvsa_fusion_server::sync::{CaptureDelay, Pacer, SyncConfig, Synchronizer, clock_outliers};
+use mvsa_fusion_server::sync::{ClockChange, ClockWatch, Pacer, SyncConfig, Synchronizer};
 use mvsa_proto::keys::CamPrefix;
 use mvsa_proto::{DecodeLimits, Frame, decode_frame};
 use mvsa_transport::ZenohArgs;
@@ -55,7 +55,8 @@ pub struct RecordSummary {
     /// that rate (the rate the dataset declares and the networks train at; see [`Pacer`]).
     pub thinned: BTreeMap<String, u64>,
     /// Cameras whose capture delay was further from the others' than the sync tolerance (their
-    /// host clock is off, so they are absent from most steps), with that offset in ms.
+    /// host clock is off, so they are absent from most steps; see [`ClockWatch`]), with the
+    /// offset in ms when first judged off.
     pub clock_suspects: BTreeMap<String, f64>,
 }
 
@@ -151,8 +152,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
 
     let mut sync = Synchronizer::new(cameras.len(), SyncConfig::for_rate(spec.frame_rate_hz));
     let mut pacers = vec![Pacer::default(); cameras.len()];
-    let mut delays = vec![CaptureDelay::default(); cameras.len()];
-    let tolerance_ms = sync.config().tolerance_ns as f64 * 1e-6;
+    let mut clocks = ClockWatch::new(cameras.len(), sync.config().tolerance_ns);
     let now_ns = mvsa_edge_agent::unix_now_ns;
     for (view, frame) in std::mem::take(&mut first) {
         let (t, seq) = (frame.capture_ns, frame.seq);
@@ -189,20 +189,12 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     }
                     Ok((view, frame)) => {
                         let (t, seq) = (frame.capture_ns, frame.seq);
-                        delays[view].observe(now_ns(), t);
-                        if let Some(off) = clock_outliers(&delays)[view]
-                            && off.abs() > tolerance_ms
-                            && !summary.clock_suspects.contains_key(&cameras[view])
-                        {
-                            tracing::warn!(
-                                camera = cameras[view].as_str(),
-                                "camera's frames arrive {off:.0} ms off the other cameras' after \
-                                 their capture stamps: its host clock is about that far off \
-                                 theirs, more than the sync tolerance ({tolerance_ms:.0} ms), so \
-                                 it is absent from most steps; synchronize the camera hosts' \
-                                 clocks (chrony, PTP)"
-                            );
-                            summary.clock_suspects.insert(cameras[view].clone(), off);
+                        for change in clocks.observe(view, now_ns(), t) {
+                            if let ClockChange::Off { camera, off_ms } = change {
+                                let name = cameras[camera].as_str();
+                                tracing::warn!(camera = name, "{}", clocks.warning(off_ms));
+                                summary.clock_suspects.entry(name.to_owned()).or_insert(off_ms);
+                            }
                         }
                         if !pacers[view].admit(t, seq, spec.frame_rate_hz) {
                             sync.skip(view, seq);

@@ -160,23 +160,8 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
     // The top camera is this test: grey 160x96 frames at 10 Hz, stamped 300 ms early.
     let top = tokio::spawn(async move {
         for seq in 0u64..60 {
-            let (w, h) = (160u32, 96u32);
-            let frame = mvsa_proto::Frame {
-                camera: mvsa_proto::CameraId::new("top").unwrap(),
-                seq,
-                capture_ns: mvsa_edge_agent::unix_now_ns() - 300_000_000,
-                width: w,
-                height: h,
-                rgb_encoding: mvsa_proto::RgbEncoding::RawRgb8,
-                rgb: vec![90; (w * h * 3) as usize],
-                depth: Some(mvsa_proto::Depth {
-                    encoding: mvsa_proto::DepthEncoding::RawU16,
-                    units_per_m: 1000.0,
-                    data: vec![0; (w * h * 2) as usize],
-                }),
-                intrinsics: None,
-            };
-            let bytes = mvsa_proto::encode_frame(&frame).unwrap();
+            let stamp = mvsa_edge_agent::unix_now_ns() - 300_000_000;
+            let bytes = mvsa_tests::uniform_frame("top", 160, 96, stamp, seq, 90).unwrap();
             if client.put("cams/top/rgbd", bytes).await.is_err() {
                 break;
             }

@@ -35,9 +35,7 @@ use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
-use crate::sync::{
-    CaptureDelay, Pacer, PushError, SyncConfig, SyncSet, Synchronizer, clock_outliers,
-};
+use crate::sync::{ClockChange, ClockWatch, Pacer, PushError, SyncConfig, SyncSet, Synchronizer};
 
 /// Everything the server needs to start.
 #[derive(Debug, Clone)]
@@ -117,10 +115,6 @@ struct CameraState {
     rate_warned: bool,
     /// The camera is known to be thinned (logged once each time it starts).
     thinning_logged: bool,
-    /// Receipt minus capture stamp of its valid frames.
-    delay: CaptureDelay,
-    /// Its delay is further from the other cameras' than the sync tolerance (its clock is off).
-    clock_suspect: bool,
 }
 
 /// A camera more than this far below the domain's frame rate (as a ratio) is warned about.
@@ -136,8 +130,8 @@ struct Prepared {
 struct Shared {
     spec: DomainSpec,
     pace_hz: Option<f64>,
-    /// The synchronizer's tolerance: a camera's clock further off than this misses the sets.
-    sync_tolerance_ns: u64,
+    /// The cameras' capture delays, and whose clock is off the others'.
+    clocks: Mutex<ClockWatch>,
     /// The domain's experts, in its order.
     experts: Vec<ExpertId>,
     cameras: Vec<CameraId>,
@@ -182,6 +176,7 @@ impl Shared {
 
     fn snapshot(&self) -> Snapshot {
         let states = lock(&self.camera_state).clone();
+        let clocks = lock(&self.clocks).clone();
         let store = lock(&self.store);
         Snapshot {
             alive: states.iter().map(|s| s.alive).collect(),
@@ -190,11 +185,10 @@ impl Shared {
                 .map(|s| s.last_frame.map(|t| t.elapsed().as_secs_f64()))
                 .collect(),
             frame_rate_hz: states.iter().map(|s| s.pace.rate().hz()).collect(),
-            capture_delay_s: states
-                .iter()
-                .map(|s| s.delay.ms().map(|ms| ms * 1e-3))
+            capture_delay_s: (0..states.len())
+                .map(|i| clocks.delay_ms(i).map(|ms| ms * 1e-3))
                 .collect(),
-            clock_suspect: states.iter().map(|s| s.clock_suspect).collect(),
+            clock_suspect: (0..states.len()).map(|i| clocks.suspect(i)).collect(),
             intake_dropped: lock(&self.intake).dropped().to_vec(),
             sync: lock(&self.sync).counters(),
             steps_stored: store
@@ -324,7 +318,7 @@ impl Server {
         }
         let shared = Arc::new(Shared {
             pace_hz: config.pace_hz,
-            sync_tolerance_ns: config.sync.tolerance_ns,
+            clocks: Mutex::new(ClockWatch::new(n, config.sync.tolerance_ns)),
             experts: experts.clone(),
             views: views.clone(),
             prefix: config.cams_prefix.clone(),
@@ -725,42 +719,22 @@ fn check_rate(s: &Shared, camera: &str, st: &mut CameraState) {
     }
 }
 
-/// Flags, and warns once about until it is back, each camera whose capture delay is further
-/// from the other cameras' than the sync tolerance: its host clock is off, so its frames,
-/// though they arrive, rarely join a set.
-fn check_clocks(s: &Shared, states: &mut [CameraState]) {
-    let delays: Vec<CaptureDelay> = states.iter().map(|st| st.delay).collect();
-    let tolerance_ms = s.sync_tolerance_ns as f64 * 1e-6;
-    for ((st, off), camera) in states
-        .iter_mut()
-        .zip(clock_outliers(&delays))
-        .zip(&s.cameras)
-    {
-        let Some(off) = off else { continue };
-        if off.abs() > tolerance_ms && !st.clock_suspect {
-            st.clock_suspect = true;
-            tracing::warn!(
-                camera = camera.as_str(),
-                capture_delay_ms = format!("{:.0}", st.delay.ms().unwrap_or(0.0)),
-                "camera's frames reach the server {:.0} ms {} after their capture stamps than \
-                 the other cameras' do: its host clock is about that far {} theirs{}. A clock \
-                 off by more than the sync tolerance ({tolerance_ms:.0} ms) keeps its frames out \
-                 of the sets; synchronize the camera hosts' clocks (chrony, PTP)",
-                off.abs(),
-                if off > 0.0 { "longer" } else { "sooner" },
-                if off > 0.0 { "behind" } else { "ahead of" },
-                if off > 0.0 {
-                    ", or its frames take that much longer to arrive"
-                } else {
-                    ""
-                },
-            );
-        } else if off.abs() < tolerance_ms / 2.0 && st.clock_suspect {
-            st.clock_suspect = false;
-            tracing::info!(
-                camera = camera.as_str(),
+/// Warns once about each camera the valid frame just taken (camera `index`) makes the clock
+/// watch judge off the other cameras' (see [`ClockWatch`]), and notes those back in agreement.
+fn check_clocks(s: &Shared, index: usize, capture_ns: u64, received_ns: u64) {
+    let mut clocks = lock(&s.clocks);
+    for change in clocks.observe(index, received_ns, capture_ns) {
+        match change {
+            ClockChange::Off { camera, off_ms } => tracing::warn!(
+                camera = s.cameras[camera].as_str(),
+                capture_delay_ms = format!("{:.0}", clocks.delay_ms(camera).unwrap_or(0.0)),
+                "{}",
+                clocks.warning(off_ms)
+            ),
+            ClockChange::Back { camera } => tracing::info!(
+                camera = s.cameras[camera].as_str(),
                 "camera's clock agrees with the others' again"
-            );
+            ),
         }
     }
 }
@@ -769,9 +743,8 @@ fn check_clocks(s: &Shared, states: &mut [CameraState]) {
 /// whether it is kept; a frame left out to pace the camera is counted and its sequence number
 /// passed on.
 fn admit(s: &Shared, index: usize, capture_ns: u64, seq: u64, received_ns: u64) -> bool {
+    check_clocks(s, index, capture_ns, received_ns);
     let mut states = lock(&s.camera_state);
-    states[index].delay.observe(received_ns, capture_ns);
-    check_clocks(s, &mut states);
     let st = &mut states[index];
     let keep = match s.pace_hz {
         Some(hz) => st.pace.admit(capture_ns, seq, hz),
@@ -1199,6 +1172,7 @@ struct Status {
 fn status(s: &Shared) -> Status {
     let snap = s.snapshot();
     let states = lock(&s.camera_state).clone();
+    let clocks = lock(&s.clocks).clone();
     let config = *lock(&s.sync).config();
     let unseen = lock(&s.metrics.experts_unseen).clone();
     let experts: Vec<ExpertStatus> = {
@@ -1247,8 +1221,8 @@ fn status(s: &Shared) -> Status {
                     .hz()
                     .map(|hz| (hz * 100.0).round() / 100.0),
                 frames_thinned: s.metrics.thinned[i].load(Ordering::Relaxed),
-                capture_delay_ms: states[i].delay.ms().map(|ms| (ms * 10.0).round() / 10.0),
-                clock_suspect: states[i].clock_suspect,
+                capture_delay_ms: clocks.delay_ms(i).map(|ms| (ms * 10.0).round() / 10.0),
+                clock_suspect: clocks.suspect(i),
                 frames_received: s.metrics.received[i].load(Ordering::Relaxed),
                 frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
                 frames_unfit: s.metrics.unfit_of(c.as_str()),

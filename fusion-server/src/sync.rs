@@ -111,7 +111,7 @@ impl FrameRate {
 /// How long after its capture stamp a camera's frames reach the server (receipt minus
 /// capture, smoothed over about the last twenty frames; negative when the camera's clock is
 /// ahead of the server's). On one network every camera's delay is about the same, so one far
-/// from the others' is a camera whose host clock is off: see [`clock_outliers`].
+/// from the others' is a camera whose host clock is off: see [`ClockWatch`].
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct CaptureDelay {
     ms: Option<f64>,
@@ -138,30 +138,121 @@ impl CaptureDelay {
 }
 
 /// For each camera, how far (ms) its capture delay is from the cameras' common one: the
-/// median over every settled camera, or with two cameras the other's (`None` until it and at
-/// least two others, or every camera, are settled: two of three cameras would each seem off
-/// by their difference). A camera whose clock is off by more than the synchronizer's tolerance
-/// stamps frames that rarely join a set: its view is absent from most steps though every frame
-/// arrives. With two cameras each is that far from the other: the clocks differ, and which is
-/// off cannot be told; with three or more the median is the majority's.
-pub fn clock_outliers(delays: &[CaptureDelay]) -> Vec<Option<f64>> {
+/// median over every settled camera, or with two cameras the other's. All `None` until at
+/// least three cameras, or every camera, are settled (two of three would each seem off by their
+/// difference); `None` for a camera not settled. With two cameras each is that far from the
+/// other: the clocks differ, and which is off cannot be told; with three or more the median is
+/// the majority's.
+fn clock_outliers(delays: &[CaptureDelay]) -> Vec<Option<f64>> {
     let mut settled: Vec<f64> = delays.iter().filter_map(CaptureDelay::settled_ms).collect();
     settled.sort_by(f64::total_cmp);
     let n = settled.len();
+    if n < 2 || (n < 3 && n < delays.len()) {
+        return vec![None; delays.len()];
+    }
+    let median = if n % 2 == 1 {
+        settled[n / 2]
+    } else {
+        (settled[n / 2 - 1] + settled[n / 2]) / 2.0
+    };
     delays
         .iter()
         .map(|d| {
             let own = d.settled_ms()?;
-            let reference = match n {
-                _ if n < 3 && n < delays.len() => return None,
-                0 | 1 => return None,
-                2 => settled[0] + settled[1] - own,
-                _ if n % 2 == 1 => settled[n / 2],
-                _ => (settled[n / 2 - 1] + settled[n / 2]) / 2.0,
+            let reference = if n == 2 {
+                settled[0] + settled[1] - own
+            } else {
+                median
             };
             Some(own - reference)
         })
         .collect()
+}
+
+/// A camera's clock judged off the other cameras' (by `off_ms`, positive when its frames
+/// arrive later after their stamps, i.e. its clock is behind), or agreeing again.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ClockChange {
+    Off { camera: usize, off_ms: f64 },
+    Back { camera: usize },
+}
+
+/// Watches the cameras' capture delays ([`CaptureDelay`]) for a host clock that is off: a camera
+/// whose delay is further from the others' than the synchronizer's tolerance stamps frames that
+/// rarely join a set, so its view is absent from most steps though every frame arrives. It is
+/// judged off past the tolerance and agreeing again within half of it.
+#[derive(Debug, Clone)]
+pub struct ClockWatch {
+    delays: Vec<CaptureDelay>,
+    suspect: Vec<bool>,
+    tolerance_ms: f64,
+}
+
+impl ClockWatch {
+    pub fn new(cameras: usize, tolerance_ns: u64) -> Self {
+        Self {
+            delays: vec![CaptureDelay::default(); cameras],
+            suspect: vec![false; cameras],
+            tolerance_ms: tolerance_ns as f64 * 1e-6,
+        }
+    }
+
+    /// Takes a valid frame of `camera` received at `received_ns`; returns the cameras whose
+    /// judgement it changed.
+    pub fn observe(
+        &mut self,
+        camera: usize,
+        received_ns: u64,
+        capture_ns: u64,
+    ) -> Vec<ClockChange> {
+        let Some(delay) = self.delays.get_mut(camera) else {
+            return Vec::new();
+        };
+        delay.observe(received_ns, capture_ns);
+        let mut changes = Vec::new();
+        for (camera, off) in clock_outliers(&self.delays).into_iter().enumerate() {
+            let Some(off_ms) = off else { continue };
+            let suspect = &mut self.suspect[camera];
+            if off_ms.abs() > self.tolerance_ms && !*suspect {
+                *suspect = true;
+                changes.push(ClockChange::Off { camera, off_ms });
+            } else if off_ms.abs() < self.tolerance_ms / 2.0 && *suspect {
+                *suspect = false;
+                changes.push(ClockChange::Back { camera });
+            }
+        }
+        changes
+    }
+
+    pub fn delay_ms(&self, camera: usize) -> Option<f64> {
+        self.delays.get(camera).and_then(CaptureDelay::ms)
+    }
+
+    /// The camera's clock is judged off the others'.
+    pub fn suspect(&self, camera: usize) -> bool {
+        self.suspect.get(camera).copied().unwrap_or(false)
+    }
+
+    /// What to tell the operator about a camera `off_ms` off the others' (as in
+    /// [`ClockChange::Off`]).
+    pub fn warning(&self, off_ms: f64) -> String {
+        let behind = off_ms > 0.0;
+        format!(
+            "camera's frames reach us {:.0} ms {} after their capture stamps than the other \
+             cameras' do: its host clock is about that far {} theirs{}. A clock off by more than \
+             the sync tolerance ({:.0} ms) keeps its frames out of the sets; synchronize the \
+             camera hosts' clocks (chrony, PTP)",
+            off_ms.abs(),
+            if behind { "longer" } else { "sooner" },
+            if behind { "behind" } else { "ahead of" },
+            if behind {
+                ", or its frames take that much longer to arrive"
+            } else {
+                ""
+            },
+            self.tolerance_ms,
+        )
+    }
 }
 
 /// Paces one camera to the domain's frame rate, so the sets it joins (the trajectory's steps)

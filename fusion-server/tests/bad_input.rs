@@ -10,34 +10,12 @@ mod support;
 use std::time::Duration;
 
 use mvsa_fusion_server::Server;
-use mvsa_proto::{
-    CameraId, Depth, DepthEncoding, Frame, RgbEncoding, TrajectoryPage, encode_frame,
-};
+use mvsa_proto::{CameraId, TrajectoryPage, encode_frame};
 use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing};
 use support::*;
 
 fn frame(camera: &str, w: u32, h: u32, capture_ns: u64) -> Vec<u8> {
-    uniform_frame(camera, w, h, capture_ns, 0, 100)
-}
-
-/// A frame whose every RGB byte is `level` (100: flat grey; 255: blown out).
-fn uniform_frame(camera: &str, w: u32, h: u32, capture_ns: u64, seq: u64, level: u8) -> Vec<u8> {
-    encode_frame(&Frame {
-        camera: CameraId::new(camera).unwrap(),
-        seq,
-        capture_ns,
-        width: w,
-        height: h,
-        rgb_encoding: RgbEncoding::RawRgb8,
-        rgb: vec![level; (w * h * 3) as usize],
-        depth: Some(Depth {
-            encoding: DepthEncoding::RawU16,
-            units_per_m: 1000.0,
-            data: vec![0; (w * h * 2) as usize],
-        }),
-        intrinsics: None,
-    })
-    .unwrap()
+    mvsa_tests::uniform_frame(camera, w, h, capture_ns, 0, 100).unwrap()
 }
 
 fn counter(metrics: &str, cause: &str) -> u64 {
@@ -309,7 +287,7 @@ async fn frames_that_show_nothing_are_absent_views_counted_per_camera() -> anyho
             for seq in 0u64.. {
                 let now = mvsa_fusion_server::server::unix_now_ns();
                 let level = if seq % 2 == 0 { 255 } else { 100 };
-                let bytes = uniform_frame("front", 160, 96, now, seq, level);
+                let bytes = mvsa_tests::uniform_frame("front", 160, 96, now, seq, level).unwrap();
                 if client.put("cams/front/rgbd", bytes).await.is_err() {
                     return;
                 }

@@ -15,6 +15,33 @@ use mvsa_transport::{ZenohArgs, router_config};
 use zenoh::Session;
 use zenoh::pubsub::Subscriber;
 
+/// The wire bytes of a raw RGB-D frame of `camera` whose every RGB byte is `level` (100: flat
+/// grey; 255: blown out), with zero depth: a valid frame for tests that need no picture.
+pub fn uniform_frame(
+    camera: &str,
+    w: u32,
+    h: u32,
+    capture_ns: u64,
+    seq: u64,
+    level: u8,
+) -> Result<Vec<u8>> {
+    Ok(mvsa_proto::encode_frame(&Frame {
+        camera: mvsa_proto::CameraId::new(camera)?,
+        seq,
+        capture_ns,
+        width: w,
+        height: h,
+        rgb_encoding: mvsa_proto::RgbEncoding::RawRgb8,
+        rgb: vec![level; (w * h * 3) as usize],
+        depth: Some(mvsa_proto::Depth {
+            encoding: mvsa_proto::DepthEncoding::RawU16,
+            units_per_m: 1000.0,
+            data: vec![0; (w * h * 2) as usize],
+        }),
+        intrinsics: None,
+    })?)
+}
+
 /// `program` run in a child whose files may grow to at most `blocks` blocks of 512 bytes
 /// (`ulimit -f`, RLIMIT_FSIZE), with SIGXFSZ ignored: a write past the limit is cut short and
 /// then fails with EFBIG (os error 27), as a write to a full disk is cut short and fails with
