@@ -255,6 +255,82 @@ impl ClockWatch {
     }
 }
 
+/// A camera's capture clock without its stamps' jitter: an alpha-beta tracker of the capture
+/// stamps, which predicts each frame's time from the last one and the tracked period (per
+/// sequence step, so lost frames keep the cadence) and moves part of the way to the stamp: over
+/// the first frames, as far as a least-squares line through them (so a rough first period does
+/// not linger), then a tenth. With ±3 ms of jitter (1.7 ms rms) the tracked time is about 0.5 ms
+/// (rms) from the true one. A stamp more than half a period from the prediction or a gap of
+/// more than 10 sequence numbers starts it over at the stamp.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Cadence {
+    last: Option<Track>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Track {
+    /// The last frame's tracked time (ns) and seq.
+    time: f64,
+    seq: u64,
+    /// The tracked period per sequence step (ns), from the second frame on.
+    period: Option<f64>,
+    /// Frames tracked since the start.
+    frames: u32,
+}
+
+impl Cadence {
+    /// The least the tracked time moves to a stamp...
+    const ALPHA: f64 = 0.1;
+    /// ...and the period's least gain, for a critically damped tracker: alpha^2 / (2 - alpha).
+    const BETA: f64 = Self::ALPHA * Self::ALPHA / (2.0 - Self::ALPHA);
+
+    /// Takes a delivered frame; its tracked capture time (ns).
+    fn track(&mut self, capture_ns: u64, seq: u64) -> f64 {
+        let stamp = capture_ns as f64;
+        let start = Track {
+            time: stamp,
+            seq,
+            period: None,
+            frames: 1,
+        };
+        let next = self.last.and_then(|last| {
+            let steps = seq.wrapping_sub(last.seq);
+            if !(1..=10).contains(&steps) || stamp <= last.time {
+                return None;
+            }
+            let steps = steps as f64;
+            let Some(period) = last.period else {
+                return Some(Track {
+                    time: stamp,
+                    seq,
+                    period: Some((stamp - last.time) / steps),
+                    frames: 2,
+                });
+            };
+            let predicted = last.time + period * steps;
+            let residual = stamp - predicted;
+            if residual.abs() > period / 2.0 {
+                return None;
+            }
+            // The gains of a least-squares line through the n frames so far (Kalata's
+            // alpha-beta start), until they fall to the steady ones.
+            let frames = last.frames.saturating_add(1);
+            let n = f64::from(frames);
+            let alpha = (2.0 * (2.0 * n - 1.0) / (n * (n + 1.0))).max(Self::ALPHA);
+            let beta = (6.0 / (n * (n + 1.0))).max(Self::BETA);
+            Some(Track {
+                time: predicted + alpha * residual,
+                seq,
+                period: Some(period + beta * residual / steps),
+                frames,
+            })
+        });
+        let track = next.unwrap_or(start);
+        self.last = Some(track);
+        track.time
+    }
+}
+
 /// Paces one camera to the domain's frame rate, so the sets it joins (the trajectory's steps)
 /// come at that rate and the networks' action window, a number of frames trained at that
 /// rate, spans the stretch of the task it was trained on.
@@ -265,16 +341,29 @@ impl ClockWatch {
 /// slot's first frame at least half a period after the last kept one is kept. So kept frames
 /// are a period apart on average at any faster rate (30 FPS: every third; 15 FPS: alternately
 /// one and two camera periods), never closer than half a period (what
-/// [`SyncConfig::min_interval_ns`] assumes), and without losses two cameras' kept frames of one
-/// slot are less than a camera period apart. A camera at about
-/// the domain's rate is not thinned: jitter would carry two of its frames into one slot. A
-/// frame not after the last kept one is kept, for the synchronizer to refuse.
+/// [`SyncConfig::min_interval_ns`] assumes), and two cameras' kept frames of one slot are about
+/// a camera period apart at most.
+///
+/// Which slot a frame is in is judged on its tracked time (see [`Cadence`]), not its jittering
+/// stamp, and each camera's slot boundaries give way to its frames: a frame within
+/// [`Pacer::CLEARANCE_NS`] of a boundary pushes this camera's boundaries away from it (by up to
+/// [`Pacer::GIVE_NS`] or a quarter of a camera period, easing back when no frame is near). A
+/// camera at a whole multiple of the rate whose frames sit on the boundaries would otherwise
+/// have its jitter carry the kept frame back and forth across them (at 20 FPS, spacings of 50
+/// and 150 ms in turn); now its kept frames stay a period apart until its drift carries them
+/// clearly across, once.
+///
+/// A camera at about the domain's rate is not thinned: jitter would carry two of its frames
+/// into one slot. A frame not after the last kept one is kept, for the synchronizer to refuse.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Pacer {
     rate: FrameRate,
+    cadence: Cadence,
     thinning: bool,
-    /// The last kept frame's slot and capture time.
-    last: Option<(u64, u64)>,
+    /// How far this camera's slot boundaries are moved (ns, later when positive).
+    give_ns: f64,
+    /// The last kept frame's slot, capture stamp and tracked time.
+    last: Option<(i64, u64, f64)>,
 }
 
 impl Pacer {
@@ -284,6 +373,12 @@ impl Pacer {
     pub const STOP: f64 = 1.1;
     /// Intervals measured before the rate decides (a few camera periods).
     pub const MEASURED: u64 = 5;
+    /// How far from a slot boundary a frame's tracked time is kept.
+    pub const CLEARANCE_NS: f64 = 2e6;
+    /// How far a camera's slot boundaries may move from the shared ones.
+    pub const GIVE_NS: f64 = 4e6;
+    /// The fraction of the boundaries' move kept per frame with no frame near them.
+    const EASE: f64 = 0.98;
 
     /// Takes the camera's next delivered frame, only to measure its rate (pacing off).
     pub fn observe(&mut self, capture_ns: u64, seq: u64) {
@@ -293,6 +388,8 @@ impl Pacer {
     /// Takes the camera's next delivered frame; false when it is to be left out.
     pub fn admit(&mut self, capture_ns: u64, seq: u64, domain_hz: f64) -> bool {
         self.rate.observe(capture_ns, seq);
+        let time = self.cadence.track(capture_ns, seq);
+        let camera_period = self.rate.hz().map(|hz| 1e9 / hz);
         if let Some(hz) = self
             .rate
             .hz()
@@ -305,17 +402,28 @@ impl Pacer {
                 self.thinning = false;
             }
         }
-        let period = (period_ns(domain_hz) as u64).max(1);
-        let slot = capture_ns / period;
+        let period = period_ns(domain_hz);
+        let give = Self::GIVE_NS.min(camera_period.unwrap_or(period) / 4.0);
+        let clearance = Self::CLEARANCE_NS.min(give);
+        let into = (time - self.give_ns).rem_euclid(period);
+        if into < clearance {
+            self.give_ns -= clearance - into;
+        } else if into > period - clearance {
+            self.give_ns += into - (period - clearance);
+        } else {
+            self.give_ns *= Self::EASE;
+        }
+        self.give_ns = self.give_ns.clamp(-give, give);
+        let slot = ((time - self.give_ns) / period).floor() as i64;
         match self.last {
-            Some((_, last_ns)) if capture_ns <= last_ns => true,
-            Some((last_slot, last_ns))
-                if self.thinning && (slot == last_slot || capture_ns - last_ns < period / 2) =>
+            Some((_, last_ns, _)) if capture_ns <= last_ns => true,
+            Some((last_slot, _, last_time))
+                if self.thinning && (slot == last_slot || time - last_time < period / 2.0) =>
             {
                 false
             }
             _ => {
-                self.last = Some((slot, capture_ns));
+                self.last = Some((slot, capture_ns, time));
                 true
             }
         }
@@ -1010,43 +1118,96 @@ mod tests {
         assert_eq!(kept((0..120u64).map(|k| k * 1_000 * MS / 12)).len(), 120);
     }
 
-    /// Capture stamps (ns) of a camera at `fps` starting at `start_ms`, each jittered by up to
-    /// ±3 ms (a fixed pseudo-random sequence).
-    fn jittered(fps: f64, start_ms: f64, frames: usize, seed: u64) -> Vec<u64> {
+    /// Capture stamps (ns) of a camera at `fps` (its clock `drift_ppm` fast) starting at
+    /// `start_ms`, each jittered by up to ±3 ms (a fixed pseudo-random sequence).
+    fn jittered(fps: f64, drift_ppm: f64, start_ms: f64, frames: usize, seed: u64) -> Vec<u64> {
         let mut state = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+        let camera_ms = 1e3 / fps / (1.0 + drift_ppm * 1e-6);
         (0..frames)
             .map(|k| {
                 state = state
                     .wrapping_mul(6_364_136_223_846_793_005)
                     .wrapping_add(1_442_695_040_888_963_407);
                 let jitter_ms = ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 6.0;
-                ((start_ms + k as f64 * 1e3 / fps + jitter_ms) * 1e6) as u64
+                ((start_ms + k as f64 * camera_ms + jitter_ms) * 1e6) as u64
             })
             .collect()
+    }
+
+    fn mean_sd(values: &[u64]) -> (f64, f64) {
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<u64>() as f64 / n;
+        let var = values
+            .iter()
+            .map(|&v| (v as f64 - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        (mean, var.sqrt())
+    }
+
+    #[test]
+    fn the_tracked_capture_clock_sheds_the_jitter_and_keeps_the_cadence_through_losses() {
+        // 30 FPS with ±3 ms of jitter, every 7th frame lost: after the first 30 frames the
+        // tracked time is about 0.5 ms (rms) and under 2 ms from the true capture time (the
+        // stamps: 1.7 ms rms, up to 3 ms).
+        let stamps = jittered(30.0, 0.0, 1_000.0, 900, 3);
+        let truth = |k: usize| 1_000e6 + k as f64 * 1e9 / 30.0;
+        let mut cadence = Cadence::default();
+        let mut errors = Vec::new();
+        for (k, &stamp) in stamps.iter().enumerate().filter(|(k, _)| k % 7 != 6) {
+            let error = cadence.track(stamp, k as u64) - truth(k);
+            if k >= 30 {
+                errors.push(error);
+            }
+        }
+        let worst = errors.iter().fold(0.0f64, |w, e| w.max(e.abs()));
+        let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+        assert!(rms < 0.6e6 && worst < 2e6, "rms {rms} ns, worst {worst} ns");
+        // A camera that restarts (its stamps jump back, its seq starts over) is tracked from
+        // its new stamps at once.
+        assert_eq!(cadence.track(500 * MS, 0), (500 * MS) as f64);
+        assert_eq!(cadence.track(540 * MS, 1), (540 * MS) as f64);
+        // A jump of more than half a period (a stall) starts over too.
+        assert_eq!(cadence.track(700 * MS, 2), (700 * MS) as f64);
     }
 
     #[test]
     fn paced_frames_average_a_period_and_stay_with_the_other_cameras_at_any_rate_and_phase() {
         for fps in [12.5, 15.0, 20.0, 25.0, 30.0, 60.0] {
             let camera_ms = 1e3 / fps;
-            for (phase_a, phase_b) in [(0.0, 20.0), (0.0, 50.0), (12.0, 12.0), (5.0, 83.0)] {
+            // A whole multiple of the rate keeps its frames a period apart (but for the
+            // jitter: two stamps' ±3 ms differ by 2.4 ms sd); others alternate two spacings.
+            let whole = fps % 10.0 == 0.0;
+            // 0.5 and 3 ms: frames at about the boundaries, where the jitter takes them across.
+            let phases = [
+                (0.0, 20.0),
+                (0.0, 50.0),
+                (12.0, 12.0),
+                (5.0, 83.0),
+                (0.5, 3.0),
+            ];
+            // Clocks 40 ppm fast and slow: over the two minutes, the frames slide 5 ms along
+            // the slots.
+            let cases = phases.iter().flat_map(|&p| [(p, 0.0), (p, 40.0)]);
+            for ((phase_a, phase_b), drift) in cases {
                 let frames = (fps * 120.0) as usize;
-                let a = kept(jittered(fps, 1_000.0 + phase_a, frames, 1));
-                let b = kept(jittered(fps, 1_000.0 + phase_b, frames, 2));
+                let a = kept(jittered(fps, drift, 1_000.0 + phase_a, frames, 1));
+                let b = kept(jittered(fps, -drift, 1_000.0 + phase_b, frames, 2));
+                let case = format!("{fps} FPS, phases {phase_a}/{phase_b}, drift {drift}");
                 for kept in [&a, &b] {
                     let g = gaps(&kept[10..]);
-                    let mean = g.iter().sum::<u64>() as f64 / g.len() as f64;
-                    assert!((mean - 100.0).abs() < 1.0, "{fps} FPS: mean {mean}");
-                    assert!(g.iter().all(|&g| g >= 50), "{fps} FPS: {g:?}");
+                    let (mean, sd) = mean_sd(&g);
+                    assert!((mean - 100.0).abs() < 1.0, "{case}: mean {mean}");
+                    assert!(g.iter().all(|&g| g >= 50), "{case}: {g:?}");
+                    assert!(!whole || sd < 4.0, "{case}: sd {sd}, {:?}", &g[..20]);
                 }
-                // Each step's frames of the two cameras: less than a camera period (plus the
-                // jitter) apart, since they share the slots.
+                // Each step's frames of the two cameras: about a camera period apart at most
+                // (plus the jitter and the boundaries' give either way), since they share
+                // the slots.
                 for &t in &a[10..a.len() - 10] {
                     let nearest = b.iter().map(|&u| u.abs_diff(t)).min().unwrap();
-                    assert!(
-                        (nearest as f64) < camera_ms + 7.0,
-                        "{fps} FPS, phases {phase_a}/{phase_b}: {nearest} ms at {t}"
-                    );
+                    let bound = camera_ms + 7.0 + 2.0 * Pacer::GIVE_NS / 1e6;
+                    assert!((nearest as f64) < bound, "{case}: {nearest} ms at {t}");
                 }
             }
         }
