@@ -138,35 +138,54 @@ impl CaptureDelay {
 }
 
 /// For each camera, how far (ms) its capture delay is from the cameras' common one: the
-/// median over every settled camera, or with two cameras the other's. All `None` until at
-/// least three cameras, or every camera, are settled (two of three would each seem off by their
-/// difference); `None` for a camera not settled. With two cameras each is that far from the
-/// other: the clocks differ, and which is off cannot be told; with three or more the median is
-/// the majority's.
-fn clock_outliers(delays: &[CaptureDelay]) -> Vec<Option<f64>> {
+/// median over every settled camera when three or more are settled; `None` for a camera not
+/// settled.
+///
+/// With two settled cameras (a two-camera domain, or three with one dead or not heard from
+/// long enough) there is no majority, and this server's own clock decides: a camera whose delay
+/// is within `plausible_ms` of zero (its clock agrees with the server's, its frames cross the
+/// network in a normal time) is the reference, and the other is off from it. Without one such
+/// camera, or with both: when every camera is settled, each is the difference off the other
+/// (the clocks differ, which is off cannot be told); when not, all `None` (two of three cameras
+/// would each seem off by their difference, though the third may side with either).
+fn clock_outliers(delays: &[CaptureDelay], plausible_ms: f64) -> Vec<Option<f64>> {
     let mut settled: Vec<f64> = delays.iter().filter_map(CaptureDelay::settled_ms).collect();
     settled.sort_by(f64::total_cmp);
     let n = settled.len();
-    if n < 2 || (n < 3 && n < delays.len()) {
+    let reference = match n {
+        0 | 1 => None,
+        2 => match [settled[0], settled[1]].map(|d| d.abs() < plausible_ms) {
+            [true, false] => Some(Reference::One(settled[0])),
+            [false, true] => Some(Reference::One(settled[1])),
+            _ if n == delays.len() => Some(Reference::Other(settled[0] + settled[1])),
+            _ => None,
+        },
+        _ if n % 2 == 1 => Some(Reference::One(settled[n / 2])),
+        _ => Some(Reference::One((settled[n / 2 - 1] + settled[n / 2]) / 2.0)),
+    };
+    let Some(reference) = reference else {
         return vec![None; delays.len()];
-    }
-    let median = if n % 2 == 1 {
-        settled[n / 2]
-    } else {
-        (settled[n / 2 - 1] + settled[n / 2]) / 2.0
     };
     delays
         .iter()
         .map(|d| {
             let own = d.settled_ms()?;
-            let reference = if n == 2 {
-                settled[0] + settled[1] - own
-            } else {
-                median
-            };
-            Some(own - reference)
+            Some(match reference {
+                Reference::One(delay) => own - delay,
+                Reference::Other(sum) => own - (sum - own),
+            })
         })
         .collect()
+}
+
+/// What [`clock_outliers`] measures each camera's delay against.
+#[derive(Debug, Clone, Copy)]
+enum Reference {
+    /// One delay, every camera's reference (the median, or the camera the server's clock agrees
+    /// with).
+    One(f64),
+    /// Two cameras, each the other's reference (the sum of their delays).
+    Other(f64),
 }
 
 /// A camera's clock judged off the other cameras' (by `off_ms`, positive when its frames
@@ -180,7 +199,9 @@ pub enum ClockChange {
 /// Watches the cameras' capture delays ([`CaptureDelay`]) for a host clock that is off: a camera
 /// whose delay is further from the others' than the synchronizer's tolerance stamps frames that
 /// rarely join a set, so its view is absent from most steps though every frame arrives. It is
-/// judged off past the tolerance and agreeing again within half of it.
+/// judged off past the tolerance and agreeing again within half of it. Between two cameras, a
+/// delay within half the tolerance of zero by this server's clock marks the camera that is
+/// right (see [`clock_outliers`]).
 #[derive(Debug, Clone)]
 pub struct ClockWatch {
     delays: Vec<CaptureDelay>,
@@ -210,7 +231,11 @@ impl ClockWatch {
         };
         delay.observe(received_ns, capture_ns);
         let mut changes = Vec::new();
-        for (camera, off) in clock_outliers(&self.delays).into_iter().enumerate() {
+        let plausible_ms = self.tolerance_ms / 2.0;
+        for (camera, off) in clock_outliers(&self.delays, plausible_ms)
+            .into_iter()
+            .enumerate()
+        {
             let Some(off_ms) = off else { continue };
             let suspect = &mut self.suspect[camera];
             if off_ms.abs() > self.tolerance_ms && !*suspect {
@@ -1024,6 +1049,9 @@ mod tests {
         assert!(r.off_by(10.0).unwrap() < 1e-9);
     }
 
+    /// Half the 75 ms tolerance of 10 FPS, as [`ClockWatch`] uses.
+    const PLAUSIBLE: f64 = 37.5;
+
     #[test]
     fn a_camera_whose_clock_is_off_stands_out_from_the_others_delays() {
         let mut delays = [CaptureDelay::default(); 3];
@@ -1035,13 +1063,13 @@ mod tests {
             delays[2].observe(now, now - 310 * MS);
             if k == 5 {
                 assert_eq!(
-                    clock_outliers(&delays),
+                    clock_outliers(&delays, PLAUSIBLE),
                     vec![None, None, None],
                     "not settled"
                 );
             }
         }
-        let off = clock_outliers(&delays);
+        let off = clock_outliers(&delays, PLAUSIBLE);
         assert!(
             off[0].unwrap().abs() < 5.0 && off[1].unwrap().abs() < 5.0,
             "{off:?}"
@@ -1053,18 +1081,37 @@ mod tests {
             ahead.observe(10_000 * MS + k * MS, 10_200 * MS + k * MS);
         }
         assert!((ahead.ms().unwrap() + 200.0).abs() < 1e-6);
-        // Two cameras: each is the difference off the other.
-        let pair = clock_outliers(&[delays[1], delays[2]]);
+        // Two cameras: the one whose delay this server's clock finds normal (side, 10 ms) is
+        // the reference and top is off from it...
+        let pair = clock_outliers(&[delays[1], delays[2]], PLAUSIBLE);
+        assert_eq!(pair[0], Some(0.0));
+        assert!((pair[1].unwrap() - 300.0).abs() < 1e-6, "{pair:?}");
+        // ...also when they are two of three, the third not heard from...
+        let partial = [delays[1], delays[2], CaptureDelay::default()];
+        let off = clock_outliers(&partial, PLAUSIBLE);
+        assert_eq!((off[0], off[2]), (Some(0.0), None));
+        assert!((off[1].unwrap() - 300.0).abs() < 1e-6, "{off:?}");
+        // ...but with the server's clock off too (both delays far from normal), each is the
+        // difference off the other, and two of three are not judged.
+        let mut late = [CaptureDelay::default(); 2];
+        for k in 0..30u64 {
+            let now = 10_000 * MS + k * 100 * MS;
+            late[0].observe(now, now - 510 * MS);
+            late[1].observe(now, now - 810 * MS);
+        }
+        let pair = clock_outliers(&late, PLAUSIBLE);
         assert!((pair[0].unwrap() + 300.0).abs() < 1e-6 && (pair[1].unwrap() - 300.0).abs() < 1e-6);
+        let partial = [late[0], late[1], CaptureDelay::default()];
+        assert_eq!(clock_outliers(&partial, PLAUSIBLE), vec![None, None, None]);
+        // Two of three agreeing are not judged before the third is heard from.
+        let partial = [delays[0], delays[1], CaptureDelay::default()];
+        assert_eq!(clock_outliers(&partial, PLAUSIBLE), vec![None, None, None]);
         // Alone, or beside cameras not yet heard from, a camera has nothing to be off from.
-        assert_eq!(clock_outliers(&delays[2..]), vec![None]);
+        assert_eq!(clock_outliers(&delays[2..], PLAUSIBLE), vec![None]);
         assert_eq!(
-            clock_outliers(&[delays[2], CaptureDelay::default()]),
+            clock_outliers(&[delays[2], CaptureDelay::default()], PLAUSIBLE),
             vec![None, None]
         );
-        // Two settled of three cameras: which differs from the third is not known yet.
-        let partial = [delays[1], delays[2], CaptureDelay::default()];
-        assert_eq!(clock_outliers(&partial), vec![None, None, None]);
     }
 
     /// The capture times (ms) a pacer keeps of frames at `times_ns` (seq = index).

@@ -405,12 +405,26 @@ fn a_refused_start_names_each_cause_once() {
 /// partial.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
+    clock_off_beside(&["front", "side"]).await
+}
+
+/// The same with the side camera dead: of the two cameras left, no majority says which clock is
+/// off, and the server's own clock decides (front's frames arrive a normal time after their
+/// stamps, top's 300 ms): top is named, front is not.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_whose_clock_is_off_is_named_beside_one_other() -> anyhow::Result<()> {
+    clock_off_beside(&["front"]).await
+}
+
+/// Runs `honest` cameras (edge agents) and a top camera stamping 300 ms early; checks that top
+/// and only top is named.
+async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
     init_tracing();
     let router = TestRouter::start().await?;
     let data = tempfile::tempdir()?;
     let server = start_server(&router, data.path()).await?;
     let client = router.client().await?;
-    let agents = agents(&router, &["front", "side"])?;
+    let agents = agents(&router, honest)?;
     // The top camera is this test: the sim's pictures at 10 Hz, stamped 300 ms early.
     let top = {
         let client = client.clone();
@@ -461,7 +475,7 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
     let top = camera(&status, "top").unwrap();
     let delay = top["capture_delay_ms"].as_f64().unwrap();
     assert!((280.0..450.0).contains(&delay), "{top}");
-    for name in ["front", "side"] {
+    for &name in honest {
         let cam = camera(&status, name).unwrap();
         assert_eq!(cam["clock_suspect"], false, "{cam}");
         assert!(cam["capture_delay_ms"].as_f64().unwrap() < 150.0, "{cam}");
