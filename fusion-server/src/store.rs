@@ -426,8 +426,9 @@ impl StepStore {
             // them with it).
             if file.set_len(seg.bytes).is_err() {
                 // The steps before it that an interval policy has not synced yet are synced
-                // now, the handle being dropped (the torn tail goes at the next append or
-                // start, where a torn tail of the newest segment is cut).
+                // now, the handle being dropped (if that fails too, the next sync or the
+                // final flush tries again through a new handle; the torn tail goes at the next
+                // append or start, where a torn tail of the newest segment is cut).
                 if file.sync_data().is_ok() {
                     log.dirty = false;
                 }
@@ -458,13 +459,21 @@ impl StepStore {
     /// Syncs whatever the interval policy left unsynced.
     pub fn flush(&mut self) -> Result<(), StoreError> {
         for log in self.experts.values_mut() {
-            if log.dirty
-                && let (Some(f), Some(seg)) = (log.file.as_ref(), log.segments.last())
-            {
-                f.sync_data().map_err(io_err(&seg.path))?;
-                log.dirty = false;
-                log.last_sync = Instant::now();
-            }
+            let Some(seg) = log.segments.last().filter(|_| log.dirty) else {
+                continue;
+            };
+            // No handle: a refused write whose cut failed dropped it (see `torn`), and the
+            // steps before that write are as unsynced as before.
+            let synced = match &log.file {
+                Some(f) => f.sync_data(),
+                None => OpenOptions::new()
+                    .write(true)
+                    .open(&seg.path)
+                    .and_then(|f| f.sync_data()),
+            };
+            synced.map_err(io_err(&seg.path))?;
+            log.dirty = false;
+            log.last_sync = Instant::now();
         }
         Ok(())
     }
@@ -934,6 +943,47 @@ mod tests {
         let page = store.plan("sorter", all(1000)).read().unwrap();
         let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
         assert_eq!(seqs, (0..stored + 3).collect::<Vec<_>>());
+    }
+
+    /// A refused write whose cut fails too drops the segment's handle with the steps before it
+    /// unsynced (an interval policy): the final flush syncs them all the same, through a new
+    /// handle, and the torn bytes go at the next append.
+    #[test]
+    fn steps_left_unsynced_by_a_failed_cut_are_synced_at_close() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig::new(dir.path());
+        config.durability = Durability::Interval(Duration::from_secs(3600));
+        let mut store = StepStore::open(config.clone()).unwrap();
+        for seq in 0..3 {
+            store.append(&step("sorter", seq)).unwrap();
+        }
+        assert!(store.experts["sorter"].dirty);
+        // The state `append` leaves when both the cut and the sync after a refused write
+        // failed: the handle dropped, torn bytes past the stored records.
+        let seg = dir.path().join("steps/sorter/seg-00000000000000000000.log");
+        let kept = fs::metadata(&seg).unwrap().len();
+        OpenOptions::new()
+            .append(true)
+            .open(&seg)
+            .unwrap()
+            .write_all(&[7; 5])
+            .unwrap();
+        let log = store.experts.get_mut("sorter").unwrap();
+        log.file = None;
+        log.torn = true;
+        store.flush().unwrap();
+        assert!(
+            !store.experts["sorter"].dirty,
+            "the unsynced steps were left so"
+        );
+        store.append(&step("sorter", 3)).unwrap();
+        assert!(fs::metadata(&seg).unwrap().len() > kept);
+        drop(store);
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.recovery().truncated_bytes, 0);
+        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+        assert_eq!(seqs, vec![0, 1, 2, 3]);
     }
 
     #[test]
