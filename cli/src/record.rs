@@ -192,7 +192,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                         for change in clocks.observe(view, now_ns(), t) {
                             if let ClockChange::Off { camera, off_ms } = change {
                                 let name = cameras[camera].as_str();
-                                tracing::warn!(camera = name, "{}", clocks.warning(off_ms));
+                                tracing::warn!(camera = name, "{}", clocks.warning(camera, off_ms));
                                 summary.clock_suspects.entry(name.to_owned()).or_insert(off_ms);
                             }
                         }

@@ -1,5 +1,6 @@
 //! MVSA edge agent: captures one camera at a fixed rate, stamps each frame with the host clock,
-//! encodes it and publishes it on `<cams>/<camera>/rgbd`, with a liveliness token for the host.
+//! encodes it and publishes it on `<cams>/<camera>/rgbd`, with a liveliness token for the host
+//! and its clock as a queryable (`<cams>/<camera>/clock`).
 //!
 //! Threads: a capture thread paced by deadlines, a bounded drop-oldest queue, an encode and
 //! publish thread. Zenoh runs on its own runtime; the async part of [`run`] only supervises.
@@ -477,6 +478,19 @@ pub async fn run(
         .declare_token(config.cams_prefix.liveliness(&config.camera))
         .await
         .map_err(|e| AgentError::Session(e.to_string()))?;
+    // The host clock, the one capture stamps come from, for the fusion server to measure how
+    // far it is from its own (`mvsa_proto::clock`).
+    let clock_key = config.cams_prefix.clock(&config.camera);
+    let clock = session
+        .declare_queryable(clock_key.as_str())
+        .await
+        .map_err(|e| AgentError::Session(e.to_string()))?;
+    let clock_task = tokio::spawn(async move {
+        while let Ok(query) = clock.recv_async().await {
+            let reading = mvsa_proto::clock::encode_clock_reading(unix_now_ns());
+            let _ = query.reply(clock_key.as_str(), reading).await;
+        }
+    });
     tracing::info!(
         camera = %config.camera,
         fps,
@@ -622,6 +636,7 @@ pub async fn run(
     }
     // Withdraw the liveliness token first, so the fusion server hears of the departure at once.
     let _ = token.undeclare().await;
+    clock_task.abort();
     let _ = session.close().await;
     let summary = stats.snapshot();
     match ended {

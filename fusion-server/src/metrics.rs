@@ -199,6 +199,8 @@ pub struct Snapshot {
     pub capture_delay_s: Vec<Option<f64>>,
     /// Per camera: its capture delay is further from the others' than the sync tolerance.
     pub clock_suspect: Vec<bool>,
+    /// Per camera: its host clock minus this server's, as queried.
+    pub clock_offset_s: Vec<Option<f64>>,
     pub intake_dropped: Vec<u64>,
     pub sync: crate::sync::SyncCounters,
     pub steps_stored: BTreeMap<String, u64>,
@@ -406,6 +408,12 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "1 while the camera's capture delay is further from the other cameras' than the sync \
          tolerance: its host clock is off.",
         flag(&s.clock_suspect),
+    );
+    camera_gauge(
+        "mvsa_camera_clock_offset_seconds",
+        "The camera host's clock minus this server's, queried (the reading of the shortest \
+         round trip of the last few).",
+        s.clock_offset_s.clone(),
     );
     if let Ok(h) = m.step_latency.lock() {
         h.render(

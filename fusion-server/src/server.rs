@@ -35,7 +35,9 @@ use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
-use crate::sync::{ClockChange, ClockWatch, Pacer, PushError, SyncConfig, SyncSet, Synchronizer};
+use crate::sync::{
+    ClockChange, ClockReading, ClockWatch, Pacer, PushError, SyncConfig, SyncSet, Synchronizer,
+};
 
 /// Everything the server needs to start.
 #[derive(Debug, Clone)]
@@ -53,6 +55,9 @@ pub struct Config {
     pub pace_hz: Option<f64>,
     pub intake_queue: usize,
     pub max_clock_skew_ns: u64,
+    /// How often every camera host's clock is queried (`<cams>/*/clock`), to tell a clock that
+    /// is off from frames slow to arrive; `None`: never.
+    pub clock_probe_every: Option<Duration>,
     pub durability: Durability,
     /// How much history the step store keeps per expert (default: all of it).
     pub retention: Retention,
@@ -79,6 +84,7 @@ impl Config {
             camera_overrides: Vec::new(),
             intake_queue: 4,
             max_clock_skew_ns: 5_000_000_000,
+            clock_probe_every: Some(CLOCK_PROBE_EVERY),
             durability: Durability::EveryStep,
             retention: Retention::default(),
             ort_dylib: None,
@@ -90,6 +96,9 @@ impl Config {
         }
     }
 }
+
+/// The default [`Config::clock_probe_every`].
+pub const CLOCK_PROBE_EVERY: Duration = Duration::from_secs(5);
 
 /// What a run did, returned at shutdown.
 #[derive(Debug, Clone, Default)]
@@ -189,6 +198,9 @@ impl Shared {
                 .map(|i| clocks.delay_ms(i).map(|ms| ms * 1e-3))
                 .collect(),
             clock_suspect: (0..states.len()).map(|i| clocks.suspect(i)).collect(),
+            clock_offset_s: (0..states.len())
+                .map(|i| clocks.reading(i).map(|r| r.offset_ms * 1e-3))
+                .collect(),
             intake_dropped: lock(&self.intake).dropped().to_vec(),
             sync: lock(&self.sync).counters(),
             steps_stored: store
@@ -428,6 +440,13 @@ impl Server {
             )
             .await?,
         );
+        if let Some(every) = config.clock_probe_every {
+            tasks.push(tokio::spawn(probe_clocks(
+                session.clone(),
+                shared.clone(),
+                every,
+            )));
+        }
         tracing::info!(
             domain = %shared.spec.name,
             experts = ?experts.iter().map(ExpertId::as_str).collect::<Vec<_>>(),
@@ -671,6 +690,71 @@ fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
     s.sync_ready.notify_one();
 }
 
+/// Queries every camera host's clock (`<cams>/*/clock`) every `every`, for the clock watch to
+/// tell a clock that is off from frames slow to arrive. A host that does not answer (an older
+/// edge agent, a camera publishing on its own) is simply not measured.
+async fn probe_clocks(session: zenoh::Session, s: Arc<Shared>, every: Duration) {
+    let first = tokio::time::Instant::now() + Duration::from_secs(1);
+    let mut tick = tokio::time::interval_at(first, every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let key = s.prefix.all_clocks();
+    loop {
+        tick.tick().await;
+        let sent_ns = unix_now_ns();
+        let replies = match session
+            .get(key.as_str())
+            .target(zenoh::query::QueryTarget::All)
+            .timeout(every.min(Duration::from_secs(2)))
+            .await
+        {
+            Ok(replies) => replies,
+            Err(e) => {
+                if let Some(suppressed) = s.log.check("clock_query") {
+                    tracing::warn!(suppressed, "querying the camera hosts' clocks failed: {e}");
+                }
+                continue;
+            }
+        };
+        while let Ok(reply) = replies.recv_async().await {
+            let received_ns = unix_now_ns();
+            if let Ok(sample) = reply.result() {
+                let payload = sample.payload().to_bytes();
+                on_clock_reading(
+                    &s,
+                    sample.key_expr().as_str(),
+                    &payload,
+                    sent_ns,
+                    received_ns,
+                );
+            }
+        }
+    }
+}
+
+/// Takes a camera host's answer to the clock query: counted and logged (`clock_reading`,
+/// `unknown_camera`) unless it is a reading of a camera of this model.
+fn on_clock_reading(s: &Shared, key: &str, payload: &[u8], sent_ns: u64, received_ns: u64) {
+    let refuse = |camera: &str, cause: &'static str, why: String| {
+        s.metrics.reject(camera, cause);
+        if let Some(suppressed) = s.log.check(&format!("{camera}/{cause}")) {
+            tracing::warn!(suppressed, "clock reading on {key} refused: {why}");
+        }
+    };
+    let index = match s.prefix.parse_clock(key) {
+        Ok(camera) => match camera_index(s, &camera) {
+            Ok(index) => index,
+            Err(r) => return refuse("(unknown)", r.cause(), r.to_string()),
+        },
+        Err(e) => return refuse("-", "bad_key", e.to_string()),
+    };
+    match mvsa_proto::clock::decode_clock_reading(payload) {
+        Ok(camera_ns) => {
+            lock(&s.clocks).probed(index, ClockReading::new(sent_ns, received_ns, camera_ns))
+        }
+        Err(e) => refuse(s.cameras[index].as_str(), "clock_reading", e.to_string()),
+    }
+}
+
 /// Warns, once until it is back, about a camera slower than the domain's frame rate: the
 /// networks' action window is a number of frames, trained at the domain's rate, so at a lower
 /// rate it spans a longer stretch of the task. (A faster camera is thinned to the rate, see
@@ -729,7 +813,7 @@ fn check_clocks(s: &Shared, index: usize, capture_ns: u64, received_ns: u64) {
                 camera = s.cameras[camera].as_str(),
                 capture_delay_ms = format!("{:.0}", clocks.delay_ms(camera).unwrap_or(0.0)),
                 "{}",
-                clocks.warning(off_ms)
+                clocks.warning(camera, off_ms)
             ),
             ClockChange::Back { camera } => tracing::info!(
                 camera = s.cameras[camera].as_str(),
@@ -1110,8 +1194,12 @@ struct CameraStatus {
     /// Receipt minus capture stamp, smoothed: about the same for every camera of one network.
     capture_delay_ms: Option<f64>,
     /// The capture delay is further from the other cameras' than the sync tolerance: this
-    /// camera's host clock is off (with two cameras, one of the two is).
+    /// camera's host clock is off, or its frames are slow to arrive (`clock_offset_ms` tells).
     clock_suspect: bool,
+    /// The camera host's clock minus this server's, as queried (`<cams>/<camera>/clock`; the
+    /// reading of the shortest round trip of the last few), and that round trip.
+    clock_offset_ms: Option<f64>,
+    clock_round_trip_ms: Option<f64>,
     /// Accepted frames the view-health check judged unfit (treated as absent), by cause.
     frames_unfit: BTreeMap<String, u64>,
     intake_dropped: u64,
@@ -1223,6 +1311,12 @@ fn status(s: &Shared) -> Status {
                 frames_thinned: s.metrics.thinned[i].load(Ordering::Relaxed),
                 capture_delay_ms: clocks.delay_ms(i).map(|ms| (ms * 10.0).round() / 10.0),
                 clock_suspect: clocks.suspect(i),
+                clock_offset_ms: clocks
+                    .reading(i)
+                    .map(|r| (r.offset_ms * 10.0).round() / 10.0),
+                clock_round_trip_ms: clocks
+                    .reading(i)
+                    .map(|r| (r.round_trip_ms * 10.0).round() / 10.0),
                 frames_received: s.metrics.received[i].load(Ordering::Relaxed),
                 frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
                 frames_unfit: s.metrics.unfit_of(c.as_str()),

@@ -188,6 +188,54 @@ enum Reference {
     Other(f64),
 }
 
+/// One query of a camera host's clock (`<cams>/<camera>/clock`, see `mvsa_proto::clock`): how
+/// far its clock is from this server's, taking the reading to have been made halfway through
+/// the round trip (as NTP does, so it is off by at most half the round trip).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClockReading {
+    /// The host's clock minus this server's (ms; negative when the host's is behind).
+    pub offset_ms: f64,
+    pub round_trip_ms: f64,
+}
+
+impl ClockReading {
+    /// The reading `camera_ns` of a query sent at `sent_ns` and answered at `received_ns`
+    /// (this server's clock).
+    pub fn new(sent_ns: u64, received_ns: u64, camera_ns: u64) -> Self {
+        let midway = (i128::from(sent_ns) + i128::from(received_ns)) / 2;
+        Self {
+            offset_ms: (i128::from(camera_ns) - midway) as f64 * 1e-6,
+            round_trip_ms: received_ns.saturating_sub(sent_ns) as f64 * 1e-6,
+        }
+    }
+}
+
+/// A camera host's last few clock readings; the one with the shortest round trip is the
+/// measure (the least delayed by the network, as NTP's clock filter takes).
+#[derive(Debug, Clone, Default)]
+pub struct ClockProbe {
+    readings: VecDeque<ClockReading>,
+}
+
+impl ClockProbe {
+    /// Readings kept.
+    pub const KEPT: usize = 8;
+
+    pub fn add(&mut self, reading: ClockReading) {
+        if self.readings.len() == Self::KEPT {
+            self.readings.pop_front();
+        }
+        self.readings.push_back(reading);
+    }
+
+    pub fn best(&self) -> Option<ClockReading> {
+        self.readings
+            .iter()
+            .copied()
+            .min_by(|a, b| a.round_trip_ms.total_cmp(&b.round_trip_ms))
+    }
+}
+
 /// A camera's clock judged off the other cameras' (by `off_ms`, positive when its frames
 /// arrive later after their stamps, i.e. its clock is behind), or agreeing again.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -206,6 +254,8 @@ pub enum ClockChange {
 pub struct ClockWatch {
     delays: Vec<CaptureDelay>,
     suspect: Vec<bool>,
+    /// The cameras' host clocks as queried, where they answer (see [`ClockReading`]).
+    probes: Vec<ClockProbe>,
     tolerance_ms: f64,
 }
 
@@ -214,6 +264,7 @@ impl ClockWatch {
         Self {
             delays: vec![CaptureDelay::default(); cameras],
             suspect: vec![false; cameras],
+            probes: vec![ClockProbe::default(); cameras],
             tolerance_ms: tolerance_ns as f64 * 1e-6,
         }
     }
@@ -258,25 +309,63 @@ impl ClockWatch {
         self.suspect.get(camera).copied().unwrap_or(false)
     }
 
-    /// What to tell the operator about a camera `off_ms` off the others' (as in
-    /// [`ClockChange::Off`]).
-    pub fn warning(&self, off_ms: f64) -> String {
+    /// Takes a reading of `camera`'s host clock.
+    pub fn probed(&mut self, camera: usize, reading: ClockReading) {
+        if let Some(probe) = self.probes.get_mut(camera) {
+            probe.add(reading);
+        }
+    }
+
+    /// The camera's host clock as queried (the best of its last readings).
+    pub fn reading(&self, camera: usize) -> Option<ClockReading> {
+        self.probes.get(camera).and_then(ClockProbe::best)
+    }
+
+    /// What to tell the operator about `camera`, `off_ms` off the others' (as in
+    /// [`ClockChange::Off`]). Where the camera's host clock was queried, that says whether the
+    /// clock is off or the frames are slow to arrive.
+    pub fn warning(&self, camera: usize, off_ms: f64) -> String {
         let behind = off_ms > 0.0;
-        format!(
+        let seen = format!(
             "camera's frames reach us {:.0} ms {} after their capture stamps than the other \
-             cameras' do: its host clock is about that far {} theirs{}. A clock off by more than \
-             the sync tolerance ({:.0} ms) keeps its frames out of the sets; synchronize the \
-             camera hosts' clocks (chrony, PTP)",
+             cameras' do",
             off_ms.abs(),
             if behind { "longer" } else { "sooner" },
-            if behind { "behind" } else { "ahead of" },
-            if behind {
-                ", or its frames take that much longer to arrive"
-            } else {
-                ""
-            },
-            self.tolerance_ms,
-        )
+        );
+        let fix = format!(
+            "A clock off by more than the sync tolerance ({:.0} ms) keeps its frames out of the \
+             sets; synchronize the camera hosts' clocks (chrony, PTP)",
+            self.tolerance_ms
+        );
+        match self.reading(camera) {
+            None => format!(
+                "{seen}: its host clock is about that far {} theirs{}. {fix}",
+                if behind { "behind" } else { "ahead of" },
+                if behind {
+                    ", or its frames take that much longer to arrive"
+                } else {
+                    ""
+                },
+            ),
+            Some(r) if r.offset_ms.abs() >= self.tolerance_ms / 2.0 => format!(
+                "{seen}, and its host clock, queried, reads {:.0} ms {} this server's (round \
+                 trip {:.1} ms). {fix}",
+                r.offset_ms.abs(),
+                if r.offset_ms < 0.0 {
+                    "behind"
+                } else {
+                    "ahead of"
+                },
+                r.round_trip_ms,
+            ),
+            Some(r) => format!(
+                "{seen}, yet its host clock, queried, is within {:.0} ms of this server's (round \
+                 trip {:.1} ms): its frames are slow to arrive (a slow or congested link, or a \
+                 backlog on the camera host), which keeps them out of the sets just the same",
+                r.offset_ms.abs().max(1.0),
+                r.round_trip_ms,
+            ),
+        }
     }
 }
 
@@ -1111,6 +1200,53 @@ mod tests {
         assert_eq!(
             clock_outliers(&[delays[2], CaptureDelay::default()], PLAUSIBLE),
             vec![None, None]
+        );
+    }
+
+    #[test]
+    fn a_queried_clock_tells_a_clock_that_is_off_from_a_slow_link() {
+        // A query out at 1000 ms and back at 1004 (server clock); the host read 700 ms + 2 ms
+        // at the midpoint: 300 ms behind, round trip 4 ms.
+        let behind = ClockReading::new(1_000 * MS, 1_004 * MS, 702 * MS);
+        assert_eq!((behind.offset_ms, behind.round_trip_ms), (-300.0, 4.0));
+        // The probe keeps the reading of the shortest round trip of the last few: one delayed
+        // 50 ms on the way back reads 25 ms off and is passed over.
+        let mut probe = ClockProbe::default();
+        probe.add(ClockReading::new(0, 60 * MS, 5 * MS));
+        probe.add(ClockReading::new(100 * MS, 102 * MS, 101 * MS));
+        assert_eq!(probe.best().map(|r| r.offset_ms), Some(0.0));
+        for k in 0..ClockProbe::KEPT as u64 {
+            probe.add(ClockReading::new(k * MS, k * MS + 10 * MS, k * MS + 8 * MS));
+        }
+        assert_eq!(
+            probe.best().map(|r| r.offset_ms),
+            Some(3.0),
+            "the 2 ms one aged out"
+        );
+        // The warning for a camera 300 ms off the others: unqueried, it says both causes; a
+        // reading 300 ms behind says it is the clock, one within a few ms says it is the link.
+        let mut watch = ClockWatch::new(2, 75 * MS);
+        let unqueried = watch.warning(0, 300.0);
+        assert!(
+            unqueried.contains("or its frames take that much longer to arrive"),
+            "{unqueried}"
+        );
+        watch.probed(0, behind);
+        let clock = watch.warning(0, 300.0);
+        assert!(
+            clock.contains("reads 300 ms behind this server's (round trip 4.0 ms)"),
+            "{clock}"
+        );
+        assert!(clock.contains("chrony, PTP"), "{clock}");
+        watch.probed(
+            1,
+            ClockReading::new(1_000 * MS, 1_002 * MS, 1_001 * MS + 400_000),
+        );
+        let link = watch.warning(1, 300.0);
+        assert!(link.contains("is within 1 ms of this server's"), "{link}");
+        assert!(
+            link.contains("slow to arrive") && !link.contains("chrony"),
+            "{link}"
         );
     }
 

@@ -401,31 +401,87 @@ fn a_refused_start_names_each_cause_once() {
 
 /// A camera whose host clock is 300 ms behind the others': every frame arrives, but its stamps
 /// put it outside the sync tolerance, so its view is absent from the steps. The server says why
-/// (`clock_suspect`, its capture delay against the others', a gauge), not only that sets are
-/// partial.
+/// (`clock_suspect`, its capture delay against the others', a gauge, and its host clock as
+/// queried), not only that sets are partial.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
-    clock_off_beside(&["front", "side"]).await
+    let top = top_beside(&["front", "side"], Top::ClockBehind).await?;
+    let offset = top["clock_offset_ms"].as_f64().unwrap();
+    assert!((-320.0..-280.0).contains(&offset), "{top}");
+    Ok(())
 }
 
 /// The same with the side camera dead: of the two cameras left, no majority says which clock is
 /// off, and the server's own clock decides (front's frames arrive a normal time after their
-/// stamps, top's 300 ms): top is named, front is not.
+/// stamps, top's 300 ms): top is named, front is not. The dead side host still answers the
+/// clock query, with no reading: counted.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_camera_whose_clock_is_off_is_named_beside_one_other() -> anyhow::Result<()> {
-    clock_off_beside(&["front"]).await
+    top_beside(&["front"], Top::ClockBehind).await?;
+    Ok(())
 }
 
-/// Runs `honest` cameras (edge agents) and a top camera stamping 300 ms early; checks that top
-/// and only top is named.
-async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
+/// A camera whose clock is right but whose frames arrive 300 ms after capture (a slow link):
+/// flagged the same way (its view is absent just the same), and the clock query tells the two
+/// apart: its host clock is within a few ms of the server's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_whose_frames_are_slow_to_arrive_is_told_from_one_whose_clock_is_off()
+-> anyhow::Result<()> {
+    let top = top_beside(&["front", "side"], Top::SlowLink).await?;
+    let offset = top["clock_offset_ms"].as_f64().unwrap();
+    assert!(offset.abs() < 20.0, "{top}");
+    Ok(())
+}
+
+/// What is wrong with the top camera of [`top_beside`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Top {
+    /// Its host clock (stamps and clock readings) runs 300 ms behind.
+    ClockBehind,
+    /// Its clock is right; each frame is sent 300 ms after its capture.
+    SlowLink,
+}
+
+/// Runs `honest` cameras (edge agents) and a top camera with `fault` (the test's own publisher
+/// and clock queryable, the sim's pictures at 10 Hz); checks that top and only top is named,
+/// with its capture delay, and returns top's status. Where side has no agent, a clock
+/// queryable under its name answers with no reading.
+async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::Value> {
     init_tracing();
     let router = TestRouter::start().await?;
     let data = tempfile::tempdir()?;
     let server = start_server(&router, data.path()).await?;
     let client = router.client().await?;
     let agents = agents(&router, honest)?;
-    // The top camera is this test: the sim's pictures at 10 Hz, stamped 300 ms early.
+    let behind_ns = if fault == Top::ClockBehind {
+        300_000_000
+    } else {
+        0
+    };
+    let clock = |name: &'static str, answer: fn(u64) -> String| {
+        let client = client.clone();
+        async move {
+            let queryable = client
+                .declare_queryable(format!("cams/{name}/clock"))
+                .await
+                .map_err(anyhow::Error::msg)?;
+            anyhow::Ok(tokio::spawn(async move {
+                while let Ok(q) = queryable.recv_async().await {
+                    let now = mvsa_fusion_server::server::unix_now_ns();
+                    let _ = q.reply(format!("cams/{name}/clock"), answer(now)).await;
+                }
+            }))
+        }
+    };
+    let mut clocks = vec![if fault == Top::ClockBehind {
+        clock("top", |now| (now - 300_000_000).to_string()).await?
+    } else {
+        clock("top", |now| now.to_string()).await?
+    }];
+    let side_dead = !honest.contains(&"side");
+    if side_dead {
+        clocks.push(clock("side", |_| "not a clock".to_owned()).await?);
+    }
     let top = {
         let client = client.clone();
         tokio::spawn(async move {
@@ -434,7 +490,7 @@ async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
             let mut rendered = world.new_frame();
             let encoder = mvsa_edge_agent::encode::Encoder::default();
             for seq in 0u64.. {
-                let stamp = mvsa_fusion_server::server::unix_now_ns() - 300_000_000;
+                let stamp = mvsa_fusion_server::server::unix_now_ns() - behind_ns;
                 let world_ns = stamp.saturating_sub(epoch_ns()) as i64;
                 world.render(index, world_ns, &mut rendered).unwrap();
                 let meta = mvsa_edge_agent::encode::FrameMeta {
@@ -445,7 +501,14 @@ async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
                     intrinsics: None,
                 };
                 let bytes = encode_frame(&encoder.encode(&rendered, meta).unwrap()).unwrap();
-                if client.put("cams/top/rgbd", bytes).await.is_err() {
+                let client = client.clone();
+                let send = async move { client.put("cams/top/rgbd", bytes).await.is_ok() };
+                if fault == Top::SlowLink {
+                    tokio::spawn(async move {
+                        tokio::time::sleep(Duration::from_millis(300)).await;
+                        send.await
+                    });
+                } else if !send.await {
                     return;
                 }
                 tokio::time::sleep(Duration::from_millis(100)).await;
@@ -457,10 +520,22 @@ async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
             .as_array()
             .and_then(|c| c.iter().find(|c| c["camera"] == name).cloned())
     };
-    let status = eventually_async(Duration::from_secs(30), "top flagged", || async {
-        let status = get_json(&client, "mvsa/status").await.ok()?;
-        (camera(&status, "top")?["clock_suspect"] == true).then_some(status)
-    })
+    // Flagged, and every camera with a clock queryable measured (the first query goes out a
+    // second after the server starts).
+    let status = eventually_async(
+        Duration::from_secs(30),
+        "top flagged and measured",
+        || async {
+            let status = get_json(&client, "mvsa/status").await.ok()?;
+            let measured = honest
+                .iter()
+                .chain(&["top"])
+                .all(|&c| camera(&status, c).is_some_and(|c| c["clock_offset_ms"].is_f64()));
+            let flagged = camera(&status, "top")?["clock_suspect"] == true;
+            let counted = !side_dead || status["rejected"]["clock_reading"].as_u64() >= Some(1);
+            (flagged && measured && counted).then_some(status)
+        },
+    )
     .await?;
     let (body, _) = get(&client, "mvsa/metrics")
         .await?
@@ -468,6 +543,9 @@ async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
     let metrics = String::from_utf8(body)?;
     let steps = all_steps(&client).await?;
     top.abort();
+    for c in clocks {
+        c.abort();
+    }
     for a in agents {
         a.stop().await?;
     }
@@ -479,6 +557,15 @@ async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
         let cam = camera(&status, name).unwrap();
         assert_eq!(cam["clock_suspect"], false, "{cam}");
         assert!(cam["capture_delay_ms"].as_f64().unwrap() < 150.0, "{cam}");
+        // The edge agents answer the clock query: the same host clock as the server's.
+        assert!(
+            cam["clock_offset_ms"].as_f64().unwrap().abs() < 20.0,
+            "{cam}"
+        );
+        assert!(
+            cam["clock_round_trip_ms"].as_f64().unwrap() < 500.0,
+            "{cam}"
+        );
     }
     assert!(
         metrics.contains("mvsa_camera_clock_suspect{camera=\"top\"} 1\n"),
@@ -486,6 +573,10 @@ async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
     );
     assert!(
         metrics.contains("mvsa_camera_clock_suspect{camera=\"front\"} 0\n"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("mvsa_camera_clock_offset_seconds{camera=\"top\"} "),
         "{metrics}"
     );
     // What it explains: the top frames arrive (some refused as late, the rest unmatched), yet
@@ -504,5 +595,5 @@ async fn clock_off_beside(honest: &[&str]) -> anyhow::Result<()> {
         "{with_top} of {} steps had top",
         steps.len()
     );
-    Ok(())
+    Ok(top)
 }

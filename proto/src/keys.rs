@@ -4,6 +4,7 @@
 //! |----------------------------------|-------------|---------------------------------|
 //! | `<cams>/<camera>/rgbd`           | put         | [`crate::Frame`] (wire format)  |
 //! | `<cams>/<camera>/alive`          | liveliness  | none: the token is the signal   |
+//! | `<cams>/<camera>/clock`          | queryable   | the host clock, [`crate::clock`] |
 //! | `mvsa/trajectory`                | queryable   | JSON trajectory (all experts)   |
 //! | `mvsa/trajectory/<expert>`       | queryable   | JSON trajectory of one expert   |
 //! | `mvsa/state_action/<expert>`     | put         | JSON [`crate::Step`], live      |
@@ -26,6 +27,7 @@ pub const METRICS: &str = "mvsa/metrics";
 
 const FRAME_LEAF: &str = "rgbd";
 const ALIVE_LEAF: &str = "alive";
+const CLOCK_LEAF: &str = "clock";
 
 /// Why a key expression is not one of ours.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -99,6 +101,16 @@ impl CamPrefix {
         format!("{}/{camera}/{ALIVE_LEAF}", self.0)
     }
 
+    /// `<prefix>/<camera>/clock`: the camera host's clock, queried.
+    pub fn clock(&self, camera: &CameraId) -> String {
+        format!("{}/{camera}/{CLOCK_LEAF}", self.0)
+    }
+
+    /// `<prefix>/*/clock`: every camera host's clock.
+    pub fn all_clocks(&self) -> String {
+        format!("{}/*/{CLOCK_LEAF}", self.0)
+    }
+
     /// `<prefix>/**`: everything the fusion server subscribes to.
     pub fn all(&self) -> String {
         format!("{}/**", self.0)
@@ -117,6 +129,11 @@ impl CamPrefix {
     /// The camera of a liveliness key `<prefix>/<camera>/alive`.
     pub fn parse_liveliness(&self, key: &str) -> Result<CameraId, KeyError> {
         self.parse_leaf(key, ALIVE_LEAF)
+    }
+
+    /// The camera of a clock key `<prefix>/<camera>/clock`.
+    pub fn parse_clock(&self, key: &str) -> Result<CameraId, KeyError> {
+        self.parse_leaf(key, CLOCK_LEAF)
     }
 
     fn parse_leaf(&self, key: &str, leaf: &str) -> Result<CameraId, KeyError> {
@@ -180,6 +197,11 @@ mod tests {
         assert_eq!(p.all(), "cams/**");
         assert_eq!(p.parse_frame("cams/front/rgbd"), Ok(cam("front")));
         assert_eq!(p.parse_liveliness("cams/side/alive"), Ok(cam("side")));
+        assert_eq!(p.clock(&cam("top")), "cams/top/clock");
+        assert_eq!(p.all_clocks(), "cams/*/clock");
+        assert_eq!(p.parse_clock("cams/top/clock"), Ok(cam("top")));
+        assert!(p.parse_clock("cams/top/alive").is_err());
+        assert!(p.parse_clock("cams/top/clock/x").is_err());
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! This crate has no async runtime, Zenoh or ONNX Runtime dependency (CI checks it): every
 //! process links it, and a robot's planner can use it to read what the fusion server serves.
 
+pub mod clock;
 mod frame;
 mod ids;
 pub mod image_header;
