@@ -48,7 +48,10 @@ async fn main() -> ExitCode {
                 if s.clock_suspects.is_empty() {
                     String::new()
                 } else {
-                    format!("; clock off (ms) {:?}", s.clock_suspects)
+                    format!(
+                        "; clock off (ms) {:?}, host clocks as queried (ms) {:?}",
+                        s.clock_suspects, s.clock_offsets_ms
+                    )
                 }
             );
         }),

@@ -13,7 +13,11 @@ use mvsa_domain::dataset::{
     CameraMeta, CameraStep, DatasetWriter, RgbFormat, StepRecord, unlabelled_experts,
 };
 use mvsa_edge_agent::encode::decode_pixels;
-use mvsa_fusion_server::sync::{ClockChange, ClockWatch, Pacer, SyncConfig, Synchronizer};
+use mvsa_fusion_server::server::{CLOCK_PROBE_EVERY, query_clocks};
+use mvsa_fusion_server::sync::{
+    ClockChange, ClockReading, ClockWatch, Pacer, SyncConfig, Synchronizer,
+};
+use mvsa_proto::clock::decode_clock_reading;
 use mvsa_proto::keys::CamPrefix;
 use mvsa_proto::{DecodeLimits, Frame, decode_frame};
 use mvsa_transport::ZenohArgs;
@@ -58,6 +62,9 @@ pub struct RecordSummary {
     /// host clock is off, so they are absent from most steps; see [`ClockWatch`]), with the
     /// offset in ms when first judged off.
     pub clock_suspects: BTreeMap<String, f64>,
+    /// Each camera host's clock minus this host's (ms), as queried (`<cams>/<camera>/clock`),
+    /// for the hosts that answer.
+    pub clock_offsets_ms: BTreeMap<String, f64>,
 }
 
 /// Records until `stop` resolves or `--seconds` pass.
@@ -153,6 +160,31 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     let mut sync = Synchronizer::new(cameras.len(), SyncConfig::for_rate(spec.frame_rate_hz));
     let mut pacers = vec![Pacer::default(); cameras.len()];
     let mut clocks = ClockWatch::new(cameras.len(), sync.config().tolerance_ns);
+    // The camera hosts' clocks, queried as the fusion server does: the clock warning then says
+    // whether a camera's clock is off or its frames are slow to arrive.
+    // (A reading the loop has no room for is one of many, dropped.)
+    let (readings_tx, mut readings) = tokio::sync::mpsc::channel(64);
+    let probe = {
+        let (prefix, cameras) = (prefix.clone(), cameras.clone());
+        tokio::spawn(query_clocks(
+            session.clone(),
+            prefix.all_clocks(),
+            CLOCK_PROBE_EVERY,
+            move |key, payload, sent_ns, received_ns| {
+                let reading = prefix
+                    .parse_clock(key)
+                    .ok()
+                    .and_then(|c| cameras.iter().position(|name| name == c.as_str()))
+                    .ok_or("unknown_camera")
+                    .and_then(|view| {
+                        let camera_ns =
+                            decode_clock_reading(payload).map_err(|_| "clock_reading")?;
+                        Ok((view, ClockReading::new(sent_ns, received_ns, camera_ns)))
+                    });
+                let _ = readings_tx.try_send(reading);
+            },
+        ))
+    };
     let now_ns = mvsa_edge_agent::unix_now_ns;
     for (view, frame) in std::mem::take(&mut first) {
         let (t, seq) = (frame.capture_ns, frame.seq);
@@ -173,6 +205,10 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     'record: loop {
         tokio::select! {
             () = &mut stop => break,
+            Some(reading) = readings.recv() => match reading {
+                Ok((view, reading)) => clocks.probed(view, reading),
+                Err(cause) => reject(&mut summary, cause),
+            },
             () = async { match until { Some(u) => tokio::time::sleep_until(u).await, None => std::future::pending().await } } => break,
             sample = sub.recv_async() => {
                 let sample = match sample {
@@ -246,6 +282,10 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
         }
     }
     summary.steps = step;
+    probe.abort();
+    summary.clock_offsets_ms = (0..cameras.len())
+        .filter_map(|view| Some((cameras[view].clone(), clocks.reading(view)?.offset_ms)))
+        .collect();
     let finished = episode.finish().and_then(|()| writer.finish());
     drop(sub);
     let closed = session.close().await.map_err(|e| anyhow!("zenoh: {e}"));

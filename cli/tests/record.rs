@@ -157,6 +157,17 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
     let client = router.client().await?;
+    // Its host clock, queried, reads 300 ms behind too.
+    let clock = client
+        .declare_queryable("cams/top/clock")
+        .await
+        .map_err(anyhow::Error::msg)?;
+    let clock = tokio::spawn(async move {
+        while let Ok(q) = clock.recv_async().await {
+            let reading = (mvsa_edge_agent::unix_now_ns() - 300_000_000).to_string();
+            let _ = q.reply("cams/top/clock", reading).await;
+        }
+    });
     // The top camera is this test: grey 160x96 frames at 10 Hz, stamped 300 ms early.
     let top = tokio::spawn(async move {
         for seq in 0u64..60 {
@@ -170,7 +181,21 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
         client
     });
     let summary = record_agents(&router, &out, &["front", "side"], 10.0, 45, 4.0).await?;
+    clock.abort();
     mvsa_tests::close_session(top.await?).await?;
+    // The clock query: top's host clock 300 ms behind, the edge agents' on this host's.
+    let host = &summary.clock_offsets_ms;
+    assert!(
+        host.get("top")
+            .is_some_and(|ms| (-320.0..-280.0).contains(ms)),
+        "{summary:?}"
+    );
+    for camera in ["front", "side"] {
+        assert!(
+            host.get(camera).is_some_and(|ms| ms.abs() < 20.0),
+            "{summary:?}"
+        );
+    }
     let off = summary.clock_suspects.get("top").copied();
     assert!(
         off.is_some_and(|ms| (250.0..400.0).contains(&ms)),

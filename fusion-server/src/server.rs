@@ -694,10 +694,32 @@ fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
 /// tell a clock that is off from frames slow to arrive. A host that does not answer (an older
 /// edge agent, a camera publishing on its own) is simply not measured.
 async fn probe_clocks(session: zenoh::Session, s: Arc<Shared>, every: Duration) {
+    let key = s.prefix.all_clocks();
+    query_clocks(
+        session,
+        key,
+        every,
+        move |key, payload, sent_ns, received_ns| {
+            on_clock_reading(&s, key, payload, sent_ns, received_ns);
+        },
+    )
+    .await;
+}
+
+/// Queries `key` (a camera prefix's `all_clocks`) a second from now and then every `every`,
+/// forever, handing each reply to `on_reply` with this host's clock when the query went out and
+/// when the reply came back (`key`, payload, sent, received). A failed query is logged, once
+/// until one succeeds. Used by the fusion server and `mvsa record`.
+pub async fn query_clocks(
+    session: zenoh::Session,
+    key: String,
+    every: Duration,
+    mut on_reply: impl FnMut(&str, &[u8], u64, u64) + Send,
+) {
     let first = tokio::time::Instant::now() + Duration::from_secs(1);
     let mut tick = tokio::time::interval_at(first, every);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let key = s.prefix.all_clocks();
+    let mut failing = false;
     loop {
         tick.tick().await;
         let sent_ns = unix_now_ns();
@@ -709,23 +731,19 @@ async fn probe_clocks(session: zenoh::Session, s: Arc<Shared>, every: Duration) 
         {
             Ok(replies) => replies,
             Err(e) => {
-                if let Some(suppressed) = s.log.check("clock_query") {
-                    tracing::warn!(suppressed, "querying the camera hosts' clocks failed: {e}");
+                if !failing {
+                    tracing::warn!("querying the camera hosts' clocks ({key}) failed: {e}");
                 }
+                failing = true;
                 continue;
             }
         };
+        failing = false;
         while let Ok(reply) = replies.recv_async().await {
             let received_ns = unix_now_ns();
             if let Ok(sample) = reply.result() {
                 let payload = sample.payload().to_bytes();
-                on_clock_reading(
-                    &s,
-                    sample.key_expr().as_str(),
-                    &payload,
-                    sent_ns,
-                    received_ns,
-                );
+                on_reply(sample.key_expr().as_str(), &payload, sent_ns, received_ns);
             }
         }
     }
