@@ -457,6 +457,33 @@ impl Harness {
         for cam in status["cameras"].as_array().into_iter().flatten() {
             log(&format!("  camera {cam}"));
         }
+        // The fusion server queries every camera host's clock through the router (every 5 s):
+        // each container answers, with the one kernel clock they all share, and none is
+        // flagged.
+        let (offsets, t) = wait_for("every camera host's clock queried", 20.0, POLL, || {
+            let Some(st) = self.s.status()? else {
+                return Ok(None);
+            };
+            let offsets: Option<Vec<(String, f64, f64)>> = CAMERAS
+                .iter()
+                .map(|(camera, _)| {
+                    let cam = camera_state(&st, camera)?;
+                    let offset = cam["clock_offset_ms"].as_f64()?;
+                    let trip = cam["clock_round_trip_ms"].as_f64()?;
+                    (cam["clock_suspect"] == false).then(|| ((*camera).to_owned(), offset, trip))
+                })
+                .collect();
+            Ok(offsets)
+        })?;
+        for (camera, offset, trip) in &offsets {
+            if offset.abs() > 20.0 {
+                bail!("{camera}: host clock {offset} ms off the fusion server's, one kernel clock");
+            }
+            log(&format!(
+                "  {camera}: host clock {offset:+.1} ms from the server's (round trip {trip:.1} ms), \
+                 queried after {t:.1} s"
+            ));
+        }
         let steps = self.s.steps(0)?.unwrap_or_default();
         if let Some(last) = steps.values().max_by_key(|st| st["seq"].as_u64()) {
             log(&format!(
