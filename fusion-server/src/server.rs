@@ -726,6 +726,9 @@ pub async fn query_clocks(
         let replies = match session
             .get(key.as_str())
             .target(zenoh::query::QueryTarget::All)
+            // Each reply as it comes: consolidated, the replies are held until the slowest
+            // host's is in, and every reading seems that much later.
+            .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(every.min(Duration::from_secs(2)))
             .await
         {
@@ -761,7 +764,10 @@ fn on_clock_reading(s: &Shared, key: &str, payload: &[u8], sent_ns: u64, receive
     let index = match s.prefix.parse_clock(key) {
         Ok(camera) => match camera_index(s, &camera) {
             Ok(index) => index,
-            Err(r) => return refuse("(unknown)", r.cause(), r.to_string()),
+            Err(r) => {
+                let why = format!("{:?} is no camera of this model's views", camera.as_str());
+                return refuse("(unknown)", r.cause(), why);
+            }
         },
         Err(e) => return refuse("-", "bad_key", e.to_string()),
     };

@@ -458,7 +458,8 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
     } else {
         0
     };
-    let clock = |name: &'static str, answer: fn(u64) -> String| {
+    // A clock queryable answering `answer(now)` after `after_ms`.
+    let clock = |name: &'static str, after_ms: u64, answer: fn(u64) -> String| {
         let client = client.clone();
         async move {
             let queryable = client
@@ -467,6 +468,7 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
                 .map_err(anyhow::Error::msg)?;
             anyhow::Ok(tokio::spawn(async move {
                 while let Ok(q) = queryable.recv_async().await {
+                    tokio::time::sleep(Duration::from_millis(after_ms)).await;
                     let now = mvsa_fusion_server::server::unix_now_ns();
                     let _ = q.reply(format!("cams/{name}/clock"), answer(now)).await;
                 }
@@ -474,13 +476,14 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
         }
     };
     let mut clocks = vec![if fault == Top::ClockBehind {
-        clock("top", |now| (now - 300_000_000).to_string()).await?
+        clock("top", 0, |now| (now - 300_000_000).to_string()).await?
     } else {
-        clock("top", |now| now.to_string()).await?
+        clock("top", 0, |now| now.to_string()).await?
     }];
     let side_dead = !honest.contains(&"side");
     if side_dead {
-        clocks.push(clock("side", |_| "not a clock".to_owned()).await?);
+        // Slow to answer, too: the other hosts' readings must not wait for it.
+        clocks.push(clock("side", 800, |_| "not a clock".to_owned()).await?);
     }
     let top = {
         let client = client.clone();
@@ -563,7 +566,7 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
             "{cam}"
         );
         assert!(
-            cam["clock_round_trip_ms"].as_f64().unwrap() < 500.0,
+            cam["clock_round_trip_ms"].as_f64().unwrap() < 400.0,
             "{cam}"
         );
     }
