@@ -50,6 +50,10 @@ pub struct Args {
     /// least 1).
     #[arg(long, default_value_t = 5000)]
     pub max_clock_skew_ms: u64,
+    /// Query every camera host's clock (`<cams>/*/clock`) every N seconds, to tell a clock that
+    /// is off from frames slow to arrive (0 = never).
+    #[arg(long, default_value_t = 5)]
+    pub clock_query_s: u64,
     /// fdatasync the store at most every N ms instead of after every step (0 = every step).
     #[arg(long, default_value_t = 0)]
     pub fsync_interval_ms: u64,
@@ -191,6 +195,15 @@ impl Args {
             ));
         }
         config.max_clock_skew_ns = self.max_clock_skew_ms.saturating_mul(1_000_000);
+        config.clock_probe_every = match self.clock_query_s {
+            0 => None,
+            n if n > 86_400 => {
+                return Err(anyhow!(
+                    "--clock-query-s must be at most a day (86400), not {n} (0 turns it off)"
+                ));
+            }
+            n => Some(Duration::from_secs(n)),
+        };
         config.durability = match self.fsync_interval_ms {
             0 => Durability::EveryStep,
             n => Durability::Interval(Duration::from_millis(n)),
@@ -312,6 +325,18 @@ mod tests {
                 .max_clock_skew_ns,
             1_000_000
         );
+        assert_eq!(
+            parse(&[]).unwrap().clock_probe_every,
+            Some(crate::server::CLOCK_PROBE_EVERY)
+        );
+        assert_eq!(
+            parse(&["--clock-query-s", "0"]).unwrap().clock_probe_every,
+            None
+        );
+        assert_eq!(
+            parse(&["--clock-query-s", "60"]).unwrap().clock_probe_every,
+            Some(Duration::from_secs(60))
+        );
         for (bad, says) in [
             (
                 &["--tolerance-ms", "1000"][..],
@@ -330,6 +355,7 @@ mod tests {
                 &["--max-clock-skew-ms", "0"],
                 "every frame would be refused",
             ),
+            (&["--clock-query-s", "100000"], "at most a day"),
             (&["--intra-threads", "0"], "cores, got 0"),
             (&["--intra-threads", "100000"], "cores, got 100000"),
             (
