@@ -421,6 +421,9 @@ pub fn unix_now_ns() -> u64 {
         .map_or(0, |d| d.as_nanos() as u64)
 }
 
+/// How long a stopping agent leaves its last frames to arrive before withdrawing its token.
+const LAST_FRAMES_GRACE: Duration = Duration::from_millis(100);
+
 struct Job {
     frame: RgbdFrame,
     seq: u64,
@@ -634,7 +637,11 @@ pub async fn run(
     if let Some(logger) = logger {
         logger.abort();
     }
-    // Withdraw the liveliness token first, so the fusion server hears of the departure at once.
+    // Withdraw the liveliness token first, so the fusion server hears of the departure at once,
+    // but only once the last frames have had time to arrive: the withdrawal goes at zenoh's
+    // control priority, ahead of frames still queued, and a frame arriving after it missed its
+    // set (the server went on without this camera) and is refused as late.
+    tokio::time::sleep(LAST_FRAMES_GRACE).await;
     let _ = token.undeclare().await;
     clock_task.abort();
     let _ = session.close().await;

@@ -968,11 +968,16 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                 st[index].last_capture_ns = Some(capture_ns);
                 st[index].last_seq = Some(seq);
                 // Frames make a camera without a token alive (its token may arrive after its
-                // first frames); once its token is withdrawn only a new token does.
-                if !st[index].token_gone {
+                // first frames); once its token is withdrawn only a new token does: the
+                // synchronizer takes the straggler but does not wait for the camera's next.
+                let gone = st[index].token_gone;
+                if !gone {
                     st[index].alive = true;
                 }
                 drop(st);
+                if gone {
+                    lock(&s.sync).set_alive(index, false);
+                }
                 s.sync_ready.notify_one();
             }
             Err(PushError::Late { .. }) => s.reject(

@@ -17,7 +17,8 @@
 //!   waited `max_wait`, then a set is emitted with that camera absent.
 //! - a set consumes its frames and every older frame of the same camera (counted unmatched),
 //!   so each frame is used at most once and sets come out in time order; a frame arriving older
-//!   than what has been emitted is counted late and dropped.
+//!   than what has been emitted is counted late and dropped, and so is a frame of a camera
+//!   marked gone that is not newer than the last set (its set went out without it).
 //!
 //! Time is given by the caller (`now_ns`, the server's clock), so the policy is deterministic
 //! and tested without sleeping.
@@ -705,8 +706,12 @@ impl<T> Synchronizer<T> {
                 previous_ns,
             });
         }
+        // A camera marked gone whose frame is not after the last set: a straggler sent before it
+        // went, whose set went out without it (made alone, it would be a second step of that
+        // instant, and it would bring the camera back to be waited for).
         if let Some(last_ns) = last_set
-            && capture_ns.saturating_add(tolerance) < last_ns
+            && (capture_ns.saturating_add(tolerance) < last_ns
+                || (!stream.alive && capture_ns <= last_ns))
         {
             self.counters.late += 1;
             return Err(PushError::Late {
@@ -1040,6 +1045,32 @@ mod tests {
         s.push_next(1, 300 * MS, 300 * MS, "b").unwrap();
         let set = s.poll(301 * MS).unwrap();
         assert_eq!(times(&set), vec![Some(201), Some(200)]);
+    }
+
+    /// A camera host that stops withdraws its token, and its last frame may reach the
+    /// synchronizer after that: its set has gone out without it. It is refused as late, not
+    /// made a second step of that instant alone, and the camera is not waited for again (every
+    /// later set waited out `max_wait` for it). One newer than the last set is taken.
+    #[test]
+    fn a_gone_cameras_straggler_is_late_and_does_not_bring_it_back() {
+        let mut s = sync(2);
+        s.push_next(0, 100 * MS, 100 * MS, "a").unwrap();
+        s.push_next(1, 100 * MS, 100 * MS, "b").unwrap();
+        assert!(!s.poll(100 * MS).unwrap().partial);
+        // Camera 1 goes; camera 0's frame of 200 ms goes out alone.
+        s.set_alive(1, false);
+        s.push_next(0, 200 * MS, 200 * MS, "a").unwrap();
+        assert_eq!(times(&s.poll(200 * MS).unwrap()), vec![Some(200), None]);
+        // Camera 1's frame of 200 ms, sent before it went, arrives now.
+        assert!(matches!(
+            s.push_next(1, 200 * MS, 205 * MS, "b"),
+            Err(PushError::Late { .. })
+        ));
+        assert_eq!(s.counters().late, 1);
+        assert!(s.poll(205 * MS).is_none(), "no set of the straggler alone");
+        // Camera 0 goes on; its sets go out at once, not after max_wait.
+        s.push_next(0, 300 * MS, 300 * MS, "a").unwrap();
+        assert_eq!(times(&s.poll(300 * MS).unwrap()), vec![Some(300), None]);
     }
 
     #[test]
