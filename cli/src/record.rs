@@ -206,7 +206,11 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
         tokio::select! {
             () = &mut stop => break,
             Some(reading) = readings.recv() => match reading {
-                Ok((view, reading)) => clocks.probed(view, reading),
+                Ok((view, reading)) => {
+                    if let Some(offset_ms) = clocks.probed(view, reading) {
+                        tracing::warn!("{}", clocks.own_clock_warning(offset_ms));
+                    }
+                }
                 Err(cause) => reject(&mut summary, cause),
             },
             () = async { match until { Some(u) => tokio::time::sleep_until(u).await, None => std::future::pending().await } } => break,

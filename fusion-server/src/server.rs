@@ -773,7 +773,11 @@ fn on_clock_reading(s: &Shared, key: &str, payload: &[u8], sent_ns: u64, receive
     };
     match mvsa_proto::clock::decode_clock_reading(payload) {
         Ok(camera_ns) => {
-            lock(&s.clocks).probed(index, ClockReading::new(sent_ns, received_ns, camera_ns))
+            let mut clocks = lock(&s.clocks);
+            let reading = ClockReading::new(sent_ns, received_ns, camera_ns);
+            if let Some(offset_ms) = clocks.probed(index, reading) {
+                tracing::warn!("{}", clocks.own_clock_warning(offset_ms));
+            }
         }
         Err(e) => refuse(s.cameras[index].as_str(), "clock_reading", e.to_string()),
     }
@@ -1284,6 +1288,9 @@ struct Status {
     sync: SyncStatus,
     rejected: BTreeMap<String, u64>,
     model: ModelStatus,
+    /// Every camera host's clock, queried, reads more than the sync tolerance off this host's,
+    /// all on one side: this host's clock is off (step times are the cameras').
+    clock_off_from_cameras: bool,
 }
 
 fn status(s: &Shared) -> Status {
@@ -1370,6 +1377,7 @@ fn status(s: &Shared) -> Status {
             seq_gaps: snap.sync.seq_gaps,
         },
         rejected,
+        clock_off_from_cameras: clocks.own_clock_off(),
         model: ModelStatus {
             id: s.model_id.clone(),
             variant: s.model_variant.clone(),

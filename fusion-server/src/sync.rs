@@ -257,6 +257,8 @@ pub struct ClockWatch {
     suspect: Vec<bool>,
     /// The cameras' host clocks as queried, where they answer (see [`ClockReading`]).
     probes: Vec<ClockProbe>,
+    /// Every host's clock was read off this one's (see [`ClockWatch::probed`]).
+    own_clock_off: bool,
     tolerance_ms: f64,
 }
 
@@ -266,6 +268,7 @@ impl ClockWatch {
             delays: vec![CaptureDelay::default(); cameras],
             suspect: vec![false; cameras],
             probes: vec![ClockProbe::default(); cameras],
+            own_clock_off: false,
             tolerance_ms: tolerance_ns as f64 * 1e-6,
         }
     }
@@ -310,11 +313,53 @@ impl ClockWatch {
         self.suspect.get(camera).copied().unwrap_or(false)
     }
 
-    /// Takes a reading of `camera`'s host clock.
-    pub fn probed(&mut self, camera: usize, reading: ClockReading) {
-        if let Some(probe) = self.probes.get_mut(camera) {
-            probe.add(reading);
+    /// Takes a reading of `camera`'s host clock. Returns the offset (ms, the hosts' clock minus
+    /// this one's) when every camera host has now been read more than the tolerance off this
+    /// host's clock, all on one side (this host's clock is the one off; once until it is back
+    /// within half the tolerance), and `None` otherwise.
+    pub fn probed(&mut self, camera: usize, reading: ClockReading) -> Option<f64> {
+        self.probes.get_mut(camera)?.add(reading);
+        let offsets: Option<Vec<f64>> = (0..self.probes.len())
+            .map(|c| self.reading(c).map(|r| r.offset_ms))
+            .collect();
+        let offsets = offsets?;
+        let (low, high) = offsets
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &o| {
+                (l.min(o), h.max(o))
+            });
+        let nearest = if low > 0.0 { low } else { high.min(0.0) };
+        if nearest.abs() > self.tolerance_ms && !self.own_clock_off {
+            self.own_clock_off = true;
+            return Some(offsets.iter().sum::<f64>() / offsets.len() as f64);
         }
+        if nearest.abs() < self.tolerance_ms / 2.0 {
+            self.own_clock_off = false;
+        }
+        None
+    }
+
+    /// Every camera host's clock is more than the tolerance off this host's (see
+    /// [`ClockWatch::probed`]).
+    pub fn own_clock_off(&self) -> bool {
+        self.own_clock_off
+    }
+
+    /// What to tell the operator when every camera host's clock reads `offset_ms` (on average)
+    /// off this host's.
+    pub fn own_clock_warning(&self, offset_ms: f64) -> String {
+        format!(
+            "every camera host's clock, queried, reads about {:.0} ms {} this host's: this \
+             host's clock is off (the cameras agree with each other, so sets still form, but \
+             step times are the cameras' clock, and `since`/`until` in queries and the clock \
+             skew limit are judged on theirs); synchronize this host's clock (chrony, PTP)",
+            offset_ms.abs(),
+            if offset_ms > 0.0 {
+                "ahead of"
+            } else {
+                "behind"
+            },
+        )
     }
 
     /// The camera's host clock as queried (the best of its last readings).
@@ -1279,6 +1324,32 @@ mod tests {
             link.contains("slow to arrive") && !link.contains("chrony"),
             "{link}"
         );
+    }
+
+    #[test]
+    fn every_host_clock_off_this_ones_says_this_clock_is_off() {
+        let at = |offset_ms: i64| {
+            let mid = 1_000 * MS as i64;
+            ClockReading::new(999 * MS, 1_001 * MS, (mid + offset_ms * MS as i64) as u64)
+        };
+        let mut watch = ClockWatch::new(2, 75 * MS);
+        // One host read 300 ms behind: the other not read yet, nothing said.
+        assert_eq!(watch.probed(0, at(-300)), None);
+        // Both: this host's clock is the one off, said once.
+        assert_eq!(watch.probed(1, at(-310)), Some(-305.0));
+        assert!(watch.own_clock_off());
+        assert_eq!(watch.probed(1, at(-310)), None);
+        let text = watch.own_clock_warning(-305.0);
+        assert!(text.contains("about 305 ms behind this host's"), "{text}");
+        // Hosts on either side of this clock: not this clock (the hosts disagree).
+        let mut split = ClockWatch::new(2, 75 * MS);
+        split.probed(0, at(-300));
+        assert_eq!(split.probed(1, at(300)), None);
+        assert!(!split.own_clock_off());
+        // One host close to this clock: not off either.
+        let mut near = ClockWatch::new(2, 75 * MS);
+        near.probed(0, at(-300));
+        assert_eq!(near.probed(1, at(-20)), None);
     }
 
     /// The capture times (ms) a pacer keeps of frames at `times_ns` (seq = index).
