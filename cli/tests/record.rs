@@ -158,16 +158,8 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
     let out = dir.path().join("recording");
     let client = router.client().await?;
     // Its host clock, queried, reads 300 ms behind too.
-    let clock = client
-        .declare_queryable("cams/top/clock")
-        .await
-        .map_err(anyhow::Error::msg)?;
-    let clock = tokio::spawn(async move {
-        while let Ok(q) = clock.recv_async().await {
-            let reading = (mvsa_edge_agent::unix_now_ns() - 300_000_000).to_string();
-            let _ = q.reply("cams/top/clock", reading).await;
-        }
-    });
+    let behind = |now: u64| (now - 300_000_000).to_string();
+    let clock = mvsa_tests::serve_clock(&client, "top", Duration::ZERO, behind).await?;
     // The top camera is this test: grey 160x96 frames at 10 Hz, stamped 300 ms early.
     let top = tokio::spawn(async move {
         for seq in 0u64..60 {

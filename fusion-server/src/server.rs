@@ -1330,7 +1330,8 @@ fn status(s: &Shared) -> Status {
             .cameras
             .iter()
             .enumerate()
-            .map(|(i, c)| CameraStatus {
+            .map(|(i, c)| (i, c, clocks.reading(i)))
+            .map(|(i, c, reading)| CameraStatus {
                 camera: c.as_str().to_owned(),
                 view: s.views[i].clone(),
                 alive: states[i].alive,
@@ -1347,12 +1348,8 @@ fn status(s: &Shared) -> Status {
                 frames_thinned: s.metrics.thinned[i].load(Ordering::Relaxed),
                 capture_delay_ms: clocks.delay_ms(i).map(|ms| (ms * 10.0).round() / 10.0),
                 clock_suspect: clocks.suspect(i),
-                clock_offset_ms: clocks
-                    .reading(i)
-                    .map(|r| (r.offset_ms * 10.0).round() / 10.0),
-                clock_round_trip_ms: clocks
-                    .reading(i)
-                    .map(|r| (r.round_trip_ms * 10.0).round() / 10.0),
+                clock_offset_ms: reading.map(|r| (r.offset_ms * 10.0).round() / 10.0),
+                clock_round_trip_ms: reading.map(|r| (r.round_trip_ms * 10.0).round() / 10.0),
                 frames_received: s.metrics.received[i].load(Ordering::Relaxed),
                 frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
                 frames_unfit: s.metrics.unfit_of(c.as_str()),

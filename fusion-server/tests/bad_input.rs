@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use mvsa_fusion_server::Server;
 use mvsa_proto::{CameraId, TrajectoryPage, encode_frame};
-use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing};
+use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing, serve_clock};
 use support::*;
 
 fn frame(camera: &str, w: u32, h: u32, capture_ns: u64) -> Vec<u8> {
@@ -458,32 +458,17 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
     } else {
         0
     };
-    // A clock queryable answering `answer(now)` after `after_ms`.
-    let clock = |name: &'static str, after_ms: u64, answer: fn(u64) -> String| {
-        let client = client.clone();
-        async move {
-            let queryable = client
-                .declare_queryable(format!("cams/{name}/clock"))
-                .await
-                .map_err(anyhow::Error::msg)?;
-            anyhow::Ok(tokio::spawn(async move {
-                while let Ok(q) = queryable.recv_async().await {
-                    tokio::time::sleep(Duration::from_millis(after_ms)).await;
-                    let now = mvsa_fusion_server::server::unix_now_ns();
-                    let _ = q.reply(format!("cams/{name}/clock"), answer(now)).await;
-                }
-            }))
-        }
-    };
-    let mut clocks = vec![if fault == Top::ClockBehind {
-        clock("top", 0, |now| (now - 300_000_000).to_string()).await?
+    let answer: fn(u64) -> String = if fault == Top::ClockBehind {
+        |now| (now - 300_000_000).to_string()
     } else {
-        clock("top", 0, |now| now.to_string()).await?
-    }];
+        |now| now.to_string()
+    };
+    let mut clocks = vec![serve_clock(&client, "top", Duration::ZERO, answer).await?];
     let side_dead = !honest.contains(&"side");
     if side_dead {
         // Slow to answer, too: the other hosts' readings must not wait for it.
-        clocks.push(clock("side", 800, |_| "not a clock".to_owned()).await?);
+        let slow = Duration::from_millis(800);
+        clocks.push(serve_clock(&client, "side", slow, |_| "not a clock".to_owned()).await?);
     }
     let top = {
         let client = client.clone();

@@ -322,6 +322,31 @@ pub async fn wait_for_subscriber(router: &TestRouter, key: &str) -> Result<()> {
 }
 
 /// Closes a session under the step timeout.
+/// A camera host's clock queryable (`cams/<camera>/clock`) on `session`, as the edge agent
+/// declares it, answering `answer(now)` (this host's clock, ns) after `after`; abort the
+/// handle to withdraw it. For tests of a host whose clock is off or that answers badly.
+pub async fn serve_clock(
+    session: &Session,
+    camera: &'static str,
+    after: Duration,
+    answer: fn(u64) -> String,
+) -> Result<tokio::task::JoinHandle<()>> {
+    let key = format!("cams/{camera}/clock");
+    let queryable = session
+        .declare_queryable(key.as_str())
+        .await
+        .map_err(|e| anyhow!("zenoh: {e}"))?;
+    Ok(tokio::spawn(async move {
+        while let Ok(q) = queryable.recv_async().await {
+            tokio::time::sleep(after).await;
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos() as u64);
+            let _ = q.reply(key.as_str(), answer(now)).await;
+        }
+    }))
+}
+
 pub async fn close_session(session: Session) -> Result<()> {
     try_within(STEP_TIMEOUT, "closing a zenoh session", async {
         session.close().await
