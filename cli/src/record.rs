@@ -237,7 +237,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                             }
                         }
                         if !pacers[view].admit(t, seq, spec.frame_rate_hz) {
-                            sync.skip(view, seq);
+                            sync.skip(view, seq, now_ns());
                             *summary.thinned.entry(cameras[view].clone()).or_default() += 1;
                         } else if sync.push(view, t, seq, now_ns(), frame).is_err() {
                             reject(&mut summary, "out_of_order_or_late");
@@ -283,6 +283,19 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
             }
             step += 1;
             summary.partial_steps += u64::from(set.partial);
+        }
+        for (view, silent) in sync.take_silence_changes() {
+            let camera = cameras[view].as_str();
+            if silent {
+                tracing::warn!(
+                    camera,
+                    "nothing arrived from camera {camera} for {:.0} ms: steps are recorded \
+                     without it until it sends again",
+                    sync.config().silent_after_ns as f64 * 1e-6
+                );
+            } else {
+                tracing::info!(camera, "camera {camera} sends again");
+            }
         }
     }
     summary.steps = step;

@@ -14,6 +14,7 @@ use mvsa_transport::ZenohArgs;
 use crate::engine::EncoderMode;
 use crate::server::Config;
 use crate::store::Durability;
+use crate::sync::SyncConfig;
 
 /// Synchronizes the camera streams, runs MVSA-Net and serves state-action trajectories.
 #[derive(Debug, Clone, clap::Parser)]
@@ -43,6 +44,11 @@ pub struct Args {
     /// (default: two frame periods; less than the frames queued per camera, about a second).
     #[arg(long)]
     pub max_wait_ms: Option<f64>,
+    /// A camera whose token is up but from which nothing arrived for this long is not waited
+    /// for until it sends again (default: the max wait plus three frame periods; longer than
+    /// the max wait; 0 = always wait for it).
+    #[arg(long)]
+    pub silent_after_ms: Option<f64>,
     /// Frames queued per camera before decoding; beyond it the oldest is dropped.
     #[arg(long, default_value_t = 4)]
     pub intake_queue: usize,
@@ -185,6 +191,20 @@ impl Args {
                 span()
             ));
         }
+        config.sync.silent_after_ns = match self.silent_after_ms {
+            None => SyncConfig::silent_after_for(config.sync.max_wait_ns, rate),
+            Some(v) => ms("silent-after-ms", v)?,
+        };
+        if config.sync.silent_after_ns != 0
+            && config.sync.silent_after_ns <= config.sync.max_wait_ns
+        {
+            return Err(anyhow!(
+                "--silent-after-ms {:.0} must be longer than the max wait ({:.0} ms), or 0: a \
+                 camera late by a frame would be given up on before its wait ran out",
+                config.sync.silent_after_ns as f64 * 1e-6,
+                config.sync.max_wait_ns as f64 * 1e-6
+            ));
+        }
         if self.intake_queue == 0 {
             return Err(anyhow!("--intake-queue must be at least 1"));
         }
@@ -319,6 +339,29 @@ mod tests {
             (config.sync.tolerance_ns, config.sync.max_wait_ns),
             (999_000_000, 999_500_000)
         );
+        // The silence follows the max wait unless given.
+        assert_eq!(parse(&[]).unwrap().sync.silent_after_ns, 500_000_000);
+        assert_eq!(
+            parse(&["--max-wait-ms", "400"])
+                .unwrap()
+                .sync
+                .silent_after_ns,
+            700_000_000
+        );
+        assert_eq!(
+            parse(&["--silent-after-ms", "0"])
+                .unwrap()
+                .sync
+                .silent_after_ns,
+            0
+        );
+        assert_eq!(
+            parse(&["--silent-after-ms", "2500"])
+                .unwrap()
+                .sync
+                .silent_after_ns,
+            2_500_000_000
+        );
         assert_eq!(
             parse(&["--max-clock-skew-ms", "1"])
                 .unwrap()
@@ -351,6 +394,11 @@ mod tests {
                 "a full queue ends the wait sooner",
             ),
             (&["--max-wait-ms=-1"], "not a duration"),
+            (
+                &["--silent-after-ms", "200"],
+                "longer than the max wait (200 ms)",
+            ),
+            (&["--silent-after-ms", "NaN"], "not a duration"),
             (
                 &["--max-clock-skew-ms", "0"],
                 "every frame would be refused",

@@ -192,6 +192,8 @@ impl Metrics {
 #[derive(Debug, Clone, Default)]
 pub struct Snapshot {
     pub alive: Vec<bool>,
+    /// Per camera: live, but heard nothing from for the silence span (not waited for).
+    pub silent: Vec<bool>,
     pub last_frame_age_s: Vec<Option<f64>>,
     /// Measured per camera from its valid frames' stamps.
     pub frame_rate_hz: Vec<Option<f64>>,
@@ -303,6 +305,11 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         vec![(String::new(), sync.seq_gaps)],
     );
     counter(
+        "mvsa_sync_silences_total",
+        "Times a live camera sent nothing for the silence span and was no longer waited for.",
+        vec![(String::new(), sync.silences)],
+    );
+    counter(
         "mvsa_steps_total",
         "State-action steps stored and published since start.",
         vec![(String::new(), m.steps.load(Ordering::Relaxed))],
@@ -386,6 +393,12 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "mvsa_camera_alive",
         "1 while the camera's liveliness token is up.",
         flag(&s.alive),
+    );
+    camera_gauge(
+        "mvsa_camera_silent",
+        "1 while the camera's token is up but nothing arrived from it for the silence span: \
+         sets do not wait for it.",
+        flag(&s.silent),
     );
     camera_gauge(
         "mvsa_camera_last_frame_age_seconds",

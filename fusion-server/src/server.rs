@@ -36,7 +36,8 @@ use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
 use crate::sync::{
-    ClockChange, ClockReading, ClockWatch, Pacer, PushError, SyncConfig, SyncSet, Synchronizer,
+    ClockChange, ClockReading, ClockWatch, Pacer, PushError, SilenceChange, SyncConfig, SyncSet,
+    Synchronizer,
 };
 
 /// Everything the server needs to start.
@@ -186,9 +187,11 @@ impl Shared {
     fn snapshot(&self) -> Snapshot {
         let states = lock(&self.camera_state).clone();
         let clocks = lock(&self.clocks).clone();
+        let silent = lock(&self.sync).silent();
         let store = lock(&self.store);
         Snapshot {
             alive: states.iter().map(|s| s.alive).collect(),
+            silent,
             last_frame_age_s: states
                 .iter()
                 .map(|s| s.last_frame.map(|t| t.elapsed().as_secs_f64()))
@@ -680,7 +683,7 @@ fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
         st[index].alive = alive;
         st[index].token_gone = !alive;
     }
-    lock(&s.sync).set_alive(index, alive);
+    lock(&s.sync).set_alive(index, alive, unix_now_ns());
     if !alive {
         // A camera that comes back may come back at another resolution.
         if let Some(v) = lock(&s.validators).get_mut(index) {
@@ -874,7 +877,7 @@ fn admit(s: &Shared, index: usize, capture_ns: u64, seq: u64, received_ns: u64) 
             st.alive = true;
         }
         s.metrics.thinned[index].fetch_add(1, Ordering::Relaxed);
-        lock(&s.sync).skip(index, seq);
+        lock(&s.sync).skip(index, seq, received_ns);
     }
     keep
 }
@@ -980,7 +983,7 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                 }
                 drop(st);
                 if gone {
-                    lock(&s.sync).set_alive(index, false);
+                    lock(&s.sync).set_alive(index, false, unix_now_ns());
                 }
                 s.sync_ready.notify_one();
             }
@@ -1014,7 +1017,11 @@ fn infer_loop(s: &Shared, mut engine: Engine, lives: Vec<zenoh::pubsub::Publishe
                 if s.stop.load(Ordering::SeqCst) {
                     return;
                 }
-                if let Some(set) = sync.poll(unix_now_ns()) {
+                let set = sync.poll(unix_now_ns());
+                for change in sync.take_silence_changes() {
+                    report_silence(s, sync.config(), change);
+                }
+                if let Some(set) = set {
                     break set;
                 }
                 sync = s
@@ -1033,6 +1040,26 @@ fn infer_loop(s: &Shared, mut engine: Engine, lives: Vec<zenoh::pubsub::Publishe
         for (k, (history, live)) in histories.iter_mut().zip(&lives).enumerate() {
             process_set(s, &mut engine, history, k, live, &set);
         }
+    }
+}
+
+/// Logs a camera falling silent (its token up, nothing arriving: sets stop waiting for it) or
+/// heard from again.
+fn report_silence(s: &Shared, config: &SyncConfig, (index, silent): SilenceChange) {
+    let camera = s.cameras[index].as_str();
+    if silent {
+        tracing::warn!(
+            camera,
+            "nothing arrived from camera {camera} for {:.0} ms while its liveliness token stays \
+             (camera unplugged or stalled, edge agent hung, or every frame refused: see \
+             `rejected` in mvsa/status); sets go out without waiting for it until it sends again",
+            config.silent_after_ns as f64 * 1e-6
+        );
+    } else {
+        tracing::info!(
+            camera,
+            "camera {camera} sends again; sets wait for it again"
+        );
     }
 }
 
@@ -1215,6 +1242,9 @@ struct CameraStatus {
     camera: String,
     view: String,
     alive: bool,
+    /// Its token is up but nothing arrived from it for `sync.silent_after_ms`: sets do not
+    /// wait for it until it sends again.
+    silent: bool,
     last_frame_age_ms: Option<f64>,
     last_capture_ns: Option<u64>,
     last_seq: Option<u64>,
@@ -1261,6 +1291,7 @@ struct StepsStatus {
 struct SyncStatus {
     tolerance_ms: f64,
     max_wait_ms: f64,
+    silent_after_ms: f64,
     sets: u64,
     partial_sets: u64,
     unmatched: u64,
@@ -1269,6 +1300,8 @@ struct SyncStatus {
     overflow: u64,
     /// Frames missing from the cameras' sequence numbers: lost, dropped or refused.
     seq_gaps: u64,
+    /// Times a live camera fell silent.
+    silences: u64,
 }
 
 #[derive(Debug, Serialize)]
@@ -1297,7 +1330,10 @@ fn status(s: &Shared) -> Status {
     let snap = s.snapshot();
     let states = lock(&s.camera_state).clone();
     let clocks = lock(&s.clocks).clone();
-    let config = *lock(&s.sync).config();
+    let (config, silent) = {
+        let sync = lock(&s.sync);
+        (*sync.config(), sync.silent())
+    };
     let unseen = lock(&s.metrics.experts_unseen).clone();
     let experts: Vec<ExpertStatus> = {
         let store = lock(&s.store);
@@ -1335,6 +1371,7 @@ fn status(s: &Shared) -> Status {
                 camera: c.as_str().to_owned(),
                 view: s.views[i].clone(),
                 alive: states[i].alive,
+                silent: silent[i],
                 last_frame_age_ms: states[i]
                     .last_frame
                     .map(|t| t.elapsed().as_secs_f64() * 1e3),
@@ -1365,6 +1402,7 @@ fn status(s: &Shared) -> Status {
         sync: SyncStatus {
             tolerance_ms: config.tolerance_ns as f64 * 1e-6,
             max_wait_ms: config.max_wait_ns as f64 * 1e-6,
+            silent_after_ms: config.silent_after_ns as f64 * 1e-6,
             sets: snap.sync.sets,
             partial_sets: snap.sync.partial_sets,
             unmatched: snap.sync.unmatched,
@@ -1372,6 +1410,7 @@ fn status(s: &Shared) -> Status {
             out_of_order: snap.sync.out_of_order,
             overflow: snap.sync.overflow,
             seq_gaps: snap.sync.seq_gaps,
+            silences: snap.sync.silences,
         },
         rejected,
         clock_off_from_cameras: clocks.own_clock_off(),

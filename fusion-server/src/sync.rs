@@ -15,6 +15,10 @@
 //!   of the slowest.
 //! - when some live camera has nothing pending, the others wait until their oldest frame has
 //!   waited `max_wait`, then a set is emitted with that camera absent.
+//! - a live camera heard nothing from for `silent_after` (its token stays, but its camera was
+//!   unplugged, its source stalled, or every frame it sends is refused before it gets here) is
+//!   *silent*: not waited for until its next frame arrives, so the others' sets go out at once
+//!   instead of each waiting out `max_wait`.
 //! - a set consumes its frames and every older frame of the same camera (counted unmatched),
 //!   so each frame is used at most once and sets come out in time order; a frame arriving older
 //!   than what has been emitted is counted late and dropped, and so is a frame of a camera
@@ -38,21 +42,33 @@ pub struct SyncConfig {
     /// inter-message lower bound); 0 if unknown. With it a set goes out as soon as no later
     /// frame could be nearer the pivot, instead of waiting for the next frame.
     pub min_interval_ns: u64,
+    /// A live camera from which no frame arrived for this long is not waited for until one
+    /// does (it is *silent*); 0: a live camera is always waited for.
+    pub silent_after_ns: u64,
 }
 
 impl SyncConfig {
     /// Three quarters of a frame period of tolerance (free-running cameras are up to half a
     /// period out of phase, plus jitter; a dropped frame's neighbour, a period away, is still
-    /// refused), two periods of wait, a second of queue, and frames
-    /// assumed at least half a period apart.
+    /// refused), two periods of wait, a second of queue, frames assumed at least half a period
+    /// apart, and a camera silent after [`SyncConfig::silent_after_for`] (five periods).
     pub fn for_rate(frame_rate_hz: f64) -> Self {
         let period_ns = period_ns(frame_rate_hz) as u64;
+        let max_wait_ns = period_ns * 2;
         Self {
             tolerance_ns: period_ns * 3 / 4,
-            max_wait_ns: period_ns * 2,
+            max_wait_ns,
             queue_per_camera: (frame_rate_hz.ceil() as usize).clamp(4, 120),
             min_interval_ns: period_ns / 2,
+            silent_after_ns: Self::silent_after_for(max_wait_ns, frame_rate_hz),
         }
+    }
+
+    /// The default silence: the max wait plus three frame periods. A camera that loses a frame
+    /// or two (a gap of a period or two, then a frame at most `max_wait` late) is still waited
+    /// for; one that sends nothing for that long costs the others one wait, not one per set.
+    pub fn silent_after_for(max_wait_ns: u64, frame_rate_hz: f64) -> u64 {
+        max_wait_ns + 3 * period_ns(frame_rate_hz) as u64
     }
 
     /// How long a camera's queue holds frames arriving at `frame_rate_hz`: a frame that waits
@@ -647,6 +663,8 @@ pub struct SyncCounters {
     /// Frames missing from the cameras' sequence numbers between two queued frames: lost in
     /// transit, dropped from a queue, or refused (here or before the synchronizer).
     pub seq_gaps: u64,
+    /// Times a live camera fell silent (see [`SyncConfig::silent_after_ns`]).
+    pub silences: u64,
 }
 
 #[derive(Debug)]
@@ -664,7 +682,15 @@ struct Stream<T> {
     alive: bool,
     last_pushed_ns: Option<u64>,
     last_seq: Option<u64>,
+    /// When a frame of this camera last arrived (queued, refused as late or out of order, or
+    /// left out by the pacer).
+    heard_ns: Option<u64>,
+    /// Live, but heard nothing from for `silent_after`: not waited for.
+    silent: bool,
 }
+
+/// A camera falling silent (`true`) or heard again (`false`), by index.
+pub type SilenceChange = (usize, bool);
 
 /// The synchronizer over a fixed list of cameras (by index).
 #[derive(Debug)]
@@ -672,6 +698,10 @@ pub struct Synchronizer<T> {
     config: SyncConfig,
     streams: Vec<Stream<T>>,
     last_set_ns: Option<u64>,
+    /// The first arrival of any camera: a camera never heard from is silent this long after.
+    first_heard_ns: Option<u64>,
+    /// Silence changes not yet taken (at most two per camera between two takes).
+    changes: Vec<SilenceChange>,
     counters: SyncCounters,
 }
 
@@ -686,10 +716,56 @@ impl<T> Synchronizer<T> {
                     alive: true,
                     last_pushed_ns: None,
                     last_seq: None,
+                    heard_ns: None,
+                    silent: false,
                 })
                 .collect(),
             last_set_ns: None,
+            first_heard_ns: None,
+            changes: Vec::new(),
             counters: SyncCounters::default(),
+        }
+    }
+
+    /// Which cameras are silent now: live, but heard nothing from for `silent_after`.
+    pub fn silent(&self) -> Vec<bool> {
+        self.streams.iter().map(|s| s.silent).collect()
+    }
+
+    /// The cameras that fell silent or were heard again since the last call, in order.
+    pub fn take_silence_changes(&mut self) -> Vec<SilenceChange> {
+        std::mem::take(&mut self.changes)
+    }
+
+    /// Notes that a frame of `camera` arrived at `now_ns`: a silent camera is waited for again.
+    fn heard(&mut self, camera: usize, now_ns: u64) {
+        self.first_heard_ns.get_or_insert(now_ns);
+        if let Some(stream) = self.streams.get_mut(camera) {
+            stream.heard_ns = Some(stream.heard_ns.map_or(now_ns, |t| t.max(now_ns)));
+            if std::mem::take(&mut stream.silent) {
+                self.changes.push((camera, false));
+            }
+        }
+    }
+
+    /// Marks silent every live camera with nothing pending that was heard from (or, never
+    /// heard from, since the first arrival of any camera) `silent_after` or longer ago.
+    fn mark_silent(&mut self, now_ns: u64) {
+        let after = self.config.silent_after_ns;
+        let Some(first) = self.first_heard_ns.filter(|_| after > 0) else {
+            return;
+        };
+        for (c, stream) in self.streams.iter_mut().enumerate() {
+            let quiet_since = stream.heard_ns.unwrap_or(first);
+            if stream.alive
+                && !stream.silent
+                && stream.queue.is_empty()
+                && now_ns.saturating_sub(quiet_since) >= after
+            {
+                stream.silent = true;
+                self.counters.silences += 1;
+                self.changes.push((c, true));
+            }
         }
     }
 
@@ -706,17 +782,28 @@ impl<T> Synchronizer<T> {
         self.streams.iter().map(|s| s.queue.len()).collect()
     }
 
-    /// Marks a camera alive or gone (its liveliness token). A gone camera is absent from every
-    /// set until it is back, and is never waited for; its pending frames are still used.
-    pub fn set_alive(&mut self, camera: usize, alive: bool) {
-        if let Some(s) = self.streams.get_mut(camera) {
-            s.alive = alive;
+    /// Marks a camera alive or gone (its liveliness token) at `now_ns`. A gone camera is
+    /// absent from every set until it is back, and is never waited for; its pending frames are
+    /// still used. A gone camera is not silent, and a token that comes back counts as hearing
+    /// from its camera (it has `silent_after` to send its first frame).
+    pub fn set_alive(&mut self, camera: usize, alive: bool, now_ns: u64) {
+        let Some(s) = self.streams.get_mut(camera) else {
+            return;
+        };
+        let back = alive && !s.alive;
+        s.alive = alive;
+        if !alive {
+            // Its token going says more than its silence did (no change to report).
+            s.silent = false;
+        } else if back {
+            self.heard(camera, now_ns);
         }
     }
 
     /// Notes that frame `seq` of `camera` was left out on purpose (see [`Pacer`]): the next
     /// frame does not follow a gap in the camera's sequence.
-    pub fn skip(&mut self, camera: usize, seq: u64) {
+    pub fn skip(&mut self, camera: usize, seq: u64, now_ns: u64) {
+        self.heard(camera, now_ns);
         if let Some(stream) = self.streams.get_mut(camera)
             && stream
                 .last_seq
@@ -738,6 +825,11 @@ impl<T> Synchronizer<T> {
     ) -> Result<(), PushError> {
         let tolerance = self.config.tolerance_ns;
         let last_set = self.last_set_ns;
+        if camera < self.streams.len() {
+            // Heard, even if refused below: a camera whose frames come late is not silent
+            // (were it not waited for, its frames would never be in time again).
+            self.heard(camera, now_ns);
+        }
         let stream = self
             .streams
             .get_mut(camera)
@@ -805,7 +897,11 @@ impl<T> Synchronizer<T> {
             stream.queue.len() >= self.config.queue_per_camera
                 || now_ns.saturating_sub(stream.queue[0].arrived_ns) >= self.config.max_wait_ns
         });
-        let live_missing = self.streams.iter().any(|s| s.alive && s.queue.is_empty());
+        self.mark_silent(now_ns);
+        let live_missing = self
+            .streams
+            .iter()
+            .any(|s| s.alive && !s.silent && s.queue.is_empty());
         if live_missing && !waited_out {
             return None;
         }
@@ -888,6 +984,7 @@ mod tests {
                 max_wait_ns: 200 * MS,
                 queue_per_camera: 8,
                 min_interval_ns: 0,
+                silent_after_ns: 500 * MS,
             },
         )
     }
@@ -1079,7 +1176,7 @@ mod tests {
     #[test]
     fn a_dead_camera_is_not_waited_for_and_rejoins() {
         let mut s = sync(2);
-        s.set_alive(1, false);
+        s.set_alive(1, false, 0);
         s.push_next(0, 100 * MS, 100 * MS, "a").unwrap();
         let set = s.poll(100 * MS).expect("nobody to wait for");
         assert_eq!(set.present(), vec![true, false]);
@@ -1090,6 +1187,131 @@ mod tests {
         s.push_next(1, 300 * MS, 300 * MS, "b").unwrap();
         let set = s.poll(301 * MS).unwrap();
         assert_eq!(times(&set), vec![Some(201), Some(200)]);
+    }
+
+    /// Runs `s` on a 10 ms clock from `from_ms` to `to_ms`: `arrive(s, now_ms)` pushes what
+    /// arrives then, and every set due is polled. Returns (set time, emitted at), in ms.
+    fn run_clock(
+        s: &mut Synchronizer<&'static str>,
+        from_ms: u64,
+        to_ms: u64,
+        mut arrive: impl FnMut(&mut Synchronizer<&'static str>, u64),
+    ) -> Vec<(u64, u64)> {
+        let mut out = Vec::new();
+        for now in (from_ms..=to_ms).step_by(10) {
+            arrive(s, now);
+            while let Some(set) = s.poll(now * MS) {
+                out.push((set.time_ns / MS, now));
+            }
+        }
+        out
+    }
+
+    /// A camera whose token stays up but which sends nothing (unplugged, its source stalled,
+    /// every frame refused before the synchronizer) used to cost every later set the whole
+    /// max wait, for as long as it stayed so. After `silent_after` it is not waited for; its
+    /// next frame makes it waited for again.
+    #[test]
+    fn a_silent_camera_is_waited_for_until_silent_after_and_again_once_it_sends() {
+        let mut s = sync(2);
+        // Camera 0 sends every 100 ms; camera 1 at 100 ms, then nothing until 1000 ms.
+        let sets = run_clock(&mut s, 100, 1_000, |s, now| {
+            if now % 100 == 0 {
+                s.push_next(0, now * MS, now * MS, "a").unwrap();
+                if now == 100 || now == 1_000 {
+                    s.push_next(1, now * MS, now * MS, "b").unwrap();
+                }
+            }
+        });
+        // Until 600 ms (500 after it was last heard) each set waits out max_wait (200 ms);
+        // then the sets go out as the frames come; at 1000 ms it is back, complete at once.
+        assert_eq!(
+            sets,
+            vec![
+                (100, 100),
+                (200, 400),
+                (300, 500),
+                (400, 600),
+                (500, 600),
+                (600, 600),
+                (700, 700),
+                (800, 800),
+                (900, 900),
+                (1_000, 1_000)
+            ]
+        );
+        assert_eq!(s.take_silence_changes(), vec![(1, true), (1, false)]);
+        assert_eq!(s.counters().silences, 1);
+        // Waited for again: camera 0's next frame waits for it.
+        let sets = run_clock(&mut s, 1_010, 1_400, |s, now| {
+            if now % 100 == 0 {
+                s.push_next(0, now * MS, now * MS, "a").unwrap();
+            }
+        });
+        assert_eq!(sets, vec![(1_100, 1_300), (1_200, 1_400)]);
+        assert_eq!(s.silent(), vec![false, false]);
+    }
+
+    /// A camera never heard from is silent `silent_after` after the first frame of any camera;
+    /// its token arriving gives it `silent_after` again; a gone camera is not silent.
+    #[test]
+    fn a_camera_never_heard_from_or_whose_token_returns_gets_silent_after_to_send() {
+        let mut s = sync(2);
+        s.push_next(0, 100 * MS, 100 * MS, "a").unwrap();
+        assert!(s.poll(599 * MS).unwrap().partial);
+        s.push_next(0, 600 * MS, 600 * MS, "a").unwrap();
+        assert!(s.poll(600 * MS).is_some(), "camera 1 never sent: silent");
+        assert_eq!(s.take_silence_changes(), vec![(1, true)]);
+        // Its token goes (not silent: gone) and comes back at 700 ms.
+        s.set_alive(1, false, 650 * MS);
+        assert_eq!(s.silent(), vec![false, false]);
+        s.set_alive(1, true, 700 * MS);
+        s.push_next(0, 700 * MS, 700 * MS, "a").unwrap();
+        assert!(s.poll(899 * MS).is_none(), "its token is back: waited for");
+        assert!(s.poll(900 * MS).unwrap().partial);
+        s.push_next(0, 1_200 * MS, 1_200 * MS, "a").unwrap();
+        assert!(
+            s.poll(1_200 * MS).is_some(),
+            "500 ms after its token: silent"
+        );
+        assert_eq!(s.take_silence_changes(), vec![(1, true)]);
+        assert_eq!(s.counters().silences, 2);
+    }
+
+    /// A camera whose frames come, but late, is heard: not waited for, its frames would never
+    /// be in time again. And `silent_after` 0 waits for a live camera always, as before.
+    #[test]
+    fn late_frames_keep_a_camera_heard_and_a_zero_silence_always_waits() {
+        let mut s = sync(2);
+        // Camera 1's frames arrive 350 ms after capture, after their sets went out.
+        let mut late = 0;
+        let sets = run_clock(&mut s, 100, 2_000, |s, now| {
+            if now % 100 == 0 {
+                s.push_next(0, now * MS, now * MS, "a").unwrap();
+                if now >= 450 {
+                    let pushed = s.push_next(1, (now - 350) * MS, now * MS, "b");
+                    late += u64::from(matches!(pushed, Err(PushError::Late { .. })));
+                }
+            }
+        });
+        assert!(late >= 10, "{late}");
+        assert!(sets.iter().all(|&(t, at)| at == t + 200), "{sets:?}");
+        assert_eq!(s.counters().silences, 0);
+        let mut s = Synchronizer::new(
+            2,
+            SyncConfig {
+                silent_after_ns: 0,
+                ..*sync(2).config()
+            },
+        );
+        let sets = run_clock(&mut s, 100, 2_000, |s, now| {
+            if now % 100 == 0 {
+                s.push_next(0, now * MS, now * MS, "a").unwrap();
+            }
+        });
+        assert_eq!(sets.len(), 18);
+        assert!(sets.iter().all(|&(t, at)| at == t + 200), "{sets:?}");
+        assert_eq!(s.silent(), vec![false, false]);
     }
 
     /// A camera host that stops withdraws its token, and its last frame may reach the
@@ -1103,7 +1325,7 @@ mod tests {
         s.push_next(1, 100 * MS, 100 * MS, "b").unwrap();
         assert!(!s.poll(100 * MS).unwrap().partial);
         // Camera 1 goes; camera 0's frame of 200 ms goes out alone.
-        s.set_alive(1, false);
+        s.set_alive(1, false, 0);
         s.push_next(0, 200 * MS, 200 * MS, "a").unwrap();
         assert_eq!(times(&s.poll(200 * MS).unwrap()), vec![Some(200), None]);
         // Camera 1's frame of 200 ms, sent before it went, arrives now.
@@ -1146,7 +1368,7 @@ mod tests {
         ));
         let mut t = sync(2);
         t.push_next(0, 500 * MS, 500 * MS, "a").unwrap();
-        t.set_alive(1, false);
+        t.set_alive(1, false, 0);
         assert!(t.poll(500 * MS).is_some());
         assert!(matches!(
             t.push_next(1, 100 * MS, 600 * MS, "b"),
@@ -1169,6 +1391,8 @@ mod tests {
                 2,
                 SyncConfig {
                     max_wait_ns: max_wait_ms * MS,
+                    // The silence would end the wait sooner still: this is the queue's rule.
+                    silent_after_ns: 0,
                     ..SyncConfig::for_rate(10.0)
                 },
             );
@@ -1534,7 +1758,7 @@ mod tests {
                 if pacers[c].admit(t, k, 10.0) {
                     s.push(c, t, k, t, k).unwrap();
                 } else {
-                    s.skip(c, k);
+                    s.skip(c, k, t);
                 }
                 while let Some(set) = s.poll(t) {
                     sets.push(set);

@@ -10,7 +10,7 @@ mod support;
 use std::time::Duration;
 
 use mvsa_fusion_server::Server;
-use mvsa_proto::{CameraId, TrajectoryPage, encode_frame};
+use mvsa_proto::{CameraId, Step, TrajectoryPage, encode_frame};
 use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing, serve_clock};
 use support::*;
 
@@ -433,6 +433,189 @@ async fn a_camera_whose_frames_are_slow_to_arrive_is_told_from_one_whose_clock_i
     Ok(())
 }
 
+/// One camera of the test world, rendered and encoded as an edge agent does (the sim's
+/// pictures, JPEG and PNG16), for tests that publish a camera's frames themselves.
+struct SimCamera {
+    camera: CameraId,
+    world: mvsa_sim::World,
+    index: usize,
+    rendered: mvsa_sim::RgbdFrame,
+    encoder: mvsa_edge_agent::encode::Encoder,
+}
+
+impl SimCamera {
+    fn new(camera: &str) -> Self {
+        let world = world();
+        let index = world.camera_index(camera).unwrap();
+        Self {
+            camera: CameraId::new(camera).unwrap(),
+            rendered: world.new_frame(),
+            world,
+            index,
+            encoder: mvsa_edge_agent::encode::Encoder::default(),
+        }
+    }
+
+    /// The wire bytes of frame `seq`, showing the world at `stamp` (host clock).
+    fn frame(&mut self, seq: u64, stamp: u64) -> Vec<u8> {
+        let world_ns = stamp.saturating_sub(epoch_ns()) as i64;
+        self.world
+            .render(self.index, world_ns, &mut self.rendered)
+            .unwrap();
+        let meta = mvsa_edge_agent::encode::FrameMeta {
+            camera: self.camera.clone(),
+            seq,
+            capture_ns: stamp,
+            depth_units_per_m: 1000.0,
+            intrinsics: None,
+        };
+        encode_frame(&self.encoder.encode(&self.rendered, meta).unwrap()).unwrap()
+    }
+}
+
+/// A camera whose liveliness token stays up while it sends nothing (unplugged, its source
+/// stalled, or every frame refused before the synchronizer): the steps used to wait out the
+/// max wait (200 ms at 10 Hz) for it, every one of them, for as long as it stayed so. Once it
+/// has been silent for `silent_after` (500 ms) the steps go out as soon as the other views'
+/// frames are in, status and metrics say it is silent, and when it sends again it is waited
+/// for and present again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_that_sends_nothing_while_its_token_stays_is_not_waited_for() -> anyhow::Result<()>
+{
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    let agents = agents(&router, &["front", "side"])?;
+    let token = client
+        .liveliness()
+        .declare_token("cams/top/alive")
+        .await
+        .map_err(anyhow::Error::msg)?;
+    // Every live step, with the time it was received.
+    let received = std::sync::Arc::new(std::sync::Mutex::new(Vec::<(u64, Step)>::new()));
+    let sink = received.clone();
+    let live = client
+        .declare_subscriber("mvsa/state_action/sorter")
+        .callback(move |sample| {
+            let now = mvsa_fusion_server::server::unix_now_ns();
+            if let Ok(step) = serde_json::from_slice::<Step>(&sample.payload().to_bytes()) {
+                sink.lock().unwrap().push((now, step));
+            }
+        })
+        .await
+        .map_err(anyhow::Error::msg)?;
+    // The top camera is this test: 10 Hz while `sending`.
+    let sending = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let top = {
+        let (client, sending) = (client.clone(), sending.clone());
+        tokio::spawn(async move {
+            let mut camera = SimCamera::new("top");
+            for seq in 0u64.. {
+                if sending.load(std::sync::atomic::Ordering::SeqCst) {
+                    let bytes = camera.frame(seq, mvsa_fusion_server::server::unix_now_ns());
+                    if client.put("cams/top/rgbd", bytes).await.is_err() {
+                        return;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+    };
+    let top_present = |step: &Step| step.views.iter().any(|v| v.view == "top" && v.present);
+    let status_of_top = || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        let top = status["cameras"]
+            .as_array()?
+            .iter()
+            .find(|c| c["camera"] == "top")?
+            .clone();
+        Some((status, top))
+    };
+    let steps_with_top_since = |since: u64| {
+        received
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(at, step)| *at >= since && top_present(step))
+            .count()
+    };
+    eventually_async(Duration::from_secs(30), "steps with top", || async {
+        (steps_with_top_since(0) >= 5).then_some(())
+    })
+    .await?;
+    // Top stops sending; its token stays.
+    sending.store(false, std::sync::atomic::Ordering::SeqCst);
+    let stopped = mvsa_fusion_server::server::unix_now_ns();
+    let (status, silent) = eventually_async(Duration::from_secs(10), "top silent", || async {
+        let (status, top) = status_of_top().await?;
+        (top["silent"] == true).then_some((status, top))
+    })
+    .await?;
+    let silent_at = mvsa_fusion_server::server::unix_now_ns();
+    assert_eq!(silent["alive"], true, "{silent}");
+    assert_eq!(
+        status["sync"]["silent_after_ms"], 500.0,
+        "{}",
+        status["sync"]
+    );
+    assert!(
+        silent_at - stopped < 3_000_000_000,
+        "silent {} ms after it stopped",
+        (silent_at - stopped) / 1_000_000
+    );
+    // Two seconds of steps without top: each out as soon as front's and side's frames are in.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let mut latencies_ms: Vec<f64> = received
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|(at, _)| *at > silent_at)
+        .map(|(at, step)| {
+            assert!(!top_present(step), "{step:?}");
+            at.saturating_sub(step.time_ns) as f64 * 1e-6
+        })
+        .collect();
+    latencies_ms.sort_by(f64::total_cmp);
+    assert!(latencies_ms.len() >= 15, "{latencies_ms:?}");
+    // Waiting for top, each took the max wait (200 ms) and more.
+    let p90 = latencies_ms[latencies_ms.len() * 9 / 10];
+    println!(
+        "latency without top, ms: median {:.1}, p90 {p90:.1}",
+        latencies_ms[latencies_ms.len() / 2]
+    );
+    assert!(p90 < 120.0, "{latencies_ms:?}");
+    let (body, _) = get(&client, "mvsa/metrics")
+        .await?
+        .map_err(anyhow::Error::msg)?;
+    let metrics = String::from_utf8(body)?;
+    assert!(
+        metrics.contains("mvsa_camera_silent{camera=\"top\"} 1\n")
+            && metrics.contains("mvsa_camera_silent{camera=\"front\"} 0\n")
+            && metrics.contains("mvsa_sync_silences_total 1\n"),
+        "{metrics}"
+    );
+    // It sends again: waited for, and in the steps again.
+    sending.store(true, std::sync::atomic::Ordering::SeqCst);
+    let resumed = mvsa_fusion_server::server::unix_now_ns();
+    eventually_async(Duration::from_secs(10), "top back in the steps", || async {
+        let (_, top) = status_of_top().await?;
+        (top["silent"] == false && steps_with_top_since(resumed) >= 5).then_some(())
+    })
+    .await?;
+
+    top.abort();
+    drop(live);
+    token.undeclare().await.map_err(anyhow::Error::msg)?;
+    for a in agents {
+        a.stop().await?;
+    }
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await
+}
+
 /// What is wrong with the top camera of [`top_beside`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Top {
@@ -473,22 +656,10 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
     let top = {
         let client = client.clone();
         tokio::spawn(async move {
-            let world = world();
-            let index = world.camera_index("top").unwrap();
-            let mut rendered = world.new_frame();
-            let encoder = mvsa_edge_agent::encode::Encoder::default();
+            let mut camera = SimCamera::new("top");
             for seq in 0u64.. {
                 let stamp = mvsa_fusion_server::server::unix_now_ns() - behind_ns;
-                let world_ns = stamp.saturating_sub(epoch_ns()) as i64;
-                world.render(index, world_ns, &mut rendered).unwrap();
-                let meta = mvsa_edge_agent::encode::FrameMeta {
-                    camera: CameraId::new("top").unwrap(),
-                    seq,
-                    capture_ns: stamp,
-                    depth_units_per_m: 1000.0,
-                    intrinsics: None,
-                };
-                let bytes = encode_frame(&encoder.encode(&rendered, meta).unwrap()).unwrap();
+                let bytes = camera.frame(seq, stamp);
                 let client = client.clone();
                 let send = async move { client.put("cams/top/rgbd", bytes).await.is_ok() };
                 if fault == Top::SlowLink {
