@@ -116,6 +116,8 @@ pub struct Metrics {
     /// Per expert (domain order): steps in which no view found the expert (stored `unknown`).
     pub experts_unseen: Mutex<BTreeMap<String, u64>>,
     pub store_errors: AtomicU64,
+    /// Reads that stopped at a record that does not read, one per segment.
+    pub store_corrupt_reads: AtomicU64,
     pub publish_errors: AtomicU64,
     /// (key, result) -> count.
     pub queries: Mutex<BTreeMap<(String, &'static str), u64>>,
@@ -140,6 +142,7 @@ impl Metrics {
             detector_errors: AtomicU64::new(0),
             experts_unseen: Mutex::new(BTreeMap::new()),
             store_errors: AtomicU64::new(0),
+            store_corrupt_reads: AtomicU64::new(0),
             publish_errors: AtomicU64::new(0),
             queries: Mutex::new(BTreeMap::new()),
             step_latency: Mutex::new(Histogram::new(LATENCY_BUCKETS)),
@@ -343,6 +346,11 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "mvsa_store_errors_total",
         "Steps the store failed to write.",
         vec![(String::new(), m.store_errors.load(Ordering::Relaxed))],
+    );
+    counter(
+        "mvsa_store_corrupt_reads_total",
+        "Segment reads that stopped at a record that does not read (the steps before it served).",
+        vec![(String::new(), m.store_corrupt_reads.load(Ordering::Relaxed))],
     );
     counter(
         "mvsa_publish_errors_total",

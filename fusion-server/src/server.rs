@@ -586,7 +586,22 @@ fn answer_trajectory(s: &Shared, q: Query, key: &str, expert: usize) {
     };
     let plan = lock(&s.store).plan(expert.as_str(), parsed.range);
     let page = match plan.read() {
-        Ok(page) => page,
+        Ok(page) => {
+            for path in &page.corrupt {
+                s.metrics
+                    .store_corrupt_reads
+                    .fetch_add(1, Ordering::Relaxed);
+                if let Some(suppressed) = s.log.check("store/corrupt") {
+                    tracing::error!(
+                        suppressed,
+                        path = %path.display(),
+                        "step store: a record of this segment does not read; the query got the \
+                         steps before it and those of the segments after it"
+                    );
+                }
+            }
+            page
+        }
         Err(e) => {
             s.metrics.query(key, "store_error");
             tracing::error!("query {}: {e}", q.selector());

@@ -12,8 +12,12 @@
 //! A write the disk refuses (full, I/O error) is cut off again before `append` returns its
 //! error, so a segment never holds torn bytes before a stored step.
 //! At open, a torn record at the end of the newest segment (a crash mid-write) is cut off and
-//! counted; corruption inside an older segment stops the read of that segment there and is
-//! counted, without deleting anything.
+//! counted. A closed segment is not read at open: the summary written beside it when it closed
+//! (`seg-<first seq>.idx`: steps, bytes, first and last time) stands for it while the file is
+//! the size it records, so a restart costs the same at any history length. A closed segment
+//! without a valid summary is scanned (corruption inside it stops its read there and is
+//! counted, without deleting anything) and summarised; a record that goes bad after its
+//! segment was summarised ends that segment's part of a read ([`Page::corrupt`]).
 //!
 //! Retention ([`Retention`], off by default): whole closed segments are deleted, oldest first,
 //! once their newest step is older than `max_age` behind the expert's newest step (capture
@@ -149,11 +153,14 @@ struct ExpertLog {
 }
 
 /// A page of steps read from the store.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Page {
     pub steps: Vec<Step>,
     /// More steps matched than `limit`.
     pub truncated: bool,
+    /// Segments whose read stopped at a record that does not read (bit rot, or a file changed
+    /// under the store): the steps before it are in the page, the segments after it too.
+    pub corrupt: Vec<PathBuf>,
 }
 
 /// Which steps a query wants: `since <= time_ns <= until`, oldest first, at most `limit`.
@@ -235,11 +242,22 @@ impl StepStore {
             last_sync: Instant::now(),
             torn: false,
         };
-        let last = files.len().saturating_sub(1);
+        let newest = files.len().saturating_sub(1);
+        let mut newest_steps = Vec::new();
         for (i, (first_seq, path)) in files.into_iter().enumerate() {
+            // A closed segment never changes: its summary, written when it was closed, stands
+            // for a scan as long as the file is the size it records (so a restart reads a few
+            // bytes per segment, not every step ever stored).
+            if i < newest
+                && let Some(summary) = read_summary(&path)
+            {
+                self.recovery.steps += summary.count;
+                log.segments.push(summary.segment(path, first_seq));
+                continue;
+            }
             let scan = scan_segment(&path)?;
             if scan.bad_tail > 0 {
-                if i == last {
+                if i == newest {
                     tracing::warn!(
                         path = %path.display(),
                         bytes = scan.bad_tail,
@@ -262,9 +280,6 @@ impl StepStore {
                 }
             }
             self.recovery.steps += scan.steps.len() as u64;
-            if let Some(last_step) = scan.steps.last() {
-                log.next_seq = last_step.seq + 1;
-            }
             let seg = Segment {
                 path,
                 first_seq,
@@ -273,13 +288,44 @@ impl StepStore {
                 first_time_ns: scan.steps.first().map_or(u64::MAX, |s| s.time_ns),
                 last_time_ns: scan.steps.last().map_or(0, |s| s.time_ns),
             };
-            for step in scan.steps {
-                if log.recent.len() == self.config.recent_steps {
-                    log.recent.pop_front();
-                }
-                log.recent.push_back(step);
+            // A closed segment of a store written before summaries (or whose summary was
+            // lost): summarised now, so the next start does not scan it again. Not one whose
+            // read stopped at a corrupt record: that is reported at every start.
+            if i < newest && scan.bad_tail == 0 {
+                write_summary(&seg);
+            }
+            if i == newest {
+                newest_steps = scan.steps;
             }
             log.segments.push(seg);
+        }
+        // Steps within a segment follow its first one's seq without a gap (appends go in seq
+        // order), so where the newest segment is empty the one before it tells the next seq.
+        log.next_seq = match newest_steps.last() {
+            Some(step) => step.seq + 1,
+            None => log
+                .segments
+                .iter()
+                .rev()
+                .find(|s| s.count > 0)
+                .map_or(0, |s| s.first_seq + s.count),
+        };
+        // The newest steps in memory: the newest segment's, then older ones' tails.
+        let cap = self.config.recent_steps;
+        let mut steps = newest_steps;
+        let mut older = log.segments.len().saturating_sub(1);
+        loop {
+            let room = cap - log.recent.len().min(cap);
+            let skip = steps.len().saturating_sub(room);
+            for step in steps.drain(..).skip(skip).rev() {
+                log.recent.push_front(step);
+            }
+            if log.recent.len() >= cap || older == 0 {
+                break;
+            }
+            older -= 1;
+            let seg = &log.segments[older];
+            steps = read_steps(&seg.path, seg.bytes)?;
         }
         Ok(log)
     }
@@ -380,6 +426,10 @@ impl StepStore {
                 f.sync_data().map_err(io_err(&path))?;
             }
             log.file = None;
+            // Closed: summarised for the next start (its directory entry is synced below).
+            if let Some(closed) = log.segments.last().filter(|s| s.count > 0) {
+                write_summary(closed);
+            }
             let path = log.dir.join(format!("seg-{:020}.log", step.seq));
             log.segments.push(Segment {
                 path,
@@ -482,10 +532,7 @@ impl StepStore {
     /// range, else a list of segment extents to read.
     pub fn plan(&self, expert: &str, range: Range) -> ReadPlan {
         let Some(log) = self.experts.get(expert) else {
-            return ReadPlan::Memory(Page {
-                steps: Vec::new(),
-                truncated: false,
-            });
+            return ReadPlan::Memory(Page::default());
         };
         let total: u64 = log.segments.iter().map(|s| s.count).sum();
         let covered = log.recent.len() as u64 == total
@@ -508,9 +555,8 @@ impl StepStore {
     }
 }
 
-/// Deletes the closed segments `retention` no longer keeps, oldest first, and forgets their
-/// steps (also from the in-memory window).
-/// Deletes the closed segments `retention` no longer keeps, oldest first. A deletion that
+/// Deletes the closed segments `retention` no longer keeps, oldest first, with their summaries,
+/// and forgets their steps (also from the in-memory window). A deletion that
 /// fails is logged and counted and ends the pass there: that segment and the newer ones stay
 /// indexed and served (they are still on disk), and the step being appended is stored either
 /// way. (An error here used to fail the append of a step already stored, and dropped every
@@ -556,6 +602,8 @@ fn retire(log: &mut ExpertLog, retention: Retention, retired: &mut Retired) {
                 break;
             }
         }
+        // Its summary after it (one left behind is never read: no segment goes with it).
+        let _ = fs::remove_file(summary_path(&seg.path));
         deleted += 1;
         retired.segments += 1;
         retired.steps += seg.count;
@@ -603,6 +651,7 @@ impl ReadPlan {
             ReadPlan::Memory(page) => Ok(page),
             ReadPlan::Disk { extents, range } => {
                 let mut steps = Vec::new();
+                let mut corrupt = Vec::new();
                 for (path, bytes) in extents {
                     let file = match File::open(&path) {
                         Ok(f) => f,
@@ -611,28 +660,48 @@ impl ReadPlan {
                         Err(e) => return Err(io_err(&path)(e)),
                     };
                     let mut reader = BufReader::new(file.take(bytes));
-                    while let Some(step) = read_record(&mut reader).map_err(io_err(&path))? {
+                    loop {
+                        let step = match read_record(&mut reader) {
+                            Ok(Some(step)) => step,
+                            Ok(None) => break,
+                            // A closed segment is not scanned at open (its summary stands for
+                            // it): a record that went bad since ends its read here.
+                            Err(e)
+                                if matches!(
+                                    e.kind(),
+                                    io::ErrorKind::InvalidData | io::ErrorKind::UnexpectedEof
+                                ) =>
+                            {
+                                corrupt.push(path.clone());
+                                break;
+                            }
+                            Err(e) => return Err(io_err(&path)(e)),
+                        };
                         if step.time_ns > range.until_ns {
-                            return Ok(cut(steps, range.limit));
+                            return Ok(cut(steps, range.limit, corrupt));
                         }
                         if step.time_ns >= range.since_ns {
                             steps.push(step);
                             if steps.len() > range.limit {
-                                return Ok(cut(steps, range.limit));
+                                return Ok(cut(steps, range.limit, corrupt));
                             }
                         }
                     }
                 }
-                Ok(cut(steps, range.limit))
+                Ok(cut(steps, range.limit, corrupt))
             }
         }
     }
 }
 
-fn cut(mut steps: Vec<Step>, limit: usize) -> Page {
+fn cut(mut steps: Vec<Step>, limit: usize, corrupt: Vec<PathBuf>) -> Page {
     let truncated = steps.len() > limit;
     steps.truncate(limit);
-    Page { steps, truncated }
+    Page {
+        steps,
+        truncated,
+        corrupt,
+    }
 }
 
 fn select<'a>(steps: impl Iterator<Item = &'a Step>, range: Range) -> Page {
@@ -648,13 +717,14 @@ fn select<'a>(steps: impl Iterator<Item = &'a Step>, range: Range) -> Page {
             return Page {
                 steps: out,
                 truncated: true,
+                corrupt: Vec::new(),
             };
         }
         out.push(s.clone());
     }
     Page {
         steps: out,
-        truncated: false,
+        ..Page::default()
     }
 }
 
@@ -664,8 +734,90 @@ struct Scan {
     bad_tail: u64,
 }
 
-fn scan_segment(path: &Path) -> Result<Scan, StoreError> {
-    let data = fs::read(path).map_err(io_err(path))?;
+/// What a closed segment holds, kept beside it as `seg-<first seq>.idx` (JSON) so that opening
+/// the store need not scan it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+struct SegmentSummary {
+    version: u32,
+    bytes: u64,
+    count: u64,
+    first_time_ns: u64,
+    last_time_ns: u64,
+}
+
+impl SegmentSummary {
+    const VERSION: u32 = 1;
+
+    fn of(seg: &Segment) -> Self {
+        Self {
+            version: Self::VERSION,
+            bytes: seg.bytes,
+            count: seg.count,
+            first_time_ns: seg.first_time_ns,
+            last_time_ns: seg.last_time_ns,
+        }
+    }
+
+    fn segment(self, path: PathBuf, first_seq: u64) -> Segment {
+        Segment {
+            path,
+            first_seq,
+            bytes: self.bytes,
+            count: self.count,
+            first_time_ns: self.first_time_ns,
+            last_time_ns: self.last_time_ns,
+        }
+    }
+}
+
+/// The summary file of the segment at `segment`.
+fn summary_path(segment: &Path) -> PathBuf {
+    segment.with_extension("idx")
+}
+
+/// The summary of the closed segment at `segment`, if one was written for it, reads, and
+/// records the size the file has.
+fn read_summary(segment: &Path) -> Option<SegmentSummary> {
+    let text = fs::read(summary_path(segment)).ok()?;
+    let summary: SegmentSummary = serde_json::from_slice(&text).ok()?;
+    let len = fs::metadata(segment).ok()?.len();
+    (summary.version == SegmentSummary::VERSION && summary.bytes == len).then_some(summary)
+}
+
+/// Writes the summary of the closed segment `seg` (a temporary file renamed over, so a crash
+/// leaves the old one or none, never half of one). A failure is logged and costs only a scan
+/// of that segment at the next start.
+fn write_summary(seg: &Segment) {
+    let path = summary_path(&seg.path);
+    let tmp = path.with_extension("idx.tmp");
+    let written = serde_json::to_vec(&SegmentSummary::of(seg))
+        .map_err(io::Error::other)
+        .and_then(|body| {
+            let mut f = File::create(&tmp)?;
+            f.write_all(&body)?;
+            f.sync_data()?;
+            fs::rename(&tmp, &path)
+        });
+    if let Err(e) = written {
+        tracing::warn!(
+            path = %path.display(),
+            "step store: segment summary not written (the next start scans the segment): {e}"
+        );
+    }
+}
+
+/// The steps of the first `bytes` of the segment at `path`, up to a record that does not read.
+fn read_steps(path: &Path, bytes: u64) -> Result<Vec<Step>, StoreError> {
+    let mut data = Vec::new();
+    File::open(path)
+        .and_then(|f| f.take(bytes).read_to_end(&mut data))
+        .map_err(io_err(path))?;
+    Ok(parse_records(&data).0)
+}
+
+/// The records from the front of `data` up to the first that does not read, and the bytes they
+/// take.
+fn parse_records(data: &[u8]) -> (Vec<Step>, usize) {
     let mut steps = Vec::new();
     let mut at = 0usize;
     while at < data.len() {
@@ -677,6 +829,12 @@ fn scan_segment(path: &Path) -> Result<Scan, StoreError> {
             None => break,
         }
     }
+    (steps, at)
+}
+
+fn scan_segment(path: &Path) -> Result<Scan, StoreError> {
+    let data = fs::read(path).map_err(io_err(path))?;
+    let (steps, at) = parse_records(&data);
     Ok(Scan {
         steps,
         valid_bytes: at as u64,
@@ -810,6 +968,91 @@ mod tests {
         };
         assert!(matches!(store.plan("sorter", near), ReadPlan::Memory(_)));
         assert_eq!(store.plan("sorter", near).read().unwrap().steps.len(), 3);
+    }
+
+    /// A restart used to scan every step ever stored (1.2 s per day of one expert at 10 Hz,
+    /// `benches/store.rs`), before the server served anything. A closed segment's summary,
+    /// written when it closed, now stands for it: proven here by a record gone bad inside a
+    /// closed segment, which the open does not see and a read then stops at, serving the
+    /// rest. Without summaries (a store written before them, or summaries lost) the open
+    /// scans and writes them; one that does not match its segment's size is not used.
+    #[test]
+    fn a_restart_reads_closed_segments_summaries_not_their_steps() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig::new(dir.path());
+        config.segment_max_bytes = 600;
+        config.recent_steps = 5;
+        {
+            let mut store = StepStore::open(config.clone()).unwrap();
+            for seq in 0..40 {
+                store.append(&step("sorter", seq)).unwrap();
+            }
+        }
+        let segments = segment_files(dir.path(), "sorter");
+        let summaries = files_ending(dir.path(), "sorter", ".idx");
+        let firsts = |files: &[(u64, u64)]| files.iter().map(|f| f.0).collect::<Vec<_>>();
+        assert!(segments.len() >= 5, "{segments:?}");
+        assert_eq!(firsts(&summaries), firsts(&segments[..segments.len() - 1]));
+        // A byte of the second segment's first record goes bad.
+        let (bad_first, _) = segments[1];
+        let (next_first, _) = segments[2];
+        let bad = dir
+            .path()
+            .join(format!("steps/sorter/seg-{bad_first:020}.log"));
+        let mut bytes = fs::read(&bad).unwrap();
+        bytes[20] ^= 0xff;
+        fs::write(&bad, bytes).unwrap();
+        let store = StepStore::open(config.clone()).unwrap();
+        assert_eq!(store.recovery().corrupt_segments, 0, "not scanned");
+        assert_eq!(store.recovery().steps, 40);
+        assert_eq!((store.len("sorter"), store.next_seq("sorter")), (40, 40));
+        assert_eq!(store.last("sorter").unwrap().seq, 39);
+        // The newest 5 steps are in memory, across the segments they are in.
+        let recent: Vec<u64> = store.experts["sorter"]
+            .recent
+            .iter()
+            .map(|s| s.seq)
+            .collect();
+        assert_eq!(recent, vec![35, 36, 37, 38, 39]);
+        // The read stops in the bad segment and goes on after it.
+        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+        let expected: Vec<u64> = (0..40)
+            .filter(|&q| q < bad_first || q >= next_first)
+            .collect();
+        assert_eq!(seqs, expected);
+        assert_eq!(page.corrupt, vec![bad.clone()]);
+        drop(store);
+        // Without summaries: scanned (the bad segment is found and counted), and summarised
+        // again, all but the bad one.
+        for (first, _) in &summaries {
+            fs::remove_file(dir.path().join(format!("steps/sorter/seg-{first:020}.idx"))).unwrap();
+        }
+        let store = StepStore::open(config.clone()).unwrap();
+        assert_eq!(store.recovery().corrupt_segments, 1);
+        assert_eq!(store.recovery().steps, expected.len() as u64);
+        assert_eq!(store.next_seq("sorter"), 40);
+        let again = firsts(&files_ending(dir.path(), "sorter", ".idx"));
+        let closed_good: Vec<u64> = firsts(&segments[..segments.len() - 1])
+            .into_iter()
+            .filter(|&f| f != bad_first)
+            .collect();
+        assert_eq!(again, closed_good);
+        drop(store);
+        // A summary that does not match its segment's size is not used: scanned, rewritten.
+        let (first, len) = segments[0];
+        let idx = dir.path().join(format!("steps/sorter/seg-{first:020}.idx"));
+        let good = fs::read_to_string(&idx).unwrap();
+        let wrong = good.replace(
+            &format!("\"bytes\":{len}"),
+            &format!("\"bytes\":{}", len + 1),
+        );
+        assert_ne!(wrong, good);
+        fs::write(&idx, &wrong).unwrap();
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.recovery().steps, expected.len() as u64);
+        assert_eq!(fs::read_to_string(&idx).unwrap(), good);
+        assert_eq!(store.len("sorter"), expected.len() as u64);
     }
 
     #[test]
@@ -1027,11 +1270,17 @@ mod tests {
         assert_eq!(store.last("robot_b").unwrap().seq, 1);
     }
 
+    /// (first seq, bytes) of each of `expert`'s files ending in `.log` (segments).
     fn segment_files(dir: &Path, expert: &str) -> Vec<(u64, u64)> {
+        files_ending(dir, expert, ".log")
+    }
+
+    fn files_ending(dir: &Path, expert: &str, suffix: &str) -> Vec<(u64, u64)> {
         let mut out: Vec<(u64, u64)> = fs::read_dir(dir.join("steps").join(expert))
             .unwrap()
+            .map(|e| e.unwrap())
+            .filter(|e| e.file_name().to_str().unwrap().ends_with(suffix))
             .map(|e| {
-                let e = e.unwrap();
                 let name = e.file_name().into_string().unwrap();
                 let first = name[4..24].parse().unwrap();
                 (first, e.metadata().unwrap().len())
@@ -1082,6 +1331,13 @@ mod tests {
         assert_eq!(page.steps.len() as u64, 200 - first_kept);
         // The early plan's segments are gone: it reads nothing rather than failing.
         assert!(early.read().unwrap().steps.is_empty());
+        // Their summaries went with them; every closed segment kept has its own.
+        let summaries: Vec<u64> = files_ending(dir.path(), "sorter", ".idx")
+            .iter()
+            .map(|f| f.0)
+            .collect();
+        let closed: Vec<u64> = files[..files.len() - 1].iter().map(|f| f.0).collect();
+        assert_eq!(summaries, closed);
         drop(store);
         // Reopened, the same steps are there and retention holds.
         let store = StepStore::open(config).unwrap();

@@ -317,6 +317,11 @@ fn camera_alive(status: Option<&Value>, camera: &str) -> Option<bool> {
     camera_state(status?, camera)?["alive"].as_bool()
 }
 
+/// The camera's token is up but nothing arrives from it: the server no longer waits for it.
+fn camera_silent(status: Option<&Value>, camera: &str) -> Option<bool> {
+    camera_state(status?, camera)?["silent"].as_bool()
+}
+
 fn view_present(step: &Value, view: &str) -> bool {
     step["views"].as_array().is_some_and(|views| {
         views
@@ -519,16 +524,33 @@ impl Harness {
             .ok_or_else(|| anyhow!("mvsa/trajectory unreachable before the fault"))?;
         log(&format!("{name}: {} steps served before", before.len()));
         let t_fault = now_ns();
+        let fault_at = Instant::now();
         self.s.docker(inject)?;
+        // Until its token goes (at once, or after the session lease), a camera that sends
+        // nothing is marked silent and not waited for.
+        let mut silent_s = None;
         let (_, detect_s) = wait_for(
             &format!("status to show {camera} down"),
             detect_limit_s,
             POLL,
-            || Ok((camera_alive(self.s.status()?.as_ref(), camera) == Some(false)).then_some(())),
+            || {
+                let status = self.s.status()?;
+                if silent_s.is_none() && camera_silent(status.as_ref(), camera) == Some(true) {
+                    silent_s = Some(fault_at.elapsed().as_secs_f64());
+                }
+                Ok((camera_alive(status.as_ref(), camera) == Some(false)).then_some(()))
+            },
         )?;
         log(&format!(
-            "{name}: status shows {camera} down after {detect_s:.1} s"
+            "{name}: status shows {camera} down after {detect_s:.1} s (silent after {})",
+            silent_s.map_or_else(|| "-".to_owned(), |s| format!("{s:.1} s"))
         ));
+        if detect_s > 3.0 && silent_s.is_none_or(|s| s > 3.0) {
+            bail!(
+                "{name}: {camera}'s token stayed {detect_s:.1} s, and the server did not mark it \
+                 silent within 3 s (every step waited out the max wait for it)"
+            );
+        }
         // Steps go on without the view.
         wait_for(&format!("steps without view {view}"), 10.0, POLL, || {
             let steps = self.s.steps(t_fault)?.unwrap_or_default();
@@ -563,7 +585,11 @@ impl Harness {
         log(&format!(
             "{name}: {camera} back in the steps after {recover_s:.1} s"
         ));
-        let note = format!("{absent} steps without {view}, max gap {}", fmt_ms(gap));
+        let silent = silent_s.map_or_else(String::new, |s| format!(", silent after {s:.1} s"));
+        let note = format!(
+            "{absent} steps without {view}, max gap {}{silent}",
+            fmt_ms(gap)
+        );
         self.finish(
             name,
             &before,
