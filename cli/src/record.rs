@@ -13,6 +13,7 @@ use mvsa_domain::dataset::{
     CameraMeta, CameraStep, DatasetWriter, RgbFormat, StepRecord, unlabelled_experts,
 };
 use mvsa_edge_agent::encode::decode_pixels;
+use mvsa_fusion_server::metrics::LogLimiter;
 use mvsa_fusion_server::server::{CLOCK_PROBE_EVERY, query_clocks};
 use mvsa_fusion_server::sync::{
     ClockChange, ClockReading, ClockWatch, Pacer, SyncConfig, Synchronizer,
@@ -158,6 +159,9 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     let mut episode = writer.episode("ep000000")?;
 
     let mut sync = Synchronizer::new(cameras.len(), SyncConfig::for_rate(spec.frame_rate_hz));
+    // A camera sending once a second or less goes silent and back every time: logged at most
+    // every 10 s per camera, as the server does.
+    let silence_log = LogLimiter::new(Duration::from_secs(10));
     let mut pacers = vec![Pacer::default(); cameras.len()];
     let mut clocks = ClockWatch::new(cameras.len(), sync.config().tolerance_ns);
     // The camera hosts' clocks, queried as the fusion server does: the clock warning then says
@@ -286,15 +290,20 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
         }
         for (view, silent) in sync.take_silence_changes() {
             let camera = cameras[view].as_str();
+            let kind = if silent { "silent" } else { "heard" };
+            let Some(suppressed) = silence_log.check(&format!("{kind}/{camera}")) else {
+                continue;
+            };
             if silent {
                 tracing::warn!(
+                    suppressed,
                     camera,
                     "nothing arrived from camera {camera} for {:.0} ms: steps are recorded \
                      without it until it sends again",
                     sync.config().silent_after_ns as f64 * 1e-6
                 );
             } else {
-                tracing::info!(camera, "camera {camera} sends again");
+                tracing::info!(suppressed, camera, "camera {camera} sends again");
             }
         }
     }

@@ -1059,11 +1059,17 @@ fn infer_loop(s: &Shared, mut engine: Engine, lives: Vec<zenoh::pubsub::Publishe
 }
 
 /// Logs a camera falling silent (its token up, nothing arriving: sets stop waiting for it) or
-/// heard from again.
+/// heard from again, each at most every 10 s per camera (a camera sending once a second or
+/// less goes silent and back every time).
 fn report_silence(s: &Shared, config: &SyncConfig, (index, silent): SilenceChange) {
     let camera = s.cameras[index].as_str();
+    let kind = if silent { "silent" } else { "heard" };
+    let Some(suppressed) = s.log.check(&format!("{kind}/{camera}")) else {
+        return;
+    };
     if silent {
         tracing::warn!(
+            suppressed,
             camera,
             "nothing arrived from camera {camera} for {:.0} ms while its liveliness token stays \
              (camera unplugged or stalled, edge agent hung, or every frame refused: see \
@@ -1072,6 +1078,7 @@ fn report_silence(s: &Shared, config: &SyncConfig, (index, silent): SilenceChang
         );
     } else {
         tracing::info!(
+            suppressed,
             camera,
             "camera {camera} sends again; sets wait for it again"
         );
