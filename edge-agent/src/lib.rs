@@ -116,7 +116,7 @@ pub struct Args {
     /// patrol]; agents of one world share it (sim source).
     #[arg(long)]
     pub episode_s: Option<f64>,
-    /// Degradations of this camera, e.g. `noise@5s`, `dead@10s`, `drop=0.2@0s` (sim source; repeatable).
+    /// Degradations of this camera, e.g. `noise@5s`, `dead@10s`, `drop=0.2@0s`, `freeze@5s` (sim source; repeatable).
     #[arg(long = "degrade")]
     pub degrade: Vec<String>,
 

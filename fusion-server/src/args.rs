@@ -103,6 +103,11 @@ pub struct Args {
     #[arg(long, default_value_t = HealthLimits::default().min_rgb_std,
           value_parser = mvsa_model::health::parse_limit)]
     pub min_rgb_std: f32,
+    /// A camera whose picture stays the same, bit for bit, for this many seconds (a frozen
+    /// camera or driver: a real sensor's noise makes every frame differ) has its frames treated
+    /// as absent views until it changes, counted as unfit `frozen`; 0 turns the test off.
+    #[arg(long, default_value_t = crate::server::FROZEN_AFTER_S)]
+    pub frozen_after_s: f64,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -249,6 +254,14 @@ impl Args {
             max_saturated_fraction: self.max_saturated_fraction,
             min_rgb_std: self.min_rgb_std,
         };
+        if !(self.frozen_after_s.is_finite() && (0.0..=3600.0).contains(&self.frozen_after_s)) {
+            return Err(anyhow!(
+                "--frozen-after-s must be 0 (off) to 3600 s, got {}",
+                self.frozen_after_s
+            ));
+        }
+        config.frozen_after_frames =
+            crate::server::frozen_after_frames(self.frozen_after_s, config.spec.frame_rate_hz);
         config.ort_dylib = self.ort_dylib.clone();
         let cores = std::thread::available_parallelism().map_or(1, usize::from);
         if !(1..=cores).contains(&self.intra_threads) {
@@ -430,6 +443,28 @@ mod tests {
                 min_rgb_std: 0.0,
             }
         );
+        // The freeze test: a second of frames at the domain's 10 Hz, or as given; 0 is off.
+        assert_eq!(parse(&[]).unwrap().frozen_after_frames, 10);
+        assert_eq!(
+            parse(&["--frozen-after-s", "2.5"])
+                .unwrap()
+                .frozen_after_frames,
+            25
+        );
+        assert_eq!(
+            parse(&["--frozen-after-s", "0"])
+                .unwrap()
+                .frozen_after_frames,
+            0
+        );
+        for bad in [
+            "--frozen-after-s=-1",
+            "--frozen-after-s=NaN",
+            "--frozen-after-s=1e9",
+        ] {
+            let err = parse(&[bad]).unwrap_err().to_string();
+            assert!(err.contains("--frozen-after-s"), "{bad}: {err}");
+        }
         for (bad, says) in [
             ("--max-saturated-fraction=1.5", "1.5 is not in 0..=1"),
             ("--max-saturated-fraction=NaN", "NaN is not in 0..=1"),

@@ -220,6 +220,30 @@ pub fn decode_pixels(frame: &Frame) -> Result<RgbdFrame, Reject> {
     })
 }
 
+/// Whether a camera's pictures have stopped changing: a camera or driver that hands out its
+/// last buffer again (a frozen stream) sends valid frames, newly stamped, that show one
+/// instant over and over. A real sensor's noise makes two frames of even a still scene differ,
+/// so pictures identical bit for bit are that fault.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FreezeWatch {
+    last: Option<u32>,
+    repeats: u32,
+}
+
+impl FreezeWatch {
+    /// Takes a frame's RGB pixels; returns how many frames in a row before it showed the same.
+    pub fn observe(&mut self, rgb: &[u8]) -> u32 {
+        let digest = crc32fast::hash(rgb);
+        self.repeats = if self.last == Some(digest) {
+            self.repeats.saturating_add(1)
+        } else {
+            0
+        };
+        self.last = Some(digest);
+        self.repeats
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -251,6 +275,21 @@ mod tests {
             max_clock_skew_ns: 5_000_000_000,
             resolution: None,
         }
+    }
+
+    #[test]
+    fn a_picture_repeated_bit_for_bit_is_counted_until_one_differs() {
+        let mut w = FreezeWatch::default();
+        let (a, b) = (vec![7u8; 300], vec![8u8; 300]);
+        assert_eq!(w.observe(&a), 0);
+        assert_eq!([w.observe(&a), w.observe(&a), w.observe(&a)], [1, 2, 3]);
+        assert_eq!(w.observe(&b), 0);
+        // Alternating pictures (a camera slower than its agent, every frame sent twice) are
+        // never more than one repeat.
+        let runs: Vec<u32> = (0..10)
+            .map(|k| w.observe(if k / 2 % 2 == 0 { &a } else { &b }))
+            .collect();
+        assert!(runs.iter().all(|&r| r <= 1), "{runs:?}");
     }
 
     #[test]

@@ -31,7 +31,7 @@ use zenoh::sample::SampleKind;
 
 use crate::engine::{ActionHistory, EncoderMode, Engine, Inference, Input};
 use crate::experts::{ExpertSplitter, ExpertsConfig};
-use crate::intake::{Intake, Raw, Reject, Validator, decode_pixels};
+use crate::intake::{FreezeWatch, Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
@@ -69,6 +69,9 @@ pub struct Config {
     pub experts: Option<ExpertsConfig>,
     /// Frames the view-health check judges unfit are treated as absent views.
     pub health: HealthLimits,
+    /// A camera whose picture has not changed, bit for bit, for this many frames in a row is
+    /// frozen: its frames are absent views until it changes (0: never).
+    pub frozen_after_frames: u32,
     pub zenoh: zenoh::Config,
 }
 
@@ -78,7 +81,6 @@ impl Config {
         Self {
             sync: SyncConfig::for_rate(spec.frame_rate_hz),
             pace_hz: Some(spec.frame_rate_hz),
-            spec,
             models,
             data_dir,
             cams_prefix: CamPrefix::default(),
@@ -93,6 +95,8 @@ impl Config {
             encoder_mode: EncoderMode::Cached,
             experts: None,
             health: HealthLimits::default(),
+            frozen_after_frames: frozen_after_frames(FROZEN_AFTER_S, spec.frame_rate_hz),
+            spec,
             zenoh,
         }
     }
@@ -125,6 +129,21 @@ struct CameraState {
     rate_warned: bool,
     /// The camera is known to be thinned (logged once each time it starts).
     thinning_logged: bool,
+    /// Repeats of one picture, bit for bit (a frozen stream).
+    freeze: FreezeWatch,
+}
+
+/// How long a camera's picture may stay the same, bit for bit, before it is judged frozen.
+pub const FROZEN_AFTER_S: f64 = 1.0;
+
+/// The frames at `frame_rate_hz` in `seconds` (at least 1), or 0 for 0 seconds (off).
+pub fn frozen_after_frames(seconds: f64, frame_rate_hz: f64) -> u32 {
+    if seconds <= 0.0 {
+        return 0;
+    }
+    (seconds * frame_rate_hz)
+        .ceil()
+        .clamp(1.0, f64::from(u32::MAX)) as u32
 }
 
 /// A camera more than this far below the domain's frame rate (as a ratio) is warned about.
@@ -149,6 +168,7 @@ struct Shared {
     prefix: CamPrefix,
     preprocessing: Preprocessing,
     health: HealthLimits,
+    frozen_after_frames: u32,
     model_id: String,
     model_variant: String,
     intake: Mutex<Intake>,
@@ -341,6 +361,7 @@ impl Server {
             model_variant: format!("{:?}", engine.manifest().variant),
             preprocessing,
             health: config.health,
+            frozen_after_frames: config.frozen_after_frames,
             intake: Mutex::new(Intake::new(n, config.intake_queue)),
             intake_ready: Condvar::new(),
             sync: Mutex::new(Synchronizer::new(n, config.sync)),
@@ -927,6 +948,20 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
         }
         let prepared = checked.and_then(|frame| {
             let pixels = decode_pixels(&frame)?;
+            let repeats = lock(&s.camera_state)[index].freeze.observe(&pixels.rgb);
+            if s.frozen_after_frames > 0 && repeats >= s.frozen_after_frames {
+                // Frozen: absent for every expert, until the picture changes.
+                s.metrics.unfit(camera, "frozen");
+                if let Some(suppressed) = s.log.check(&format!("unfit/{camera}")) {
+                    tracing::warn!(
+                        suppressed,
+                        camera,
+                        "frame treated as an absent view: its picture is the same, bit for bit, \
+                         as the camera's last {repeats} frames (a frozen camera or driver)"
+                    );
+                }
+                return Ok((frame.capture_ns, frame.seq, vec![None; s.experts.len()]));
+            }
             let inputs = match splitter.as_mut() {
                 Some(splitter) => {
                     let (inputs, error) = splitter.split(index, &pixels, &s.preprocessing);

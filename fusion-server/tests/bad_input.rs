@@ -369,6 +369,95 @@ async fn frames_that_show_nothing_are_absent_views_counted_per_camera() -> anyho
     router.close().await
 }
 
+/// A camera whose stream freezes (its driver hands out the last picture again, newly stamped)
+/// sends valid frames that show one instant: the views would go on classifying a scene that
+/// is gone, and the action branch sees nothing move. After a second of pictures identical bit
+/// for bit they are absent views (counted unfit `frozen`), and the steps go on from the other
+/// two; frames of the still-live cameras, which carry sensor noise, never are.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_whose_picture_freezes_is_an_absent_view_after_a_second() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    let mut agents = agents(&router, &["front", "side"])?;
+    // Frozen from world time 0 (this test's start) on, whenever it starts.
+    agents.push(Agent::start_degraded(&router, "top", "freeze@0s")?);
+    let top_of = |status: &serde_json::Value| {
+        status["cameras"]
+            .as_array()
+            .and_then(|c| c.iter().find(|c| c["camera"] == "top").cloned())
+    };
+    let (status, top) = eventually_async(Duration::from_secs(30), "top frozen", || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        let top = top_of(&status)?;
+        (top["frames_unfit"]["frozen"].as_u64()? >= 20).then_some((status, top))
+    })
+    .await?;
+    let frozen = top["frames_unfit"]["frozen"].as_u64().unwrap();
+    // Accepted, every one of them: a second's worth (10 at 10 Hz) was used, the rest absent.
+    let accepted = top["frames_accepted"].as_u64().unwrap();
+    assert!(accepted >= frozen + 10, "{top}");
+    assert!(
+        status["rejected"].as_object().unwrap().is_empty(),
+        "{}",
+        status["rejected"]
+    );
+    for name in ["front", "side"] {
+        let cam = status["cameras"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["camera"] == name)
+            .unwrap();
+        assert!(cam["frames_unfit"].as_object().unwrap().is_empty(), "{cam}");
+    }
+    let steps = all_steps(&client).await?;
+    let view =
+        |step: &Step, name: &str| step.views.iter().find(|v| v.view == name).unwrap().clone();
+    let without_top: Vec<&Step> = steps.iter().filter(|s| !view(s, "top").present).collect();
+    assert!(
+        without_top.len() as u64 + 5 >= frozen,
+        "{} of {frozen}",
+        without_top.len()
+    );
+    for step in &without_top {
+        assert_eq!(view(step, "top").state_weight, 0.0, "{step:?}");
+        assert!(
+            view(step, "front").present && view(step, "side").present,
+            "{step:?}"
+        );
+        assert!(step.states.iter().all(|p| p.index.is_some()), "{step:?}");
+    }
+    // Once frozen, top stays absent: the newest 10 steps all go without it.
+    assert!(
+        steps.iter().rev().take(10).all(|s| !view(s, "top").present),
+        "{:?}",
+        steps
+            .iter()
+            .rev()
+            .take(10)
+            .map(|s| view(s, "top").present)
+            .collect::<Vec<_>>()
+    );
+    let (body, _) = get(&client, "mvsa/metrics")
+        .await?
+        .map_err(anyhow::Error::msg)?;
+    let metrics = String::from_utf8(body)?;
+    assert!(
+        counter_of(&metrics, "mvsa_frames_unfit_total{camera=\"top\"", "frozen") >= frozen,
+        "{metrics}"
+    );
+
+    for a in agents {
+        a.stop().await?;
+    }
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await
+}
+
 /// The binary refuses a data directory or domain spec it cannot use with one line naming each
 /// cause once: anyhow's chain printed the OS error and the TOML error of a message that embeds
 /// its source twice (`mvsa_domain::error_chain` prints for every MVSA binary).

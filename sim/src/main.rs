@@ -57,7 +57,7 @@ struct GenerateArgs {
     /// Episode length in seconds (default: domain's, onion 40, patrol 60).
     #[arg(long)]
     episode_s: Option<f64>,
-    /// CAMERA:KIND[=VALUE]@TIME, repeatable; KIND: noise, overexpose, dead, drop, jitter;
+    /// CAMERA:KIND[=VALUE]@TIME, repeatable; KIND: noise, overexpose, dead, drop, jitter, freeze;
     /// TIME world time (5s, 500ms) or +OFFSET into every episode.
     #[arg(long = "degrade")]
     degrade: Vec<String>,

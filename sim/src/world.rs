@@ -55,6 +55,9 @@ pub enum DegradationKind {
     Drops { probability: f64 },
     /// Capture time shifted uniformly within +-max_ns (default 30 ms).
     Jitter { max_ns: i64 },
+    /// Every frame shows, bit for bit, the picture of the instant the freeze began (a camera
+    /// or driver handing out its last buffer again); frames still come, newly stamped.
+    Freeze,
 }
 
 /// A degradation of one camera from a given time on.
@@ -87,7 +90,7 @@ fn parse_duration_ns(s: &str) -> Option<i64> {
 impl std::str::FromStr for Degradation {
     type Err = SimError;
 
-    /// `CAMERA:KIND[=VALUE][@TIME]`; KIND is noise, overexpose, dead, drop or jitter; TIME is
+    /// `CAMERA:KIND[=VALUE][@TIME]`; KIND is noise, overexpose, dead, drop, jitter or freeze; TIME is
     /// world time (`5s`, `500ms`) or, with a leading `+`, an offset into every episode.
     fn from_str(spec: &str) -> Result<Self, SimError> {
         let bad = |reason: &str| SimError::Degradation {
@@ -135,6 +138,7 @@ impl std::str::FromStr for Degradation {
                 gain: level(3.0, "exposure gain")?,
             },
             "dead" => DegradationKind::Dead,
+            "freeze" | "frozen" => DegradationKind::Freeze,
             "drop" | "drops" => {
                 let p = num(0.3)?;
                 if p > 1.0 {
@@ -159,7 +163,7 @@ impl std::str::FromStr for Degradation {
             },
             _ => {
                 return Err(bad(
-                    "unknown kind; use noise, overexpose, dead, drop or jitter",
+                    "unknown kind; use noise, overexpose, dead, drop, jitter or freeze",
                 ));
             }
         };
@@ -700,6 +704,24 @@ impl World {
         }
     }
 
+    /// The instant camera `camera`'s picture shows at `t_ns`: `t_ns`, or the start of a freeze
+    /// under way (the earliest, if several).
+    pub fn shown_at(&self, camera: usize, t_ns: i64) -> i64 {
+        self.degr
+            .iter()
+            .filter(|(c, k, f)| {
+                *c == camera
+                    && matches!(k, DegradationKind::Freeze)
+                    && self.degradation_active(*f, t_ns)
+            })
+            .map(|(_, _, f)| match *f {
+                DegradeFrom::World(t0) => t0,
+                DegradeFrom::EpisodeOffset(off) => t_ns - self.episode_of(t_ns).1 + off,
+            })
+            .min()
+            .unwrap_or(t_ns)
+    }
+
     /// Whether camera `camera` is dead at `t_ns`.
     pub fn is_dead(&self, camera: usize, t_ns: i64) -> bool {
         self.degr.iter().any(|(c, k, f)| {
@@ -866,6 +888,7 @@ impl World {
     /// renders, even if the camera is dead or drops this frame: ask [`World::capture`].
     pub fn render(&self, camera: usize, t_ns: i64, frame: &mut RgbdFrame) -> Result<(), SimError> {
         let rig = self.rig(camera)?;
+        let t_ns = self.shown_at(camera, t_ns);
         let scene = self.scene_at(t_ns);
         render::render(&scene, &rig.camera, &self.render_opts(camera, t_ns), frame);
         Ok(())
@@ -879,9 +902,11 @@ impl World {
         frame: &mut RgbdFrame,
     ) -> Result<CameraLabels, SimError> {
         let rig = self.rig(camera)?;
-        let scene = self.scene_at(t_ns);
+        // The pixels (and what is measured on them) of the instant shown; the truth of now.
+        let shown = self.shown_at(camera, t_ns);
+        let scene = self.scene_at(shown);
         let stats =
-            render::render_labelled(&scene, &rig.camera, &self.render_opts(camera, t_ns), frame);
+            render::render_labelled(&scene, &rig.camera, &self.render_opts(camera, shown), frame);
         let labels = self.labels_at(t_ns);
         let mut boxes = Vec::new();
         let mut in_view = Vec::new();
@@ -1013,6 +1038,14 @@ mod tests {
         );
         let d: Degradation = "cam1:drop=0.5@2".parse().unwrap();
         assert_eq!(d.kind, DegradationKind::Drops { probability: 0.5 });
+        let d: Degradation = "cam1:freeze@+2s".parse().unwrap();
+        assert_eq!(
+            (d.kind, d.from),
+            (
+                DegradationKind::Freeze,
+                DegradeFrom::EpisodeOffset(2_000_000_000)
+            )
+        );
         for bad in [
             "cam1:jitter=1001",
             "cam1:jitter=1e30@0s",
@@ -1127,6 +1160,39 @@ mod tests {
         assert!(jit.iter().all(|j| j.abs() <= 30_000_000));
         assert!(jit.iter().any(|j| *j != 0));
         assert_eq!(w.capture(2, 5), w.capture(2, 5));
+    }
+
+    /// A frozen camera shows the picture of the freeze's start, bit for bit (its own noise
+    /// included); before it, and in the other cameras, the frames change.
+    #[test]
+    fn a_frozen_camera_repeats_the_picture_of_the_freeze_start() {
+        let params = WorldParams {
+            width: 64,
+            height: 40,
+            degradations: vec!["front:freeze@1s".parse().unwrap()],
+            ..WorldParams::default()
+        };
+        let world = World::from_name("onion_sorting", 3, params).unwrap();
+        let shot = |camera: usize, t_ms: i64| {
+            let mut f = world.new_frame();
+            world.render(camera, t_ms * 1_000_000, &mut f).unwrap();
+            f
+        };
+        let front = world.camera_index("front").unwrap();
+        let side = world.camera_index("side").unwrap();
+        assert_ne!(shot(front, 800).rgb, shot(front, 900).rgb);
+        let frozen = shot(front, 1_000);
+        for t in [1_100, 1_500, 4_000] {
+            let f = shot(front, t);
+            assert_eq!(
+                (f.rgb == frozen.rgb, f.depth == frozen.depth),
+                (true, true),
+                "{t}"
+            );
+        }
+        assert_ne!(shot(side, 1_100).rgb, shot(side, 1_500).rgb);
+        assert_eq!(world.shown_at(front, 4_000_000_000), 1_000_000_000);
+        assert_eq!(world.shown_at(side, 4_000_000_000), 4_000_000_000);
     }
 }
 

@@ -76,12 +76,27 @@ impl Agent {
         seed: u64,
         epoch_ns: u64,
     ) -> Result<Self> {
-        Self::start_full(router, domain, camera, seed, epoch_ns, 10.0)
+        Self::start_full(router, domain, camera, seed, epoch_ns, 10.0, &[])
     }
 
     /// An onion-sorting agent capturing at `fps` instead of the domain's 10 Hz.
     pub fn start_at(router: &TestRouter, camera: &str, fps: f64) -> Result<Self> {
-        Self::start_full(router, "onion_sorting", camera, SEED, epoch_ns(), fps)
+        Self::start_full(router, "onion_sorting", camera, SEED, epoch_ns(), fps, &[])
+    }
+
+    /// An onion-sorting agent whose camera the simulator degrades (`--degrade`, e.g.
+    /// `freeze@2s`, world time from [`epoch_ns`]).
+    pub fn start_degraded(router: &TestRouter, camera: &str, degrade: &str) -> Result<Self> {
+        let degrade = [degrade.to_owned()];
+        Self::start_full(
+            router,
+            "onion_sorting",
+            camera,
+            SEED,
+            epoch_ns(),
+            10.0,
+            &degrade,
+        )
     }
 
     fn start_full(
@@ -91,6 +106,7 @@ impl Agent {
         seed: u64,
         epoch_ns: u64,
         fps: f64,
+        degrade: &[String],
     ) -> Result<Self> {
         let mut args = mvsa_edge_agent::Args::sim_client(camera, router.endpoint())?;
         args.domain = domain.to_owned();
@@ -100,6 +116,7 @@ impl Agent {
         args.episode_s = Some(episode_s(domain));
         args.fps = Some(fps);
         args.stats_interval_s = 0.0;
+        args.degrade = degrade.to_vec();
         // Lossless, as the training datasets are stored (the demo does the same).
         args.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;
         let config = mvsa_edge_agent::Config::from_args(&args)?;
