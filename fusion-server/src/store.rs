@@ -928,6 +928,21 @@ mod tests {
         (dir, config, seg)
     }
 
+    /// A store of 40 steps of `sorter` in segments of 600 bytes (two or three steps each) with
+    /// the newest 5 in memory, closed: its folder and config.
+    fn forty_steps_in_small_segments() -> (tempfile::TempDir, StoreConfig) {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig::new(dir.path());
+        config.segment_max_bytes = 600;
+        config.recent_steps = 5;
+        let mut store = StepStore::open(config.clone()).unwrap();
+        for seq in 0..40 {
+            store.append(&step("sorter", seq)).unwrap();
+        }
+        drop(store);
+        (dir, config)
+    }
+
     fn all(range_limit: usize) -> Range {
         Range {
             since_ns: 0,
@@ -938,16 +953,7 @@ mod tests {
 
     #[test]
     fn steps_survive_reopen_across_segments_and_memory_window() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut config = StoreConfig::new(dir.path());
-        config.segment_max_bytes = 600;
-        config.recent_steps = 5;
-        {
-            let mut store = StepStore::open(config.clone()).unwrap();
-            for seq in 0..40 {
-                store.append(&step("sorter", seq)).unwrap();
-            }
-        }
+        let (_dir, config) = forty_steps_in_small_segments();
         let store = StepStore::open(config).unwrap();
         assert_eq!(store.next_seq("sorter"), 40);
         assert_eq!(store.len("sorter"), 40);
@@ -978,16 +984,7 @@ mod tests {
     /// scans and writes them; one that does not match its segment's size is not used.
     #[test]
     fn a_restart_reads_closed_segments_summaries_not_their_steps() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut config = StoreConfig::new(dir.path());
-        config.segment_max_bytes = 600;
-        config.recent_steps = 5;
-        {
-            let mut store = StepStore::open(config.clone()).unwrap();
-            for seq in 0..40 {
-                store.append(&step("sorter", seq)).unwrap();
-            }
-        }
+        let (dir, config) = forty_steps_in_small_segments();
         let segments = segment_files(dir.path(), "sorter");
         let summaries = files_ending(dir.path(), "sorter", ".idx");
         let firsts = |files: &[(u64, u64)]| files.iter().map(|f| f.0).collect::<Vec<_>>();
