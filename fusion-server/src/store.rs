@@ -375,6 +375,10 @@ impl StepStore {
         if !self.experts.contains_key(&expert) {
             let dir = self.config.dir.join("steps").join(&expert);
             fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+            // The expert's folder entry must survive a power cut as its first segment's does.
+            if let Ok(d) = File::open(self.config.dir.join("steps")) {
+                let _ = d.sync_all();
+            }
             self.experts.insert(
                 expert.clone(),
                 ExpertLog {
@@ -431,6 +435,15 @@ impl StepStore {
                 write_summary(closed);
             }
             let path = log.dir.join(format!("seg-{:020}.log", step.seq));
+            // Created before the directory is synced: the new file's directory entry (and the
+            // closed segment's summary) must survive a power cut too. (The sync used to come
+            // before the file existed, leaving its entry to the file system's goodwill.)
+            let f = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .map_err(io_err(&path))?;
+            log.file = Some(f);
             log.segments.push(Segment {
                 path,
                 first_seq: step.seq,
@@ -439,7 +452,6 @@ impl StepStore {
                 first_time_ns: u64::MAX,
                 last_time_ns: 0,
             });
-            // The new file's directory entry must survive a power cut too.
             if let Ok(d) = File::open(&log.dir) {
                 let _ = d.sync_all();
             }
