@@ -39,12 +39,17 @@ async fn main() -> ExitCode {
         .await
         .map(|s| {
             println!(
-                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}{}",
+                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}{}{}",
                 s.steps,
                 s.partial_steps,
                 s.frames,
                 s.rejected,
                 s.thinned,
+                if s.frozen.is_empty() {
+                    String::new()
+                } else {
+                    format!("; frozen, not recorded {:?}", s.frozen)
+                },
                 if s.clock_suspects.is_empty() {
                     String::new()
                 } else {

@@ -13,8 +13,11 @@ use mvsa_domain::dataset::{
     CameraMeta, CameraStep, DatasetWriter, RgbFormat, StepRecord, unlabelled_experts,
 };
 use mvsa_edge_agent::encode::decode_pixels;
+use mvsa_fusion_server::intake::FreezeWatch;
 use mvsa_fusion_server::metrics::LogLimiter;
-use mvsa_fusion_server::server::{CLOCK_PROBE_EVERY, query_clocks};
+use mvsa_fusion_server::server::{
+    CLOCK_PROBE_EVERY, FROZEN_AFTER_S, frozen_after_frames, query_clocks,
+};
 use mvsa_fusion_server::sync::{
     ClockChange, ClockReading, ClockWatch, Pacer, SyncConfig, Synchronizer,
 };
@@ -59,6 +62,10 @@ pub struct RecordSummary {
     /// Frames left out, by camera, to record a camera faster than the domain's frame rate at
     /// that rate (the rate the dataset declares and the networks train at; see [`Pacer`]).
     pub thinned: BTreeMap<String, u64>,
+    /// Frames not written, by camera, because its picture had stayed the same bit for bit for
+    /// a second (a frozen stream, as the fusion server judges it): their steps record the
+    /// camera as giving no frame, so no network trains on a picture of an instant gone by.
+    pub frozen: BTreeMap<String, u64>,
     /// Cameras whose capture delay was further from the others' than the sync tolerance (their
     /// host clock is off, so they are absent from most steps; see [`ClockWatch`]), with the
     /// offset in ms when first judged off.
@@ -160,8 +167,10 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
 
     let mut sync = Synchronizer::new(cameras.len(), SyncConfig::for_rate(spec.frame_rate_hz));
     // A camera sending once a second or less goes silent and back every time: logged at most
-    // every 10 s per camera, as the server does.
-    let silence_log = LogLimiter::new(Duration::from_secs(10));
+    // every 10 s per camera and kind, as the server does.
+    let warn_log = LogLimiter::new(Duration::from_secs(10));
+    let mut freeze = vec![FreezeWatch::default(); cameras.len()];
+    let frozen_after = frozen_after_frames(FROZEN_AFTER_S, spec.frame_rate_hz);
     let mut pacers = vec![Pacer::default(); cameras.len()];
     let mut clocks = ClockWatch::new(cameras.len(), sync.config().tolerance_ns);
     // The camera hosts' clocks, queried as the fusion server does: the clock warning then says
@@ -259,6 +268,22 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                 let mut cs = CameraStep::default();
                 if let Some((t, frame)) = slot {
                     match decode_pixels(frame) {
+                        Ok(pixels)
+                            if frozen_after > 0
+                                && freeze[view].observe(&pixels.rgb) >= frozen_after =>
+                        {
+                            let camera = cameras[view].as_str();
+                            *summary.frozen.entry(camera.to_owned()).or_default() += 1;
+                            if let Some(suppressed) = warn_log.check(&format!("frozen/{camera}")) {
+                                tracing::warn!(
+                                    suppressed,
+                                    camera,
+                                    "camera {camera}'s picture has not changed, bit for bit, for \
+                                     {frozen_after} frames (a frozen camera or driver): its frames \
+                                     are not recorded until it changes"
+                                );
+                            }
+                        }
                         Ok(pixels) => {
                             if let Err(e) =
                                 episode.write_frame(&cameras[view], frame.seq, *t as i64, &pixels)
@@ -291,7 +316,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
         for (view, silent) in sync.take_silence_changes() {
             let camera = cameras[view].as_str();
             let kind = if silent { "silent" } else { "heard" };
-            let Some(suppressed) = silence_log.check(&format!("{kind}/{camera}")) else {
+            let Some(suppressed) = warn_log.check(&format!("{kind}/{camera}")) else {
                 continue;
             };
             if silent {

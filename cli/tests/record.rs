@@ -30,6 +30,19 @@ async fn record_agents(
     frames: u64,
     seconds: f64,
 ) -> anyhow::Result<mvsa_cli::record::RecordSummary> {
+    record_degraded(router, out, cameras, fps, frames, seconds, &[]).await
+}
+
+/// [`record_agents`] with the sim degrading cameras: `(camera, --degrade value)`.
+async fn record_degraded(
+    router: &TestRouter,
+    out: &std::path::Path,
+    cameras: &[&str],
+    fps: f64,
+    frames: u64,
+    seconds: f64,
+    degrade: &[(&str, &str)],
+) -> anyhow::Result<mvsa_cli::record::RecordSummary> {
     let seconds = seconds.to_string();
     let args = Cli::try_parse_from([
         "record",
@@ -56,6 +69,11 @@ async fn record_agents(
         flags.fps = Some(fps);
         flags.max_frames = Some(frames);
         flags.rgb_encoding = mvsa_edge_agent::encode::RgbCodec::Png;
+        flags.degrade = degrade
+            .iter()
+            .filter(|(c, _)| *c == camera)
+            .map(|(_, d)| (*d).to_owned())
+            .collect();
         let config = mvsa_edge_agent::Config::from_args(&flags)?;
         agents.push(tokio::spawn(mvsa_edge_agent::run(
             config,
@@ -145,6 +163,35 @@ async fn a_camera_faster_than_the_domain_is_recorded_at_its_rate() -> anyhow::Re
         gaps_ms.len() >= 15 && (95.0..105.0).contains(&mean),
         "{gaps_ms:?}"
     );
+    router.close().await
+}
+
+/// A camera whose stream freezes is recorded for a second (a still scene for all the recorder
+/// knows), then its frames are left out and counted, as the fusion server treats them: no
+/// network trains on a picture of an instant gone by. The other cameras are recorded whole.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frozen_camera_is_not_recorded_after_a_second() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    let degrade = [("top", "freeze@0s")];
+    let summary = record_degraded(&router, &out, &CAMERAS, 10.0, 40, 3.5, &degrade).await?;
+    assert!(summary.rejected.is_empty(), "{summary:?}");
+    let frozen = summary.frozen.get("top").copied().unwrap_or(0);
+    let top = summary.frames.get("top").copied().unwrap_or(0);
+    assert!(frozen >= 10 && (10..=12).contains(&top), "{summary:?}");
+    assert_eq!(summary.frozen.len(), 1, "{summary:?}");
+    let front = summary.frames.get("front").copied().unwrap_or(0);
+    assert!(front >= top + frozen, "{summary:?}");
+    let dataset = Dataset::open(&out)?;
+    let with_top: Vec<bool> = dataset
+        .steps(0)
+        .map(|s| s.map(|s| s.record.cameras["top"].frame.is_some()))
+        .collect::<Result<_, _>>()?;
+    // Recorded while it could still be a still scene, then not.
+    let first_absent = with_top.iter().position(|&p| !p).unwrap();
+    assert!(with_top[first_absent..].iter().all(|&p| !p), "{with_top:?}");
     router.close().await
 }
 
