@@ -268,10 +268,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                 let mut cs = CameraStep::default();
                 if let Some((t, frame)) = slot {
                     match decode_pixels(frame) {
-                        Ok(pixels)
-                            if frozen_after > 0
-                                && freeze[view].observe(&pixels.rgb) >= frozen_after =>
-                        {
+                        Ok(pixels) if freeze[view].frozen(&pixels.rgb, frozen_after).is_some() => {
                             let camera = cameras[view].as_str();
                             *summary.frozen.entry(camera.to_owned()).or_default() += 1;
                             if let Some(suppressed) = warn_log.check(&format!("frozen/{camera}")) {

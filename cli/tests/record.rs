@@ -21,20 +21,8 @@ struct Cli {
 }
 
 /// Records `seconds` of the sim agents of `cameras` (world seed 9) capturing `frames` frames
-/// at `fps`.
+/// at `fps`, the sim degrading cameras as `degrade` says: `(camera, --degrade value)`.
 async fn record_agents(
-    router: &TestRouter,
-    out: &std::path::Path,
-    cameras: &[&str],
-    fps: f64,
-    frames: u64,
-    seconds: f64,
-) -> anyhow::Result<mvsa_cli::record::RecordSummary> {
-    record_degraded(router, out, cameras, fps, frames, seconds, &[]).await
-}
-
-/// [`record_agents`] with the sim degrading cameras: `(camera, --degrade value)`.
-async fn record_degraded(
     router: &TestRouter,
     out: &std::path::Path,
     cameras: &[&str],
@@ -93,7 +81,7 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
     let router = TestRouter::start().await?;
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
-    let summary = record_agents(&router, &out, &CAMERAS, 10.0, 45, 3.0).await?;
+    let summary = record_agents(&router, &out, &CAMERAS, 10.0, 45, 3.0, &[]).await?;
     assert!(summary.steps >= 25, "{summary:?}");
     assert!(summary.rejected.is_empty(), "{summary:?}");
 
@@ -141,7 +129,7 @@ async fn a_camera_faster_than_the_domain_is_recorded_at_its_rate() -> anyhow::Re
     let router = TestRouter::start().await?;
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
-    let summary = record_agents(&router, &out, &CAMERAS, 30.0, 120, 3.0).await?;
+    let summary = record_agents(&router, &out, &CAMERAS, 30.0, 120, 3.0, &[]).await?;
     assert!(summary.rejected.is_empty(), "{summary:?}");
     for camera in ["front", "side", "top"] {
         let written = summary.frames.get(camera).copied().unwrap_or(0);
@@ -176,7 +164,7 @@ async fn a_frozen_camera_is_not_recorded_after_a_second() -> anyhow::Result<()> 
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
     let degrade = [("top", "freeze@0s")];
-    let summary = record_degraded(&router, &out, &CAMERAS, 10.0, 40, 3.5, &degrade).await?;
+    let summary = record_agents(&router, &out, &CAMERAS, 10.0, 40, 3.5, &degrade).await?;
     assert!(summary.rejected.is_empty(), "{summary:?}");
     let frozen = summary.frozen.get("top").copied().unwrap_or(0);
     let top = summary.frames.get("top").copied().unwrap_or(0);
@@ -219,7 +207,7 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
         }
         client
     });
-    let summary = record_agents(&router, &out, &["front", "side"], 10.0, 45, 4.0).await?;
+    let summary = record_agents(&router, &out, &["front", "side"], 10.0, 45, 4.0, &[]).await?;
     clock.abort();
     mvsa_tests::close_session(top.await?).await?;
     // The clock query: top's host clock 300 ms behind, the edge agents' on this host's.

@@ -242,6 +242,15 @@ impl FreezeWatch {
         self.last = Some(digest);
         self.repeats
     }
+
+    /// [`FreezeWatch::observe`], judged: `Some(repeats)` when the picture has been the same for
+    /// `after` frames or more (`after` 0: never).
+    pub fn frozen(&mut self, rgb: &[u8], after: u32) -> Option<u32> {
+        if after == 0 {
+            return None;
+        }
+        Some(self.observe(rgb)).filter(|&repeats| repeats >= after)
+    }
 }
 
 #[cfg(test)]

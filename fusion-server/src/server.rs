@@ -207,7 +207,10 @@ impl Shared {
     fn snapshot(&self) -> Snapshot {
         let states = lock(&self.camera_state).clone();
         let clocks = lock(&self.clocks).clone();
-        let silent = lock(&self.sync).silent();
+        let (silent, sync) = {
+            let sync = lock(&self.sync);
+            (sync.silent(), sync.counters())
+        };
         let store = lock(&self.store);
         Snapshot {
             alive: states.iter().map(|s| s.alive).collect(),
@@ -225,7 +228,7 @@ impl Shared {
                 .map(|i| clocks.reading(i).map(|r| r.offset_ms * 1e-3))
                 .collect(),
             intake_dropped: lock(&self.intake).dropped().to_vec(),
-            sync: lock(&self.sync).counters(),
+            sync,
             steps_stored: store
                 .experts()
                 .map(|e| (e.to_owned(), store.len(e)))
@@ -948,8 +951,10 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
         }
         let prepared = checked.and_then(|frame| {
             let pixels = decode_pixels(&frame)?;
-            let repeats = lock(&s.camera_state)[index].freeze.observe(&pixels.rgb);
-            if s.frozen_after_frames > 0 && repeats >= s.frozen_after_frames {
+            let frozen = lock(&s.camera_state)[index]
+                .freeze
+                .frozen(&pixels.rgb, s.frozen_after_frames);
+            if let Some(repeats) = frozen {
                 // Frozen: absent for every expert, until the picture changes.
                 s.metrics.unfit(camera, "frozen");
                 if let Some(suppressed) = s.log.check(&format!("unfit/{camera}")) {

@@ -739,8 +739,8 @@ impl<T> Synchronizer<T> {
 
     /// Notes that a frame of `camera` arrived at `now_ns`: a silent camera is waited for again.
     fn heard(&mut self, camera: usize, now_ns: u64) {
-        self.first_heard_ns.get_or_insert(now_ns);
         if let Some(stream) = self.streams.get_mut(camera) {
+            self.first_heard_ns.get_or_insert(now_ns);
             stream.heard_ns = Some(stream.heard_ns.map_or(now_ns, |t| t.max(now_ns)));
             if std::mem::take(&mut stream.silent) {
                 self.changes.push((camera, false));
@@ -825,11 +825,9 @@ impl<T> Synchronizer<T> {
     ) -> Result<(), PushError> {
         let tolerance = self.config.tolerance_ns;
         let last_set = self.last_set_ns;
-        if camera < self.streams.len() {
-            // Heard, even if refused below: a camera whose frames come late is not silent
-            // (were it not waited for, its frames would never be in time again).
-            self.heard(camera, now_ns);
-        }
+        // Heard, even if refused below: a camera whose frames come late is not silent (were it
+        // not waited for, its frames would never be in time again).
+        self.heard(camera, now_ns);
         let stream = self
             .streams
             .get_mut(camera)

@@ -328,24 +328,13 @@ async fn frames_that_show_nothing_are_absent_views_counted_per_camera() -> anyho
         assert!((9.5..10.5).contains(&hz), "{camera}: {hz}");
     }
     let st = status().await.unwrap();
-    let cam = st["cameras"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|c| c["camera"] == "front")
-        .unwrap()
-        .clone();
+    let cam = camera_status(&st, "front").unwrap();
     let unfit = cam["frames_unfit"]["saturated"].as_u64().unwrap()
         + cam["frames_unfit"]["flat"].as_u64().unwrap();
     assert!(unfit >= 6, "{cam}");
     assert!(cam["frames_accepted"].as_u64().unwrap() >= unfit, "{cam}");
     for side in ["side", "top"] {
-        let c = st["cameras"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|c| c["camera"] == side)
-            .unwrap();
+        let c = camera_status(&st, side).unwrap();
         assert!(c["frames_unfit"].as_object().unwrap().is_empty(), "{c}");
     }
     // Every step has a decision from the other views and front absent, with no weight.
@@ -384,14 +373,9 @@ async fn a_camera_whose_picture_freezes_is_an_absent_view_after_a_second() -> an
     let mut agents = agents(&router, &["front", "side"])?;
     // Frozen from world time 0 (this test's start) on, whenever it starts.
     agents.push(Agent::start_degraded(&router, "top", "freeze@0s")?);
-    let top_of = |status: &serde_json::Value| {
-        status["cameras"]
-            .as_array()
-            .and_then(|c| c.iter().find(|c| c["camera"] == "top").cloned())
-    };
     let (status, top) = eventually_async(Duration::from_secs(30), "top frozen", || async {
         let status = get_json(&client, "mvsa/status").await.ok()?;
-        let top = top_of(&status)?;
+        let top = camera_status(&status, "top")?;
         (top["frames_unfit"]["frozen"].as_u64()? >= 20).then_some((status, top))
     })
     .await?;
@@ -405,12 +389,7 @@ async fn a_camera_whose_picture_freezes_is_an_absent_view_after_a_second() -> an
         status["rejected"]
     );
     for name in ["front", "side"] {
-        let cam = status["cameras"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|c| c["camera"] == name)
-            .unwrap();
+        let cam = camera_status(&status, name).unwrap();
         assert!(cam["frames_unfit"].as_object().unwrap().is_empty(), "{cam}");
     }
     let steps = all_steps(&client).await?;
@@ -615,11 +594,7 @@ async fn a_camera_that_sends_nothing_while_its_token_stays_is_not_waited_for() -
     let top_present = |step: &Step| step.views.iter().any(|v| v.view == "top" && v.present);
     let status_of_top = || async {
         let status = get_json(&client, "mvsa/status").await.ok()?;
-        let top = status["cameras"]
-            .as_array()?
-            .iter()
-            .find(|c| c["camera"] == "top")?
-            .clone();
+        let top = camera_status(&status, "top")?;
         Some((status, top))
     };
     let steps_with_top_since = |since: u64| {
@@ -763,11 +738,6 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
             }
         })
     };
-    let camera = |status: &serde_json::Value, name: &str| {
-        status["cameras"]
-            .as_array()
-            .and_then(|c| c.iter().find(|c| c["camera"] == name).cloned())
-    };
     // Flagged, and every camera with a clock queryable measured (the first query goes out a
     // second after the server starts).
     let status = eventually_async(
@@ -778,8 +748,8 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
             let measured = honest
                 .iter()
                 .chain(&["top"])
-                .all(|&c| camera(&status, c).is_some_and(|c| c["clock_offset_ms"].is_f64()));
-            let flagged = camera(&status, "top")?["clock_suspect"] == true;
+                .all(|&c| camera_status(&status, c).is_some_and(|c| c["clock_offset_ms"].is_f64()));
+            let flagged = camera_status(&status, "top")?["clock_suspect"] == true;
             let counted = !side_dead || status["rejected"]["clock_reading"].as_u64() >= Some(1);
             (flagged && measured && counted).then_some(status)
         },
@@ -798,11 +768,11 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
         a.stop().await?;
     }
     server.stop().await?;
-    let top = camera(&status, "top").unwrap();
+    let top = camera_status(&status, "top").unwrap();
     let delay = top["capture_delay_ms"].as_f64().unwrap();
     assert!((280.0..450.0).contains(&delay), "{top}");
     for &name in honest {
-        let cam = camera(&status, name).unwrap();
+        let cam = camera_status(&status, name).unwrap();
         assert_eq!(cam["clock_suspect"], false, "{cam}");
         assert!(cam["capture_delay_ms"].as_f64().unwrap() < 150.0, "{cam}");
         // The edge agents answer the clock query: the same host clock as the server's.

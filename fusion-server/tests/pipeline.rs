@@ -83,13 +83,7 @@ async fn steps_flow_survive_a_lost_camera_and_a_server_restart() -> anyhow::Resu
     .await?;
     let detect = lost_at.elapsed();
     let status = get_json(&client, "mvsa/status").await?;
-    let top_status = status["cameras"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|c| c["camera"] == "top")
-        .unwrap()
-        .clone();
+    let top_status = camera_status(&status, "top").unwrap();
     assert_eq!(top_status["alive"], false, "{top_status}");
     let steps = all_steps(&client).await?;
     let without: Vec<&Step> = steps.iter().filter(|s| !view_present(s, "top")).collect();

@@ -186,6 +186,15 @@ pub async fn get(
     })
 }
 
+/// `camera`'s entry in a `mvsa/status` document.
+pub fn camera_status(status: &serde_json::Value, camera: &str) -> Option<serde_json::Value> {
+    status["cameras"]
+        .as_array()?
+        .iter()
+        .find(|c| c["camera"] == camera)
+        .cloned()
+}
+
 pub async fn get_json(session: &zenoh::Session, selector: &str) -> Result<serde_json::Value> {
     match get(session, selector).await? {
         Ok((body, _)) => Ok(serde_json::from_slice(&body)?),
