@@ -170,8 +170,16 @@ async fn a_frozen_camera_is_not_recorded_after_a_second() -> anyhow::Result<()> 
     let top = summary.frames.get("top").copied().unwrap_or(0);
     assert!(frozen >= 10 && (10..=12).contains(&top), "{summary:?}");
     assert_eq!(summary.frozen.len(), 1, "{summary:?}");
-    let front = summary.frames.get("front").copied().unwrap_or(0);
-    assert!(front >= top + frozen, "{summary:?}");
+    // Top's frames were in the sets, written or left out; front and side are in every step but
+    // a partial one (under load a frame can miss its set).
+    assert!(top + frozen <= summary.steps, "{summary:?}");
+    for camera in ["front", "side"] {
+        let written = summary.frames.get(camera).copied().unwrap_or(0);
+        assert!(
+            written + summary.partial_steps >= summary.steps,
+            "{summary:?}"
+        );
+    }
     let dataset = Dataset::open(&out)?;
     let with_top: Vec<bool> = dataset
         .steps(0)

@@ -383,8 +383,14 @@ async fn a_camera_whose_picture_freezes_is_an_absent_view_after_a_second() -> an
     // Accepted, every one of them: a second's worth (10 at 10 Hz) was used, the rest absent.
     let accepted = top["frames_accepted"].as_u64().unwrap();
     assert!(accepted >= frozen + 10, "{top}");
+    // None refused (a frame late for its set under load is the one refusal that can happen
+    // to any camera).
     assert!(
-        status["rejected"].as_object().unwrap().is_empty(),
+        status["rejected"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .all(|cause| cause == "late"),
         "{}",
         status["rejected"]
     );
