@@ -51,6 +51,10 @@ pub const MAX_QUEUE: usize = 64;
 
 /// The longest `--stats-interval-s`: one stats line a day.
 const MAX_STATS_INTERVAL_S: f64 = 86_400.0;
+/// `--reopen-after-s`: two of a device's one-second frame waits, and its bounds.
+pub const DEFAULT_REOPEN_AFTER: Duration = Duration::from_secs(2);
+const MIN_REOPEN_AFTER_S: f64 = 1.0;
+const MAX_REOPEN_AFTER_S: f64 = 3600.0;
 
 /// Zenoh's default wait before dropping a congested message is 1 ms, which silently loses large
 /// frames on any hiccup; a third of a 30 FPS frame period rides those out (see the README).
@@ -136,6 +140,10 @@ pub struct Args {
     #[cfg(feature = "realsense")]
     #[arg(long)]
     pub realsense_lib: Option<PathBuf>,
+    /// Seconds a camera device (v4l2, realsense) may give no frame before the agent closes it
+    /// and opens it again, as after an unplug; 0: never [default: 2, 1 to 3600].
+    #[arg(long)]
+    pub reopen_after_s: Option<f64>,
 
     /// Start over when the replay ends.
     #[arg(long = "loop")]
@@ -237,6 +245,8 @@ pub struct Config {
     pub encoder: Encoder,
     pub queue: usize,
     pub stats_interval: Option<Duration>,
+    /// Camera devices: how long without a frame before the device is reopened (None: never).
+    pub reopen_after: Option<Duration>,
     pub cams_prefix: CamPrefix,
     pub zenoh: zenoh::Config,
 }
@@ -284,6 +294,34 @@ impl Config {
                 ),
             ));
         }
+        let device = match args.source {
+            SourceKind::Sim | SourceKind::Replay | SourceKind::Tum => false,
+            #[cfg(feature = "v4l2")]
+            SourceKind::V4l2 => true,
+            SourceKind::Realsense => true,
+        };
+        let reopen_after = match args.reopen_after_s {
+            Some(_) if !device => {
+                return Err(flag(
+                    "--reopen-after-s",
+                    "applies to camera devices (--source v4l2 or realsense) only".into(),
+                ));
+            }
+            Some(0.0) => None,
+            Some(s) if s.is_finite() && (MIN_REOPEN_AFTER_S..=MAX_REOPEN_AFTER_S).contains(&s) => {
+                Some(Duration::from_secs_f64(s))
+            }
+            Some(s) => {
+                return Err(flag(
+                    "--reopen-after-s",
+                    format!(
+                        "must be 0 (never) or {MIN_REOPEN_AFTER_S} to {MAX_REOPEN_AFTER_S} s (a \
+                         device waits up to a second for each frame), got {s}"
+                    ),
+                ));
+            }
+            None => device.then_some(DEFAULT_REOPEN_AFTER),
+        };
         let dataset = || {
             args.dataset.clone().ok_or_else(|| {
                 flag(
@@ -358,6 +396,7 @@ impl Config {
             queue: args.queue,
             stats_interval: (args.stats_interval_s > 0.0)
                 .then(|| Duration::from_secs_f64(args.stats_interval_s)),
+            reopen_after,
             cams_prefix,
             zenoh,
         })
@@ -389,27 +428,50 @@ impl Config {
                 device,
                 width,
                 height,
-            } => Box::new(source::v4l2::V4l2Source::open(
-                device,
-                &self.camera,
-                *width,
-                *height,
-                self.fps.unwrap_or(DEFAULT_FPS),
-            )?),
+            } => {
+                let (device, camera, width, height) =
+                    (device.clone(), self.camera.clone(), *width, *height);
+                let fps = self.fps.unwrap_or(DEFAULT_FPS);
+                self.reopening(Box::new(move || {
+                    source::v4l2::V4l2Source::open(&device, &camera, width, height, fps)
+                        .map(|s| Box::new(s) as Box<dyn Source>)
+                }))?
+            }
             #[cfg(feature = "realsense")]
             SourceConfig::Realsense {
                 library,
                 serial,
                 width,
                 height,
-            } => Box::new(source::realsense::RealsenseSource::open(
-                library.as_deref(),
-                serial.as_deref(),
-                &self.camera,
-                *width,
-                *height,
-                self.fps.unwrap_or(DEFAULT_FPS),
-            )?),
+            } => {
+                let (library, mut serial, camera) =
+                    (library.clone(), serial.clone(), self.camera.clone());
+                let (width, height, fps) = (*width, *height, self.fps.unwrap_or(DEFAULT_FPS));
+                self.reopening(Box::new(move || {
+                    let source = source::realsense::RealsenseSource::open(
+                        library.as_deref(),
+                        serial.as_deref(),
+                        &camera,
+                        width,
+                        height,
+                        fps,
+                    )?;
+                    // Opened again, it must be the same camera, not the first one found.
+                    serial.get_or_insert_with(|| source.serial().to_owned());
+                    Ok(Box::new(source) as Box<dyn Source>)
+                }))?
+            }
+        })
+    }
+
+    /// Opens a camera device with `open`, and wraps it to be opened again by `open` when it
+    /// gives no frame for `reopen_after`.
+    #[cfg(any(feature = "v4l2", feature = "realsense"))]
+    fn reopening(&self, mut open: source::reopen::Opener) -> Result<Box<dyn Source>, SourceError> {
+        let device = open()?;
+        Ok(match self.reopen_after {
+            Some(after) => Box::new(source::reopen::Reopening::new(device, open, after)),
+            None => device,
         })
     }
 }
@@ -611,6 +673,7 @@ pub async fn run(
                     dropped = s.dropped_queue,
                     missed_ticks = s.missed_ticks,
                     skipped = ?s.skipped,
+                    reopens = s.reopens,
                     encode_ms = format!("{:.2}", s.encode_ms_mean()),
                     "stats"
                 );
@@ -730,6 +793,7 @@ fn capture_loop(
             }
             Captured::End => return Ok(CaptureEnd::SourceEnded),
         }
+        stats.reopens.store(source.reopens(), Ordering::Relaxed);
         // A lost frame still consumes its sequence number, so receivers see the gap.
         seq += 1;
         if max_frames.is_some_and(|max| captured >= max) {

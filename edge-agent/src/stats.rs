@@ -16,6 +16,8 @@ pub struct Stats {
     pub missed_ticks: AtomicU64,
     pub encode_errors: AtomicU64,
     pub publish_errors: AtomicU64,
+    /// Times the camera was closed and opened again after giving no frame (`--reopen-after-s`).
+    pub reopens: AtomicU64,
     /// Total time spent encoding (images plus wire format), ns.
     pub encode_ns_total: AtomicU64,
     skipped: Mutex<BTreeMap<&'static str, u64>>,
@@ -31,6 +33,7 @@ pub struct Snapshot {
     pub missed_ticks: u64,
     pub encode_errors: u64,
     pub publish_errors: u64,
+    pub reopens: u64,
     pub encode_ns_total: u64,
     /// Ticks the source gave no frame for, by cause (dead camera, dropped frame, corrupt file...).
     pub skipped: BTreeMap<&'static str, u64>,
@@ -55,6 +58,7 @@ impl Stats {
             missed_ticks: get(&self.missed_ticks),
             encode_errors: get(&self.encode_errors),
             publish_errors: get(&self.publish_errors),
+            reopens: get(&self.reopens),
             encode_ns_total: get(&self.encode_ns_total),
             skipped: self
                 .skipped

@@ -205,6 +205,44 @@ async fn bad_flags_are_refused_with_their_name() {
             &["--camera", "front", "--source", "replay"][..],
             "--dataset",
         ),
+        // A simulated camera is never unplugged.
+        (
+            &["--camera", "front", "--reopen-after-s", "2"][..],
+            "--reopen-after-s",
+        ),
+        (
+            &[
+                "--camera",
+                "front",
+                "--source",
+                "realsense",
+                "--reopen-after-s",
+                "0.5",
+            ][..],
+            "--reopen-after-s",
+        ),
+        (
+            &[
+                "--camera",
+                "front",
+                "--source",
+                "realsense",
+                "--reopen-after-s",
+                "NaN",
+            ][..],
+            "--reopen-after-s",
+        ),
+        (
+            &[
+                "--camera",
+                "front",
+                "--source",
+                "realsense",
+                "--reopen-after-s",
+                "1e30",
+            ][..],
+            "--reopen-after-s",
+        ),
     ] {
         let err = Config::from_args(&agent_args(&router, extra))
             .unwrap_err()
@@ -212,6 +250,29 @@ async fn bad_flags_are_refused_with_their_name() {
         assert!(err.starts_with(flag), "{extra:?}: {err}");
     }
     router.close().await.unwrap();
+}
+
+/// A camera device is reopened after 2 s without a frame unless told otherwise; 0 turns it off.
+#[cfg(feature = "realsense")]
+#[test]
+fn reopen_after_defaults_to_two_seconds_and_zero_turns_it_off() {
+    let parse = |extra: &[&str]| {
+        let args = Args::try_parse_from(
+            ["edge-agent", "--camera", "front", "--source", "realsense"]
+                .into_iter()
+                .chain(extra.iter().copied()),
+        )
+        .unwrap();
+        Config::from_args(&args).unwrap().reopen_after
+    };
+    assert_eq!(parse(&[]), Some(mvsa_edge_agent::DEFAULT_REOPEN_AFTER));
+    assert_eq!(parse(&["--reopen-after-s", "0"]), None);
+    assert_eq!(
+        parse(&["--reopen-after-s", "7.5"]),
+        Some(Duration::from_millis(7500))
+    );
+    let sim = Args::try_parse_from(["edge-agent", "--camera", "front"]).unwrap();
+    assert_eq!(Config::from_args(&sim).unwrap().reopen_after, None);
 }
 
 struct Agent(Child);

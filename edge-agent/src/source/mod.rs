@@ -2,6 +2,7 @@
 
 #[cfg(feature = "realsense")]
 pub mod realsense;
+pub mod reopen;
 pub mod replay;
 pub mod sim;
 pub mod tum;
@@ -55,6 +56,11 @@ pub trait Source: Send {
 
     /// Captures the frame due at host time `capture_ns` into `frame`.
     fn capture(&mut self, capture_ns: u64, frame: &mut RgbdFrame) -> Result<Captured, SourceError>;
+
+    /// How many times the device was closed and opened again ([`reopen::Reopening`]).
+    fn reopens(&self) -> u64 {
+        0
+    }
 }
 
 /// Checks a replayed image against the stream's size: a size change mid-stream is skipped.

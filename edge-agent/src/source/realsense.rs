@@ -142,6 +142,13 @@ fn copy_depth(src: &VideoFrame, width: usize, out: &mut [u16]) -> bool {
     true
 }
 
+impl RealsenseSource {
+    /// The device's serial number.
+    pub fn serial(&self) -> &str {
+        &self.pipeline.device().serial
+    }
+}
+
 impl Source for RealsenseSource {
     fn info(&self) -> &SourceInfo {
         &self.info

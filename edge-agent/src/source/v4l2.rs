@@ -2,22 +2,33 @@
 //!
 //! Asks the driver for YUYV (or accepts MJPG) at the requested size and the agent's rate, and
 //! converts each frame to RGB8. The stamp is the host clock at dequeue, like every source's.
+//!
+//! A tick waits at most [`FRAME_TIMEOUT`] for a frame (without a timeout a stalled device would
+//! hold the capture thread forever); an unplugged device fails each tick at once (ENODEV) until
+//! the agent reopens it (`source::reopen`).
 
 use std::path::Path;
+use std::time::Duration;
 
 use mvsa_domain::dataset::RgbdFrame;
 use mvsa_proto::CameraId;
 use v4l::buffer::Type;
 use v4l::io::mmap::Stream;
-use v4l::io::traits::CaptureStream;
+use v4l::io::traits::{CaptureStream, Stream as _};
 use v4l::video::Capture;
 use v4l::{Device, FourCC};
 
 use super::{Captured, Source, SourceError, SourceInfo};
 
+/// How long a tick waits for a frame before counting the tick as skipped.
+const FRAME_TIMEOUT: Duration = Duration::from_secs(1);
+/// `ENODEV`: the device is gone (unplugged).
+const ENODEV: i32 = 19;
+
 pub struct V4l2Source {
     info: SourceInfo,
-    stream: Stream<'static>,
+    /// Always `Some` until dropped, stopped by hand then (see the `Drop` impl).
+    stream: Option<Stream<'static>>,
     fourcc: FourCC,
     stride: usize,
 }
@@ -66,8 +77,9 @@ impl V4l2Source {
         let _ = dev.set_params(&v4l::video::capture::Parameters::with_fps(
             fps.round().max(1.0) as u32,
         ));
-        let stream = Stream::with_buffers(&dev, Type::VideoCapture, 2)
+        let mut stream = Stream::with_buffers(&dev, Type::VideoCapture, 2)
             .map_err(|e| setup("cannot start streaming", e))?;
+        stream.set_timeout(FRAME_TIMEOUT);
         Ok(Self {
             info: SourceInfo {
                 camera: camera.clone(),
@@ -79,7 +91,7 @@ impl V4l2Source {
                 recorded_fps: None,
                 recording: false,
             },
-            stream,
+            stream: Some(stream),
             fourcc: fmt.fourcc,
             stride: fmt.stride as usize,
         })
@@ -122,8 +134,20 @@ impl Source for V4l2Source {
 
     fn capture(&mut self, capture_ns: u64, frame: &mut RgbdFrame) -> Result<Captured, SourceError> {
         let (w, h) = (self.info.width, self.info.height);
-        let (buf, meta) = match self.stream.next() {
+        let Some(stream) = self.stream.as_mut() else {
+            return Ok(Captured::Skipped {
+                cause: "device_error",
+                detail: "the stream is closed".into(),
+            });
+        };
+        let (buf, meta) = match stream.next() {
             Ok(next) => next,
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
+                return Ok(Captured::Skipped {
+                    cause: "device_timeout",
+                    detail: format!("no frame within {} ms", FRAME_TIMEOUT.as_millis()),
+                });
+            }
             Err(e) => {
                 return Ok(Captured::Skipped {
                     cause: "device_error",
@@ -156,6 +180,28 @@ impl Source for V4l2Source {
             });
         }
         Ok(Captured::Frame { capture_ns })
+    }
+}
+
+impl Drop for V4l2Source {
+    /// v4l's stream stops streaming when dropped and panics if that fails for any reason but
+    /// ENODEV (an unplugged device). Stopped here first: stopping twice is allowed, so after a
+    /// stop that worked or met ENODEV the drop's own stop cannot panic. After any other failure
+    /// its buffers and file are left to the process rather than panicking the capture thread.
+    fn drop(&mut self) {
+        let Some(mut stream) = self.stream.take() else {
+            return;
+        };
+        match stream.stop() {
+            Err(e) if e.raw_os_error() != Some(ENODEV) => {
+                tracing::warn!(
+                    camera = %self.info.camera,
+                    "the video device did not stop streaming, its buffers are left open: {e}"
+                );
+                std::mem::forget(stream);
+            }
+            _ => drop(stream),
+        }
     }
 }
 
