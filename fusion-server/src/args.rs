@@ -71,6 +71,13 @@ pub struct Args {
     /// deleted, oldest first; default: no limit).
     #[arg(long)]
     pub retain_mib: Option<u64>,
+    /// Read every closed segment of the store whole every N hours, to find records gone bad on
+    /// disk before a query needs them (0 = never; fractions allowed, at least a second).
+    #[arg(long, default_value_t = crate::scrub::SCRUB_EVERY.as_secs_f64() / 3600.0)]
+    pub scrub_every_h: f64,
+    /// The most the store's scrub reads per second, MiB (at least 1).
+    #[arg(long, default_value_t = crate::scrub::SCRUB_RATE >> 20)]
+    pub scrub_mib_s: u64,
     /// ONNX Runtime library (default: ORT_DYLIB_PATH, then .cache/onnxruntime, then the exe dir).
     #[arg(long)]
     pub ort_dylib: Option<PathBuf>,
@@ -111,6 +118,9 @@ pub struct Args {
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
+
+/// The longest `--scrub-every-h`: a year.
+const MAX_SCRUB_EVERY_H: f64 = 8760.0;
 
 fn ms(flag: &str, v: f64) -> Result<u64> {
     if v.is_finite() && v >= 0.0 {
@@ -250,6 +260,24 @@ impl Args {
             }
             config.retention.max_bytes = Some(mib.saturating_mul(1 << 20));
         }
+        config.scrub = match self.scrub_every_h {
+            0.0 => None,
+            h if h.is_finite() && (1.0 / 3600.0..=MAX_SCRUB_EVERY_H).contains(&h) => {
+                if self.scrub_mib_s == 0 {
+                    return Err(anyhow!("--scrub-mib-s must be at least 1"));
+                }
+                Some(crate::scrub::ScrubConfig {
+                    every: Duration::from_secs_f64(h * 3600.0),
+                    rate_bytes_per_s: self.scrub_mib_s.saturating_mul(1 << 20),
+                })
+            }
+            h => {
+                return Err(anyhow!(
+                    "--scrub-every-h must be 0 (never) or a second (0.0003) to a year \
+                     ({MAX_SCRUB_EVERY_H}) of hours, got {h}"
+                ));
+            }
+        };
         config.health = HealthLimits {
             max_saturated_fraction: self.max_saturated_fraction,
             min_rgb_std: self.min_rgb_std,
@@ -335,6 +363,33 @@ mod tests {
             &["--retain-hours", "NaN"],
             &["--retain-hours", "1e30"],
             &["--retain-mib", "0"],
+        ] {
+            let err = parse(bad).unwrap_err().to_string();
+            let flag = bad[0].split('=').next().unwrap_or_default();
+            assert!(err.contains(flag), "{bad:?}: {err}");
+        }
+    }
+
+    #[test]
+    fn scrub_flags_set_the_pass_interval_and_rate_and_bad_values_are_refused() {
+        use crate::scrub::ScrubConfig;
+        assert_eq!(parse(&[]).unwrap().scrub, Some(ScrubConfig::default()));
+        assert_eq!(parse(&["--scrub-every-h", "0"]).unwrap().scrub, None);
+        assert_eq!(
+            parse(&["--scrub-every-h", "0.5", "--scrub-mib-s", "4"])
+                .unwrap()
+                .scrub,
+            Some(ScrubConfig {
+                every: Duration::from_secs(1800),
+                rate_bytes_per_s: 4 << 20,
+            })
+        );
+        for bad in [
+            &["--scrub-every-h", "0.0001"][..],
+            &["--scrub-every-h=-1"],
+            &["--scrub-every-h", "NaN"],
+            &["--scrub-every-h", "1e30"],
+            &["--scrub-mib-s", "0"],
         ] {
             let err = parse(bad).unwrap_err().to_string();
             let flag = bad[0].split('=').next().unwrap_or_default();

@@ -5,7 +5,7 @@
 //! - [`sync`]: approximate-time synchronization with a maximum wait.
 //! - [`experts`]: detector, trackers and per-expert masking for domains with several experts.
 //! - [`engine`]: the state graph, the cached action encoder, the temporal head, the decision.
-//! - [`store`]: the durable step store.
+//! - [`store`]: the durable step store; [`scrub`]: its background verification.
 //! - [`query`]: `mvsa/trajectory` parameters and formats.
 //! - [`metrics`]: counters and the Prometheus text.
 //! - [`server`]: the running server; [`args`]: its command line; [`client`]: paging through
@@ -18,6 +18,7 @@ pub mod experts;
 pub mod intake;
 pub mod metrics;
 pub mod query;
+pub mod scrub;
 pub mod server;
 pub mod store;
 pub mod sync;

@@ -211,6 +211,8 @@ pub struct Snapshot {
     pub steps_stored: BTreeMap<String, u64>,
     /// Deleted by the store's retention since it opened: segments, steps, bytes.
     pub retired: crate::store::Retired,
+    /// The store's scrub (`None`: off).
+    pub scrub: Option<crate::scrub::ScrubStatus>,
 }
 
 /// The Prometheus text exposition of everything.
@@ -381,6 +383,32 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "Segments retention could not delete (kept, served, tried again at the next pass).",
         vec![(String::new(), s.retired.failed)],
     );
+    if let Some(scrub) = &s.scrub {
+        counter(
+            "mvsa_store_scrub_passes_total",
+            "Passes of the store's scrub (every closed segment read whole) finished.",
+            vec![(String::new(), scrub.passes)],
+        );
+        counter(
+            "mvsa_store_scrub_read_bytes_total",
+            "Bytes the store's scrub has read.",
+            vec![(String::new(), scrub.bytes_read)],
+        );
+        let finished_s = scrub
+            .last_pass
+            .as_ref()
+            .map_or(0.0, |p| p.finished_unix_ms as f64 * 1e-3);
+        let _ = writeln!(
+            out,
+            "# HELP mvsa_store_scrub_corrupt_segments Closed segments the scrub found corrupt \
+             (the last pass and the running one).\n# TYPE mvsa_store_scrub_corrupt_segments \
+             gauge\nmvsa_store_scrub_corrupt_segments {}\n# HELP \
+             mvsa_store_scrub_last_pass_timestamp_seconds When the last scrub pass ended, Unix \
+             time (0: none yet).\n# TYPE mvsa_store_scrub_last_pass_timestamp_seconds \
+             gauge\nmvsa_store_scrub_last_pass_timestamp_seconds {finished_s}",
+            scrub.corrupt.len()
+        );
+    }
     let _ = writeln!(
         out,
         "# HELP mvsa_steps_stored Steps in the durable store, per expert.\n# TYPE mvsa_steps_stored gauge"

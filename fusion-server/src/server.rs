@@ -34,6 +34,7 @@ use crate::experts::{ExpertSplitter, ExpertsConfig};
 use crate::intake::{FreezeWatch, Intake, Raw, Reject, Validator, decode_pixels};
 use crate::metrics::{LogLimiter, Metrics, Snapshot};
 use crate::query;
+use crate::scrub::{PassRecord, Scrub, ScrubConfig, ScrubStatus};
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
 use crate::sync::{
     ClockChange, ClockReading, ClockWatch, Pacer, PushError, SilenceChange, SyncConfig, SyncSet,
@@ -62,6 +63,8 @@ pub struct Config {
     pub durability: Durability,
     /// How much history the step store keeps per expert (default: all of it).
     pub retention: Retention,
+    /// The background read of the store's closed segments (`crate::scrub`); `None`: never.
+    pub scrub: Option<ScrubConfig>,
     pub ort_dylib: Option<PathBuf>,
     pub session: SessionOptions,
     pub encoder_mode: EncoderMode,
@@ -90,6 +93,7 @@ impl Config {
             clock_probe_every: Some(CLOCK_PROBE_EVERY),
             durability: Durability::EveryStep,
             retention: Retention::default(),
+            scrub: Some(ScrubConfig::default()),
             ort_dylib: None,
             session: SessionOptions::default(),
             encoder_mode: EncoderMode::Cached,
@@ -178,6 +182,8 @@ struct Shared {
     camera_state: Mutex<Vec<CameraState>>,
     validators: Mutex<Vec<Validator>>,
     store: Mutex<StepStore>,
+    /// What the store's scrub has done (`None`: it is off).
+    scrub: Option<Scrub>,
     metrics: Metrics,
     log: LogLimiter,
     stop: AtomicBool,
@@ -234,6 +240,7 @@ impl Shared {
                 .map(|e| (e.to_owned(), store.len(e)))
                 .collect(),
             retired: store.retired(),
+            scrub: self.scrub.as_ref().map(Scrub::status),
         }
     }
 }
@@ -337,6 +344,9 @@ impl Server {
         let store = StepStore::open(store_config)
             .with_context(|| format!("data dir {}", config.data_dir.display()))?;
         let recovery = store.recovery().clone();
+        let last_scrub = config
+            .scrub
+            .and_then(|_| PassRecord::load(&config.data_dir));
         tracing::info!(
             steps = recovery.steps,
             truncated_bytes = recovery.truncated_bytes,
@@ -372,6 +382,7 @@ impl Server {
             camera_state: Mutex::new(vec![CameraState::default(); n]),
             validators: Mutex::new(validators),
             store: Mutex::new(store),
+            scrub: config.scrub.map(|c| Scrub::new(&c, last_scrub.as_ref())),
             metrics: Metrics::new(cameras.iter().map(|c| c.as_str().to_owned()).collect()),
             log: LogLimiter::new(Duration::from_secs(10)),
             stop: AtomicBool::new(false),
@@ -409,6 +420,18 @@ impl Server {
                 .name("mvsa-infer".into())
                 .spawn(move || infer_loop(&s, engine, lives))?,
         );
+        if let Some(scrub) = config.scrub {
+            let (s, dir) = (shared.clone(), config.data_dir.clone());
+            threads.push(
+                std::thread::Builder::new()
+                    .name("mvsa-scrub".into())
+                    .spawn(move || {
+                        if let Some(state) = &s.scrub {
+                            crate::scrub::run(scrub, &dir, last_scrub, &s.store, state, &s.stop);
+                        }
+                    })?,
+            );
+        }
 
         let s = shared.clone();
         let frames = session
@@ -1386,6 +1409,8 @@ struct Status {
     /// Every camera host's clock, queried, reads more than the sync tolerance off this host's,
     /// all on one side: this host's clock is off (step times are the cameras').
     clock_off_from_cameras: bool,
+    /// The store's background verification (`null`: off).
+    store_scrub: Option<ScrubStatus>,
 }
 
 fn status(s: &Shared) -> Status {
@@ -1476,6 +1501,7 @@ fn status(s: &Shared) -> Status {
         },
         rejected,
         clock_off_from_cameras: clocks.own_clock_off(),
+        store_scrub: snap.scrub,
         model: ModelStatus {
             id: s.model_id.clone(),
             variant: s.model_variant.clone(),

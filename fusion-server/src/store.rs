@@ -17,7 +17,9 @@
 //! the size it records, so a restart costs the same at any history length. A closed segment
 //! without a valid summary is scanned (corruption inside it stops its read there and is
 //! counted, without deleting anything) and summarised; a record that goes bad after its
-//! segment was summarised ends that segment's part of a read ([`Page::corrupt`]).
+//! segment was summarised ends that segment's part of a read ([`Page::corrupt`]). So that such
+//! a record is found before a query needs it, the server's scrub (`crate::scrub`) reads every
+//! closed segment through [`verify_segment`] in the background.
 //!
 //! Retention ([`Retention`], off by default): whole closed segments are deleted, oldest first,
 //! once their newest step is older than `max_age` behind the expert's newest step (capture
@@ -565,6 +567,133 @@ impl StepStore {
             .collect();
         ReadPlan::Disk { extents, range }
     }
+
+    /// Every expert's closed segments (all but the one being written), as indexed, for
+    /// [`verify_segment`] to read without the store's lock.
+    pub fn closed_segments(&self) -> Vec<ClosedSegment> {
+        self.experts
+            .iter()
+            .flat_map(|(expert, log)| {
+                let closed = log.segments.len().saturating_sub(1);
+                log.segments[..closed].iter().map(|s| ClosedSegment {
+                    expert: expert.clone(),
+                    path: s.path.clone(),
+                    first_seq: s.first_seq,
+                    bytes: s.bytes,
+                    count: s.count,
+                    first_time_ns: s.first_time_ns,
+                    last_time_ns: s.last_time_ns,
+                })
+            })
+            .collect()
+    }
+}
+
+/// A closed segment and what the store's index holds it to contain.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ClosedSegment {
+    pub expert: String,
+    pub path: PathBuf,
+    pub first_seq: u64,
+    /// The bytes a read covers.
+    pub bytes: u64,
+    pub count: u64,
+    pub first_time_ns: u64,
+    pub last_time_ns: u64,
+}
+
+/// What reading a closed segment whole found.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Verdict {
+    /// Every record reads, and they are the steps the index says.
+    Sound,
+    /// Deleted (by retention) since it was listed.
+    Gone,
+    /// The first fault, `at_byte` into the file: a read over the segment stops there (the
+    /// steps before it are served).
+    Corrupt { at_byte: u64, reason: String },
+}
+
+/// Reads the closed segment `seg` whole: each record's length, checksum and decoding, the
+/// steps' expert and seqs (consecutive from the segment's first), and their count and times and
+/// the file's size against the index. `pace` is told the bytes of each record read and
+/// returns false to stop, and then `None` is returned. A file that cannot be opened or read
+/// (an I/O error: a bad sector) is a fault like a bad record.
+pub fn verify_segment(seg: &ClosedSegment, pace: &mut dyn FnMut(u64) -> bool) -> Option<Verdict> {
+    let corrupt = |at_byte: u64, reason: String| Some(Verdict::Corrupt { at_byte, reason });
+    let file = match File::open(&seg.path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Some(Verdict::Gone),
+        Err(e) => return corrupt(0, format!("cannot be opened: {e}")),
+    };
+    let len = match file.metadata() {
+        Ok(m) => m.len(),
+        Err(e) => return corrupt(0, format!("cannot be read: {e}")),
+    };
+    if len < seg.bytes {
+        return corrupt(
+            len,
+            format!(
+                "the file is {len} bytes, shorter than the {} the store holds",
+                seg.bytes
+            ),
+        );
+    }
+    let mut reader = BufReader::with_capacity(1 << 16, file.take(seg.bytes));
+    let (mut at, mut count) = (0u64, 0u64);
+    let (mut first_ns, mut last_ns) = (u64::MAX, 0u64);
+    while at < seg.bytes {
+        let (step, used) = match read_record(&mut reader) {
+            Ok(Some(record)) => record,
+            Ok(None) => return corrupt(at, "a record cut short".into()),
+            Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => {
+                return corrupt(at, "a record cut short".into());
+            }
+            Err(e) if e.kind() == io::ErrorKind::InvalidData => {
+                return corrupt(at, format!("a record does not read ({e})"));
+            }
+            Err(e) => return corrupt(at, format!("cannot be read: {e}")),
+        };
+        let due = seg.first_seq + count;
+        if step.seq != due || step.expert.as_str() != seg.expert {
+            return corrupt(
+                at,
+                format!(
+                    "a record holds step {} of expert {} where step {due} of {} was due",
+                    step.seq,
+                    step.expert.as_str(),
+                    seg.expert
+                ),
+            );
+        }
+        count += 1;
+        first_ns = first_ns.min(step.time_ns);
+        last_ns = last_ns.max(step.time_ns);
+        at += used;
+        if !pace(used) {
+            return None;
+        }
+    }
+    if (count, first_ns, last_ns) != (seg.count, seg.first_time_ns, seg.last_time_ns) {
+        return corrupt(
+            seg.bytes,
+            format!(
+                "{count} steps at {first_ns}..{last_ns} ns where the store holds {} at {}..{} ns",
+                seg.count, seg.first_time_ns, seg.last_time_ns
+            ),
+        );
+    }
+    if len > seg.bytes {
+        return corrupt(
+            seg.bytes,
+            format!(
+                "{} bytes past its last step that the store cannot read (a bad record found \
+                 when it opened, or the file written to since)",
+                len - seg.bytes
+            ),
+        );
+    }
+    Some(Verdict::Sound)
 }
 
 /// Deletes the closed segments `retention` no longer keeps, oldest first, with their summaries,
@@ -674,7 +803,7 @@ impl ReadPlan {
                     let mut reader = BufReader::new(file.take(bytes));
                     loop {
                         let step = match read_record(&mut reader) {
-                            Ok(Some(step)) => step,
+                            Ok(Some((step, _))) => step,
                             Ok(None) => break,
                             // A closed segment is not scanned at open (its summary stands for
                             // it): a record that went bad since ends its read here.
@@ -871,7 +1000,9 @@ fn parse_record(data: &[u8]) -> Option<(Step, usize)> {
     (used == payload.len()).then_some((step, 8 + len as usize))
 }
 
-fn read_record(reader: &mut impl Read) -> io::Result<Option<Step>> {
+/// The next record from `reader`: its step and the bytes it took; `None` at the end (or
+/// within the first 8 bytes of a record).
+fn read_record(reader: &mut impl Read) -> io::Result<Option<(Step, u64)>> {
     let mut header = [0u8; 8];
     match reader.read_exact(&mut header) {
         Ok(()) => {}
@@ -882,23 +1013,28 @@ fn read_record(reader: &mut impl Read) -> io::Result<Option<Step>> {
     if len > MAX_RECORD_BYTES {
         return Err(io::Error::new(
             io::ErrorKind::InvalidData,
-            format!("record of {len} bytes"),
+            format!("its length reads {len} bytes, over the {MAX_RECORD_BYTES} limit"),
         ));
     }
     let mut record = vec![0u8; 8 + len as usize];
     record[..8].copy_from_slice(&header);
     reader.read_exact(&mut record[8..])?;
     parse_record(&record)
-        .map(|(s, _)| Some(s))
-        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, "corrupt record"))
+        .map(|(s, used)| Some((s, used as u64)))
+        .ok_or_else(|| {
+            io::Error::new(
+                io::ErrorKind::InvalidData,
+                "it fails its checksum or does not decode",
+            )
+        })
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use mvsa_proto::{ExpertId, Prediction, ViewContribution};
 
-    fn step(expert: &str, seq: u64) -> Step {
+    pub(crate) fn step(expert: &str, seq: u64) -> Step {
         Step {
             expert: ExpertId::new(expert).unwrap(),
             seq,
@@ -942,7 +1078,7 @@ mod tests {
 
     /// A store of 40 steps of `sorter` in segments of 600 bytes (two or three steps each) with
     /// the newest 5 in memory, closed: its folder and config.
-    fn forty_steps_in_small_segments() -> (tempfile::TempDir, StoreConfig) {
+    pub(crate) fn forty_steps_in_small_segments() -> (tempfile::TempDir, StoreConfig) {
         let dir = tempfile::tempdir().unwrap();
         let mut config = StoreConfig::new(dir.path());
         config.segment_max_bytes = 600;
@@ -1248,6 +1384,110 @@ mod tests {
         let store = StepStore::open(config).unwrap();
         assert_eq!(store.len("sorter"), 2);
         assert!(store.recovery().truncated_bytes > 0);
+    }
+
+    /// Verifies `seg` to the end, returning the verdict and the bytes `pace` was told of.
+    fn verify(seg: &ClosedSegment) -> (Verdict, u64) {
+        let mut paced = 0;
+        let verdict = verify_segment(seg, &mut |n| {
+            paced += n;
+            true
+        });
+        (verdict.unwrap(), paced)
+    }
+
+    #[test]
+    fn the_scrub_finds_every_closed_segment_sound_and_reads_each_byte_once() {
+        let (_dir, config) = forty_steps_in_small_segments();
+        let store = StepStore::open(config).unwrap();
+        let closed = store.closed_segments();
+        let files = segment_files(&store.config.dir, "sorter");
+        // Every segment but the newest, in order.
+        assert_eq!(closed.len(), files.len() - 1);
+        for (seg, (first, len)) in closed.iter().zip(&files) {
+            assert_eq!((seg.first_seq, seg.bytes), (*first, *len));
+            assert_eq!(verify(seg), (Verdict::Sound, *len), "{seg:?}");
+        }
+        for pair in closed.windows(2) {
+            assert_eq!(pair[0].first_seq + pair[0].count, pair[1].first_seq);
+        }
+        assert!(closed.iter().map(|s| s.count).sum::<u64>() < 40);
+    }
+
+    #[test]
+    fn the_scrub_names_where_a_closed_segment_went_bad() {
+        let (dir, config) = forty_steps_in_small_segments();
+        let closed = StepStore::open(config.clone()).unwrap().closed_segments();
+        let seg = &closed[1];
+        // A flipped byte in the second record: the size stays, so a restart trusts the summary
+        // and only a read (or the scrub) finds it.
+        let mut bytes = fs::read(&seg.path).unwrap();
+        let second = 8 + u32::from_le_bytes(bytes[..4].try_into().unwrap()) as u64;
+        bytes[second as usize + 12] ^= 0x01;
+        fs::write(&seg.path, &bytes).unwrap();
+        let store = StepStore::open(config.clone()).unwrap();
+        assert_eq!(
+            store.recovery().corrupt_segments,
+            0,
+            "the summary stands for it"
+        );
+        let (verdict, paced) = verify(&store.closed_segments()[1]);
+        let Verdict::Corrupt { at_byte, reason } = verdict else {
+            panic!("{verdict:?}");
+        };
+        assert_eq!(at_byte, second);
+        assert_eq!(paced, second, "the first record, read before the bad one");
+        assert!(reason.contains("does not read"), "{reason}");
+        // The others are sound.
+        assert_eq!(verify(&closed[0]).0, Verdict::Sound);
+        assert_eq!(verify(&closed[2]).0, Verdict::Sound);
+
+        // Cut short: the size no longer matches what the store holds.
+        fs::write(&seg.path, &bytes[..bytes.len() - 5]).unwrap();
+        let Verdict::Corrupt { at_byte, reason } = verify(seg).0 else {
+            panic!()
+        };
+        assert_eq!(at_byte, bytes.len() as u64 - 5);
+        assert!(reason.contains("shorter than the"), "{reason}");
+        // Written to past its end.
+        let mut grown = fs::read(&closed[2].path).unwrap();
+        grown.extend_from_slice(b"junk");
+        fs::write(&closed[2].path, &grown).unwrap();
+        let Verdict::Corrupt { at_byte, reason } = verify(&closed[2]).0 else {
+            panic!()
+        };
+        assert_eq!(at_byte, closed[2].bytes);
+        assert!(reason.starts_with("4 bytes past its last step"), "{reason}");
+        // Another segment's records in its place (sound records, the wrong steps).
+        fs::copy(&closed[0].path, &closed[3].path).unwrap();
+        let moved = ClosedSegment {
+            bytes: closed[0].bytes,
+            ..closed[3].clone()
+        };
+        let Verdict::Corrupt { at_byte, reason } = verify(&moved).0 else {
+            panic!()
+        };
+        assert_eq!(at_byte, 0);
+        assert!(
+            reason.contains(&format!("step {} of sorter was due", closed[3].first_seq)),
+            "{reason}"
+        );
+        // Deleted since it was listed (retention).
+        fs::remove_file(&closed[4].path).unwrap();
+        assert_eq!(verify(&closed[4]).0, Verdict::Gone);
+        drop(dir);
+    }
+
+    #[test]
+    fn the_scrub_stops_when_pace_says_so() {
+        let (_dir, config) = forty_steps_in_small_segments();
+        let closed = StepStore::open(config).unwrap().closed_segments();
+        let mut records = 0;
+        let verdict = verify_segment(&closed[0], &mut |_| {
+            records += 1;
+            false
+        });
+        assert_eq!((verdict, records), (None, 1));
     }
 
     #[test]

@@ -821,3 +821,99 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
     );
     Ok(top)
 }
+
+/// A step of the onion domain's one expert, for a store written by hand.
+fn stored_step(seq: u64) -> Step {
+    let prediction = |name: &str, label: &str| mvsa_proto::Prediction {
+        name: name.into(),
+        label: label.into(),
+        index: Some(0),
+        prob: 0.9,
+    };
+    Step {
+        expert: mvsa_proto::ExpertId::new("sorter").unwrap(),
+        seq,
+        time_ns: 1_000_000_000 + seq * 100_000_000,
+        span_ns: 3,
+        states: vec![prediction("onion_loc", "at_home")],
+        action: prediction("action", "claim"),
+        views: Vec::new(),
+        model_id: "earlier".into(),
+    }
+}
+
+/// A record gone bad inside a closed segment keeps the file's size, so a restart trusts the
+/// segment's summary and does not see it; the scrub reads every closed segment and names it in
+/// `mvsa/status` and the metrics, keeps the finding across a restart, and changes nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_closed_segment_gone_bad_on_disk_is_found_by_the_scrub_and_named() -> anyhow::Result<()> {
+    use mvsa_fusion_server::store::{StepStore, StoreConfig};
+    init_tracing();
+    let data = tempfile::tempdir()?;
+    // 60 steps in segments of about 512 bytes, written as an earlier server would have.
+    let mut config = StoreConfig::new(data.path());
+    config.segment_max_bytes = 512;
+    let mut store = StepStore::open(config.clone())?;
+    for seq in 0..60 {
+        store.append(&stored_step(seq))?;
+    }
+    let closed = store.closed_segments();
+    drop(store);
+    assert!(closed.len() >= 5, "{} closed segments", closed.len());
+    let bad = &closed[3];
+    let mut bytes = std::fs::read(&bad.path)?;
+    let second = 8 + u64::from(u32::from_le_bytes(bytes[..4].try_into()?));
+    bytes[second as usize + 20] ^= 0x04;
+    std::fs::write(&bad.path, &bytes)?;
+
+    let router = TestRouter::start().await?;
+    let client = router.client().await?;
+    let server = Server::start(server_config(&router, data.path())?).await?;
+    let status = eventually_async(Duration::from_secs(30), "a scrub pass", || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        status["store_scrub"]["last_pass"]
+            .is_object()
+            .then_some(status)
+    })
+    .await?;
+    let scrub = &status["store_scrub"];
+    assert_eq!(scrub["passes"], 1, "{scrub}");
+    assert_eq!(scrub["last_pass"]["segments"], closed.len(), "{scrub}");
+    let corrupt = scrub["corrupt"].as_array().unwrap();
+    assert_eq!(corrupt.len(), 1, "{scrub}");
+    assert_eq!(corrupt[0]["path"], bad.path.display().to_string());
+    assert_eq!(corrupt[0]["at_byte"], second);
+    assert_eq!(corrupt[0]["expert"], "sorter");
+    let metrics = match get(&client, "mvsa/metrics").await? {
+        Ok((body, _)) => String::from_utf8(body)?,
+        Err(e) => anyhow::bail!("metrics: {e}"),
+    };
+    assert!(
+        metrics.contains("\nmvsa_store_scrub_corrupt_segments 1\n"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("\nmvsa_store_scrub_passes_total 1\n"));
+    // Nothing changed: the file is as it was, and a query still gets every step but the bad
+    // segment's from its second on.
+    assert_eq!(std::fs::read(&bad.path)?, bytes);
+    let page: TrajectoryPage =
+        serde_json::from_value(get_json(&client, "mvsa/trajectory?limit=1000").await?)?;
+    let lost = bad.count - 1;
+    assert_eq!(page.steps.len() as u64, 60 - lost);
+    server.stop().await?;
+
+    // Restarted: the finding is there at once, from the kept pass, with no new pass due.
+    let server = Server::start(server_config(&router, data.path())?).await?;
+    // (Its queryable reaches the client through the router a moment after the start.)
+    let status = eventually_async(Duration::from_secs(10), "the restarted server", || async {
+        get_json(&client, "mvsa/status").await.ok()
+    })
+    .await?;
+    let scrub = &status["store_scrub"];
+    assert_eq!(scrub["passes"], 0, "{scrub}");
+    assert_eq!(scrub["corrupt"][0]["at_byte"], second, "{scrub}");
+    assert!(scrub["last_pass"]["finished_unix_ms"].as_u64().unwrap() > 0);
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await
+}
