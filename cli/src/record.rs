@@ -196,6 +196,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     });
                 let _ = readings_tx.try_send(reading);
             },
+            |_| {},
         ))
     };
     let now_ns = mvsa_edge_agent::unix_now_ns;

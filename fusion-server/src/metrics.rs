@@ -206,6 +206,8 @@ pub struct Snapshot {
     pub clock_suspect: Vec<bool>,
     /// Per camera: its host clock minus this server's, as queried.
     pub clock_offset_s: Vec<Option<f64>>,
+    /// Per camera: clock queries in a row its host left unanswered while it was up.
+    pub clock_unanswered: Vec<u32>,
     pub intake_dropped: Vec<u64>,
     pub sync: crate::sync::SyncCounters,
     pub steps_stored: BTreeMap<String, u64>,
@@ -463,6 +465,14 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "The camera host's clock minus this server's, queried (the reading of the shortest \
          round trip of the last few).",
         s.clock_offset_s.clone(),
+    );
+    camera_gauge(
+        "mvsa_camera_clock_unanswered_queries",
+        "Clock queries in a row the camera's host has left unanswered while the camera was up.",
+        s.clock_unanswered
+            .iter()
+            .map(|&n| Some(f64::from(n)))
+            .collect(),
     );
     if let Ok(h) = m.step_latency.lock() {
         h.render(

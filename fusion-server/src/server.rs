@@ -37,8 +37,8 @@ use crate::query;
 use crate::scrub::{PassRecord, Scrub, ScrubConfig, ScrubStatus};
 use crate::store::{Durability, Retention, StepStore, StoreConfig};
 use crate::sync::{
-    ClockChange, ClockReading, ClockWatch, Pacer, PushError, SilenceChange, SyncConfig, SyncSet,
-    Synchronizer,
+    ClockChange, ClockReading, ClockWatch, Pacer, ProbeChange, PushError, SilenceChange,
+    SyncConfig, SyncSet, Synchronizer,
 };
 
 /// Everything the server needs to start.
@@ -230,6 +230,7 @@ impl Shared {
                 .map(|i| clocks.delay_ms(i).map(|ms| ms * 1e-3))
                 .collect(),
             clock_suspect: (0..states.len()).map(|i| clocks.suspect(i)).collect(),
+            clock_unanswered: (0..states.len()).map(|i| clocks.unanswered(i)).collect(),
             clock_offset_s: (0..states.len())
                 .map(|i| clocks.reading(i).map(|r| r.offset_ms * 1e-3))
                 .collect(),
@@ -760,6 +761,7 @@ fn on_liveliness(s: &Shared, sample: zenoh::sample::Sample) {
 /// edge agent, a camera publishing on its own) is simply not measured.
 async fn probe_clocks(session: zenoh::Session, s: Arc<Shared>, every: Duration) {
     let key = s.prefix.all_clocks();
+    let done = s.clone();
     query_clocks(
         session,
         key,
@@ -767,19 +769,52 @@ async fn probe_clocks(session: zenoh::Session, s: Arc<Shared>, every: Duration) 
         move |key, payload, sent_ns, received_ns| {
             on_clock_reading(&s, key, payload, sent_ns, received_ns);
         },
+        move |sent_ns| on_clock_query_done(&done, sent_ns, every),
     )
     .await;
 }
 
+/// After each clock query: says, once until it answers again, which live camera's host has
+/// left the last few unanswered (see [`ClockWatch::query_done`]).
+fn on_clock_query_done(s: &Shared, sent_ns: u64, every: Duration) {
+    let alive: Vec<bool> = lock(&s.camera_state).iter().map(|c| c.alive).collect();
+    let changes = lock(&s.clocks).query_done(sent_ns, every, &alive);
+    for change in changes {
+        match change {
+            ProbeChange::Unanswered { camera, queries } => {
+                let id = &s.cameras[camera];
+                let camera = id.as_str();
+                tracing::warn!(
+                    camera,
+                    queries,
+                    "camera {camera} is up but its host has given no clock reading to the last \
+                     {queries} clock queries ({}): its host clock is not checked, so a clock \
+                     that is off cannot be told from frames slow to arrive. Its edge agent \
+                     answers the query; an agent without it, access control refusing queries, \
+                     or answers that are no reading (counted `clock_reading`) leave it \
+                     unanswered",
+                    s.prefix.clock(id)
+                );
+            }
+            ProbeChange::Answered { camera } => tracing::info!(
+                camera = s.cameras[camera].as_str(),
+                "the camera's host answers the clock query again"
+            ),
+        }
+    }
+}
+
 /// Queries `key` (a camera prefix's `all_clocks`) a second from now and then every `every`,
 /// forever, handing each reply to `on_reply` with this host's clock when the query went out and
-/// when the reply came back (`key`, payload, sent, received). A failed query is logged, once
+/// when the reply came back (`key`, payload, sent, received), and `on_done` the time it went
+/// out once every host has answered or the query timed out. A failed query is logged, once
 /// until one succeeds. Used by the fusion server and `mvsa record`.
 pub async fn query_clocks(
     session: zenoh::Session,
     key: String,
     every: Duration,
     mut on_reply: impl FnMut(&str, &[u8], u64, u64) + Send,
+    mut on_done: impl FnMut(u64) + Send,
 ) {
     let first = tokio::time::Instant::now() + Duration::from_secs(1);
     let mut tick = tokio::time::interval_at(first, every);
@@ -814,6 +849,7 @@ pub async fn query_clocks(
                 on_reply(sample.key_expr().as_str(), &payload, sent_ns, received_ns);
             }
         }
+        on_done(sent_ns);
     }
 }
 
@@ -1348,6 +1384,9 @@ struct CameraStatus {
     /// reading of the shortest round trip of the last few), and that round trip.
     clock_offset_ms: Option<f64>,
     clock_round_trip_ms: Option<f64>,
+    /// Clock queries in a row the camera's host has left unanswered while the camera was up
+    /// (its reading is forgotten after 8).
+    clock_unanswered: u32,
     /// Accepted frames the view-health check judged unfit (treated as absent), by cause.
     frames_unfit: BTreeMap<String, u64>,
     intake_dropped: u64,
@@ -1474,6 +1513,7 @@ fn status(s: &Shared) -> Status {
                 clock_suspect: clocks.suspect(i),
                 clock_offset_ms: reading.map(|r| (r.offset_ms * 10.0).round() / 10.0),
                 clock_round_trip_ms: reading.map(|r| (r.round_trip_ms * 10.0).round() / 10.0),
+                clock_unanswered: clocks.unanswered(i),
                 frames_received: s.metrics.received[i].load(Ordering::Relaxed),
                 frames_accepted: s.metrics.accepted[i].load(Ordering::Relaxed),
                 frames_unfit: s.metrics.unfit_of(c.as_str()),

@@ -28,6 +28,7 @@
 //! and tested without sleeping.
 
 use std::collections::VecDeque;
+use std::time::Duration;
 
 /// Synchronizer settings. Defaults derive from the frame rate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -213,6 +214,8 @@ pub struct ClockReading {
     /// The host's clock minus this server's (ms; negative when the host's is behind).
     pub offset_ms: f64,
     pub round_trip_ms: f64,
+    /// When the answer came (this server's clock, ns since the Unix epoch).
+    pub at_ns: u64,
 }
 
 impl ClockReading {
@@ -223,6 +226,7 @@ impl ClockReading {
         Self {
             offset_ms: (i128::from(camera_ns) - midway) as f64 * 1e-6,
             round_trip_ms: received_ns.saturating_sub(sent_ns) as f64 * 1e-6,
+            at_ns: received_ns,
         }
     }
 }
@@ -245,12 +249,25 @@ impl ClockProbe {
         self.readings.push_back(reading);
     }
 
+    /// Forgets the readings that came before `since_ns`.
+    pub fn expire(&mut self, since_ns: u64) {
+        self.readings.retain(|r| r.at_ns >= since_ns);
+    }
+
     pub fn best(&self) -> Option<ClockReading> {
         self.readings
             .iter()
             .copied()
             .min_by(|a, b| a.round_trip_ms.total_cmp(&b.round_trip_ms))
     }
+}
+
+/// A live camera whose host has not answered the last [`ClockWatch::UNANSWERED_WARN`] clock
+/// queries (its clock cannot be checked), or one answering again after that.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProbeChange {
+    Unanswered { camera: usize, queries: u32 },
+    Answered { camera: usize },
 }
 
 /// A camera's clock judged off the other cameras' (by `off_ms`, positive when its frames
@@ -276,6 +293,12 @@ pub struct ClockWatch {
     /// Every host's clock was read off this one's (see [`ClockWatch::probed`]).
     own_clock_off: bool,
     tolerance_ms: f64,
+    /// Per camera: a reading came for the query under way ([`ClockWatch::query_done`]).
+    answered: Vec<bool>,
+    /// Per camera: queries in a row its host left unanswered while the camera was up.
+    unanswered: Vec<u32>,
+    /// Per camera: [`ProbeChange::Unanswered`] was given (until it answers).
+    unanswered_said: Vec<bool>,
 }
 
 impl ClockWatch {
@@ -286,7 +309,57 @@ impl ClockWatch {
             probes: vec![ClockProbe::default(); cameras],
             own_clock_off: false,
             tolerance_ms: tolerance_ns as f64 * 1e-6,
+            answered: vec![false; cameras],
+            unanswered: vec![0; cameras],
+            unanswered_said: vec![false; cameras],
         }
+    }
+
+    /// Unanswered queries in a row after which a live camera's host is reported.
+    pub const UNANSWERED_WARN: u32 = 3;
+
+    /// Ends one query of every host's clock, sent at `sent_ns`; the queries go every `every`.
+    /// Readings older than the last [`ClockProbe::KEPT`] queries are forgotten, so a host that
+    /// stops answering is shown unmeasured rather than at what it read long ago. Each camera
+    /// up (`alive`) whose host gave no reading to this query has one more unanswered query in a
+    /// row (a camera down is not expected to answer: its count starts over). Returns the
+    /// cameras now [`ClockWatch::UNANSWERED_WARN`] queries unanswered, once, and those
+    /// answering again after that.
+    pub fn query_done(
+        &mut self,
+        sent_ns: u64,
+        every: Duration,
+        alive: &[bool],
+    ) -> Vec<ProbeChange> {
+        let kept_ns = u64::try_from(every.as_nanos()).unwrap_or(u64::MAX) * ClockProbe::KEPT as u64;
+        let since_ns = sent_ns.saturating_sub(kept_ns);
+        let mut changes = Vec::new();
+        for camera in 0..self.probes.len() {
+            self.probes[camera].expire(since_ns);
+            let up = alive.get(camera).copied().unwrap_or(false);
+            let answered = std::mem::take(&mut self.answered[camera]);
+            if answered || !up {
+                self.unanswered[camera] = 0;
+                if answered && std::mem::take(&mut self.unanswered_said[camera]) {
+                    changes.push(ProbeChange::Answered { camera });
+                }
+                continue;
+            }
+            self.unanswered[camera] += 1;
+            if self.unanswered[camera] >= Self::UNANSWERED_WARN && !self.unanswered_said[camera] {
+                self.unanswered_said[camera] = true;
+                changes.push(ProbeChange::Unanswered {
+                    camera,
+                    queries: self.unanswered[camera],
+                });
+            }
+        }
+        changes
+    }
+
+    /// Clock queries in a row the camera's host has left unanswered while the camera was up.
+    pub fn unanswered(&self, camera: usize) -> u32 {
+        self.unanswered.get(camera).copied().unwrap_or(0)
     }
 
     /// Takes a valid frame of `camera` received at `received_ns`; returns the cameras whose
@@ -335,6 +408,7 @@ impl ClockWatch {
     /// within half the tolerance), and `None` otherwise.
     pub fn probed(&mut self, camera: usize, reading: ClockReading) -> Option<f64> {
         self.probes.get_mut(camera)?.add(reading);
+        self.answered[camera] = true;
         let offsets: Option<Vec<f64>> = (0..self.probes.len())
             .map(|c| self.reading(c).map(|r| r.offset_ms))
             .collect();
@@ -1545,6 +1619,61 @@ mod tests {
         assert!(
             link.contains("slow to arrive") && !link.contains("chrony"),
             "{link}"
+        );
+    }
+
+    #[test]
+    fn a_live_cameras_host_that_stops_answering_the_clock_query_is_said_once_and_forgotten() {
+        let every = Duration::from_secs(5);
+        let sec = 1_000 * MS;
+        let mut watch = ClockWatch::new(2, 75 * MS);
+        let read = |watch: &mut ClockWatch, camera, at_ns: u64| {
+            watch.probed(camera, ClockReading::new(at_ns, at_ns + 2 * MS, at_ns + MS));
+        };
+        // Queries every 5 s: both hosts answer the first; then camera 1's stops answering.
+        read(&mut watch, 0, sec);
+        read(&mut watch, 1, sec);
+        assert_eq!(watch.query_done(sec, every, &[true, true]), []);
+        let mut said = Vec::new();
+        for k in 1..=10u64 {
+            let sent = sec + k * 5 * sec;
+            read(&mut watch, 0, sent);
+            said.push(watch.query_done(sent, every, &[true, true]));
+        }
+        // Said once, at the third unanswered query; counted on.
+        assert_eq!(
+            said[2],
+            [ProbeChange::Unanswered {
+                camera: 1,
+                queries: 3
+            }]
+        );
+        assert!(
+            said.iter().enumerate().all(|(i, c)| i == 2 || c.is_empty()),
+            "{said:?}"
+        );
+        assert_eq!((watch.unanswered(0), watch.unanswered(1)), (0, 10));
+        // Its one reading, 50 s old, is past the last 8 queries (40 s): forgotten.
+        assert!(watch.reading(1).is_none());
+        assert!(watch.reading(0).is_some());
+        // It answers again: said, and the count starts over.
+        let sent = sec + 55 * sec;
+        read(&mut watch, 1, sent);
+        assert_eq!(
+            watch.query_done(sent, every, &[true, true]),
+            [ProbeChange::Answered { camera: 1 }]
+        );
+        assert_eq!(watch.unanswered(1), 0);
+        assert!(watch.reading(1).is_some());
+        // A camera that is down is not expected to answer.
+        for k in 0..5u64 {
+            watch.query_done(sent + k * 5 * sec, every, &[true, false]);
+        }
+        assert_eq!(watch.unanswered(1), 0);
+        assert_eq!(
+            watch.unanswered(0),
+            6,
+            "camera 0 read no more since the 55 s query"
         );
     }
 

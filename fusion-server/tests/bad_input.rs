@@ -917,3 +917,66 @@ async fn a_closed_segment_gone_bad_on_disk_is_found_by_the_scrub_and_named() -> 
     close_session(client).await?;
     router.close().await
 }
+
+/// A camera that is up (its token is) but whose host gives no clock reading: its clock cannot
+/// be checked, which used to show only as a reading that never came (or, for a host that
+/// stopped answering, an old reading shown as current). It is counted in a row, in status and
+/// metrics, and starts over once the host answers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_live_camera_whose_host_gives_no_clock_reading_is_counted() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let mut config = server_config(&router, data.path())?;
+    config.clock_probe_every = Some(Duration::from_secs(1));
+    let server = Server::start(config).await?;
+    let client = router.client().await?;
+    let agents = agents(&router, &["front", "side"])?;
+    let token = client
+        .liveliness()
+        .declare_token("cams/top/alive")
+        .await
+        .map_err(anyhow::Error::msg)?;
+    let status = eventually_async(
+        Duration::from_secs(30),
+        "top unanswered 3 times",
+        || async {
+            let status = get_json(&client, "mvsa/status").await.ok()?;
+            let top = camera_status(&status, "top")?;
+            (top["clock_unanswered"].as_u64()? >= 3).then_some(status)
+        },
+    )
+    .await?;
+    let top = camera_status(&status, "top").unwrap();
+    assert!(top["clock_offset_ms"].is_null(), "{top}");
+    for camera in ["front", "side"] {
+        let c = camera_status(&status, camera).unwrap();
+        assert_eq!(c["clock_unanswered"], 0, "{c}");
+        assert!(c["clock_offset_ms"].is_f64(), "{c}");
+    }
+    let metrics = match get(&client, "mvsa/metrics").await? {
+        Ok((body, _)) => String::from_utf8(body)?,
+        Err(e) => anyhow::bail!("metrics: {e}"),
+    };
+    let gauge = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("mvsa_camera_clock_unanswered_queries{camera=\"top\"} "))
+        .and_then(|v| v.parse::<f64>().ok());
+    assert!(gauge >= Some(3.0), "{metrics}");
+    // The host answers: measured, and the count starts over.
+    let clock = serve_clock(&client, "top", Duration::ZERO, |now| now.to_string()).await?;
+    eventually_async(Duration::from_secs(30), "top answering", || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        let top = camera_status(&status, "top")?;
+        (top["clock_unanswered"] == 0 && top["clock_offset_ms"].is_f64()).then_some(())
+    })
+    .await?;
+    clock.abort();
+    token.undeclare().await.map_err(anyhow::Error::msg)?;
+    for agent in agents {
+        agent.stop().await?;
+    }
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await
+}
