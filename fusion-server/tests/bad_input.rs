@@ -426,10 +426,7 @@ async fn a_camera_whose_picture_freezes_is_an_absent_view_after_a_second() -> an
             .map(|s| view(s, "top").present)
             .collect::<Vec<_>>()
     );
-    let (body, _) = get(&client, "mvsa/metrics")
-        .await?
-        .map_err(anyhow::Error::msg)?;
-    let metrics = String::from_utf8(body)?;
+    let metrics = get_metrics(&client).await?;
     assert!(
         counter_of(&metrics, "mvsa_frames_unfit_total{camera=\"top\"", "frozen") >= frozen,
         "{metrics}"
@@ -656,10 +653,7 @@ async fn a_camera_that_sends_nothing_while_its_token_stays_is_not_waited_for() -
         latencies_ms[latencies_ms.len() / 2]
     );
     assert!(p90 < 120.0, "{latencies_ms:?}");
-    let (body, _) = get(&client, "mvsa/metrics")
-        .await?
-        .map_err(anyhow::Error::msg)?;
-    let metrics = String::from_utf8(body)?;
+    let metrics = get_metrics(&client).await?;
     assert!(
         metrics.contains("mvsa_camera_silent{camera=\"top\"} 1\n")
             && metrics.contains("mvsa_camera_silent{camera=\"front\"} 0\n")
@@ -761,10 +755,7 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
         },
     )
     .await?;
-    let (body, _) = get(&client, "mvsa/metrics")
-        .await?
-        .map_err(anyhow::Error::msg)?;
-    let metrics = String::from_utf8(body)?;
+    let metrics = get_metrics(&client).await?;
     let steps = all_steps(&client).await?;
     top.abort();
     for c in clocks {
@@ -884,10 +875,7 @@ async fn a_closed_segment_gone_bad_on_disk_is_found_by_the_scrub_and_named() -> 
     assert_eq!(corrupt[0]["path"], bad.path.display().to_string());
     assert_eq!(corrupt[0]["at_byte"], second);
     assert_eq!(corrupt[0]["expert"], "sorter");
-    let metrics = match get(&client, "mvsa/metrics").await? {
-        Ok((body, _)) => String::from_utf8(body)?,
-        Err(e) => anyhow::bail!("metrics: {e}"),
-    };
+    let metrics = get_metrics(&client).await?;
     assert!(
         metrics.contains("\nmvsa_store_scrub_corrupt_segments 1\n"),
         "{metrics}"
@@ -954,10 +942,7 @@ async fn a_live_camera_whose_host_gives_no_clock_reading_is_counted() -> anyhow:
         assert_eq!(c["clock_unanswered"], 0, "{c}");
         assert!(c["clock_offset_ms"].is_f64(), "{c}");
     }
-    let metrics = match get(&client, "mvsa/metrics").await? {
-        Ok((body, _)) => String::from_utf8(body)?,
-        Err(e) => anyhow::bail!("metrics: {e}"),
-    };
+    let metrics = get_metrics(&client).await?;
     let gauge = metrics
         .lines()
         .find_map(|l| l.strip_prefix("mvsa_camera_clock_unanswered_queries{camera=\"top\"} "))

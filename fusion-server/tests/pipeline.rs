@@ -352,10 +352,7 @@ async fn cameras_faster_than_the_domain_are_paced_to_its_rate() -> anyhow::Resul
             .then_some(status)
     })
     .await?;
-    let (body, _) = get(&client, "mvsa/metrics")
-        .await?
-        .map_err(anyhow::Error::msg)?;
-    let metrics = String::from_utf8(body)?;
+    let metrics = get_metrics(&client).await?;
     server.stop().await?;
     // The first few frames of each camera are kept while its rate is measured.
     let gaps_ms: Vec<f64> = steps[10..]

@@ -202,6 +202,14 @@ pub async fn get_json(session: &zenoh::Session, selector: &str) -> Result<serde_
     }
 }
 
+/// The Prometheus text of `mvsa/metrics`.
+pub async fn get_metrics(session: &zenoh::Session) -> Result<String> {
+    match get(session, "mvsa/metrics").await? {
+        Ok((body, _)) => Ok(String::from_utf8(body)?),
+        Err(e) => bail!("error reply to mvsa/metrics: {e}"),
+    }
+}
+
 /// Every stored step, paging with `since`.
 pub async fn all_steps(session: &zenoh::Session) -> Result<Vec<Step>> {
     mvsa_fusion_server::client::fetch_trajectory(session, "mvsa/trajectory").await
