@@ -39,7 +39,7 @@ async fn main() -> ExitCode {
         .await
         .map(|s| {
             println!(
-                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}{}{}",
+                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}{}{}{}",
                 s.steps,
                 s.partial_steps,
                 s.frames,
@@ -56,6 +56,14 @@ async fn main() -> ExitCode {
                     format!(
                         "; clock off (ms) {:?}, host clocks as queried (ms) {:?}",
                         s.clock_suspects, s.clock_offsets_ms
+                    )
+                },
+                if s.clock_unanswered.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        "; host clocks not checked, clock queries unanswered in a row {:?}",
+                        s.clock_unanswered
                     )
                 }
             );

@@ -19,7 +19,7 @@ use mvsa_fusion_server::server::{
     CLOCK_PROBE_EVERY, FROZEN_AFTER_S, frozen_after_frames, query_clocks,
 };
 use mvsa_fusion_server::sync::{
-    ClockChange, ClockReading, ClockWatch, Pacer, SyncConfig, Synchronizer,
+    ClockChange, ClockReading, ClockWatch, Pacer, ProbeChange, SyncConfig, Synchronizer,
 };
 use mvsa_proto::clock::decode_clock_reading;
 use mvsa_proto::keys::CamPrefix;
@@ -46,6 +46,11 @@ pub struct RecordArgs {
     pub jpeg: bool,
     #[arg(long, default_value = "cams")]
     pub cams_prefix: String,
+    /// Query every camera host's clock (`<cams>/*/clock`) every N seconds, as the fusion server
+    /// does (1 to 86400).
+    #[arg(long, default_value_t = CLOCK_PROBE_EVERY.as_secs(),
+          value_parser = clap::value_parser!(u64).range(1..=86_400))]
+    pub clock_query_s: u64,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -73,6 +78,10 @@ pub struct RecordSummary {
     /// Each camera host's clock minus this host's (ms), as queried (`<cams>/<camera>/clock`),
     /// for the hosts that answer.
     pub clock_offsets_ms: BTreeMap<String, f64>,
+    /// Cameras whose host gave no clock reading to the last queries (at least
+    /// [`ClockWatch::UNANSWERED_WARN`] in a row when the recording ended), with how many: their
+    /// clock was not checked.
+    pub clock_unanswered: BTreeMap<String, u32>,
 }
 
 /// Records until `stop` resolves or `--seconds` pass.
@@ -176,13 +185,17 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     // The camera hosts' clocks, queried as the fusion server does: the clock warning then says
     // whether a camera's clock is off or its frames are slow to arrive.
     // (A reading the loop has no room for is one of many, dropped.)
+    // Readings and the end of each query go down one channel, so a query's end follows its
+    // readings.
     let (readings_tx, mut readings) = tokio::sync::mpsc::channel(64);
+    let clock_every = Duration::from_secs(args.clock_query_s);
     let probe = {
         let (prefix, cameras) = (prefix.clone(), cameras.clone());
+        let done_tx = readings_tx.clone();
         tokio::spawn(query_clocks(
             session.clone(),
             prefix.all_clocks(),
-            CLOCK_PROBE_EVERY,
+            clock_every,
             move |key, payload, sent_ns, received_ns| {
                 let reading = prefix
                     .parse_clock(key)
@@ -194,9 +207,11 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                             decode_clock_reading(payload).map_err(|_| "clock_reading")?;
                         Ok((view, ClockReading::new(sent_ns, received_ns, camera_ns)))
                     });
-                let _ = readings_tx.try_send(reading);
+                let _ = readings_tx.try_send(ClockEvent::Reading(reading));
             },
-            |_| {},
+            move |sent_ns| {
+                let _ = done_tx.try_send(ClockEvent::Done(sent_ns));
+            },
         ))
     };
     let now_ns = mvsa_edge_agent::unix_now_ns;
@@ -219,13 +234,26 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     'record: loop {
         tokio::select! {
             () = &mut stop => break,
-            Some(reading) = readings.recv() => match reading {
-                Ok((view, reading)) => {
+            Some(event) = readings.recv() => match event {
+                ClockEvent::Reading(Ok((view, reading))) => {
                     if let Some(offset_ms) = clocks.probed(view, reading) {
                         tracing::warn!("{}", clocks.own_clock_warning(offset_ms));
                     }
                 }
-                Err(cause) => reject(&mut summary, cause),
+                ClockEvent::Reading(Err(cause)) => reject(&mut summary, cause),
+                // Every camera is taken as up: the recording waited for each at the start.
+                ClockEvent::Done(sent_ns) => {
+                    for change in clocks.query_done(sent_ns, clock_every, &vec![true; cameras.len()]) {
+                        if let ProbeChange::Unanswered { camera, queries } = change {
+                            let name = cameras[camera].as_str();
+                            tracing::warn!(
+                                camera = name,
+                                "camera {name}'s host has given no clock reading to the last \
+                                 {queries} clock queries: its clock is not checked"
+                            );
+                        }
+                    }
+                }
             },
             () = async { match until { Some(u) => tokio::time::sleep_until(u).await, None => std::future::pending().await } } => break,
             sample = sub.recv_async() => {
@@ -335,6 +363,10 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
     summary.clock_offsets_ms = (0..cameras.len())
         .filter_map(|view| Some((cameras[view].clone(), clocks.reading(view)?.offset_ms)))
         .collect();
+    summary.clock_unanswered = (0..cameras.len())
+        .map(|view| (cameras[view].clone(), clocks.unanswered(view)))
+        .filter(|&(_, n)| n >= ClockWatch::UNANSWERED_WARN)
+        .collect();
     let finished = episode.finish().and_then(|()| writer.finish());
     drop(sub);
     let closed = session.close().await.map_err(|e| anyhow!("zenoh: {e}"));
@@ -349,6 +381,14 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
         ))),
         (None, Err(f)) => Err(anyhow::Error::from(f).context(format!("finishing {out}"))),
     }
+}
+
+/// What the clock query task hands the recording loop.
+enum ClockEvent {
+    /// A host's answer: the view and its reading, or why it is refused.
+    Reading(Result<(usize, ClockReading), &'static str>),
+    /// A query (sent at this time) is done: every host answered or it timed out.
+    Done(u64),
 }
 
 fn reject(summary: &mut RecordSummary, cause: &str) {

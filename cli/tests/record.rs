@@ -20,32 +20,34 @@ struct Cli {
     record: RecordArgs,
 }
 
-/// Records `seconds` of the sim agents of `cameras` (world seed 9) capturing `frames` frames
-/// at `fps`, the sim degrading cameras as `degrade` says: `(camera, --degrade value)`.
+/// Records (with the `record` flags, `--seconds` among them) the sim agents of `cameras` (world
+/// seed 9) capturing `frames` frames at `fps`, the sim degrading cameras as `degrade` says:
+/// `(camera, --degrade value)`.
 async fn record_agents(
     router: &TestRouter,
     out: &std::path::Path,
     cameras: &[&str],
     fps: f64,
     frames: u64,
-    seconds: f64,
+    record: &[&str],
     degrade: &[(&str, &str)],
 ) -> anyhow::Result<mvsa_cli::record::RecordSummary> {
-    let seconds = seconds.to_string();
-    let args = Cli::try_parse_from([
-        "record",
-        "--domain",
-        "onion_sorting",
-        "--out",
-        out.to_str().unwrap(),
-        "--seconds",
-        &seconds,
-        "-m",
-        "client",
-        "-e",
-        router.endpoint(),
-        "--no-multicast-scouting",
-    ])?
+    let args = Cli::try_parse_from(
+        [
+            "record",
+            "--domain",
+            "onion_sorting",
+            "--out",
+            out.to_str().unwrap(),
+            "-m",
+            "client",
+            "-e",
+            router.endpoint(),
+            "--no-multicast-scouting",
+        ]
+        .iter()
+        .chain(record),
+    )?
     .record;
     let recorder = tokio::spawn(run(args, std::future::pending()));
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -81,7 +83,16 @@ async fn records_synchronized_sets_that_read_back_exactly() -> anyhow::Result<()
     let router = TestRouter::start().await?;
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
-    let summary = record_agents(&router, &out, &CAMERAS, 10.0, 45, 3.0, &[]).await?;
+    let summary = record_agents(
+        &router,
+        &out,
+        &CAMERAS,
+        10.0,
+        45,
+        &["--seconds", "3.0"],
+        &[],
+    )
+    .await?;
     assert!(summary.steps >= 25, "{summary:?}");
     assert!(summary.rejected.is_empty(), "{summary:?}");
 
@@ -129,7 +140,16 @@ async fn a_camera_faster_than_the_domain_is_recorded_at_its_rate() -> anyhow::Re
     let router = TestRouter::start().await?;
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
-    let summary = record_agents(&router, &out, &CAMERAS, 30.0, 120, 3.0, &[]).await?;
+    let summary = record_agents(
+        &router,
+        &out,
+        &CAMERAS,
+        30.0,
+        120,
+        &["--seconds", "3.0"],
+        &[],
+    )
+    .await?;
     assert!(summary.rejected.is_empty(), "{summary:?}");
     for camera in ["front", "side", "top"] {
         let written = summary.frames.get(camera).copied().unwrap_or(0);
@@ -164,7 +184,16 @@ async fn a_frozen_camera_is_not_recorded_after_a_second() -> anyhow::Result<()> 
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
     let degrade = [("top", "freeze@0s")];
-    let summary = record_agents(&router, &out, &CAMERAS, 10.0, 40, 3.5, &degrade).await?;
+    let summary = record_agents(
+        &router,
+        &out,
+        &CAMERAS,
+        10.0,
+        40,
+        &["--seconds", "3.5"],
+        &degrade,
+    )
+    .await?;
     assert!(summary.rejected.is_empty(), "{summary:?}");
     let frozen = summary.frozen.get("top").copied().unwrap_or(0);
     let top = summary.frames.get("top").copied().unwrap_or(0);
@@ -215,7 +244,16 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
         }
         client
     });
-    let summary = record_agents(&router, &out, &["front", "side"], 10.0, 45, 4.0, &[]).await?;
+    let summary = record_agents(
+        &router,
+        &out,
+        &["front", "side"],
+        10.0,
+        45,
+        &["--seconds", "4.0"],
+        &[],
+    )
+    .await?;
     clock.abort();
     mvsa_tests::close_session(top.await?).await?;
     // The clock query: top's host clock 300 ms behind, the edge agents' on this host's.
@@ -241,6 +279,41 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
         summary.frames.get("top").copied().unwrap_or(0) * 2 < summary.steps,
         "{summary:?}"
     );
+    router.close().await
+}
+
+/// A camera whose host gives no clock reading (here: no clock queryable): named in the
+/// summary with the queries it left unanswered, its clock not checked; the agents' hosts are
+/// read and not named.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_whose_host_gives_no_clock_reading_is_named() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    let client = router.client().await?;
+    let top = tokio::spawn(async move {
+        for seq in 0u64..60 {
+            let stamp = mvsa_edge_agent::unix_now_ns();
+            let bytes = mvsa_tests::uniform_frame("top", 160, 96, stamp, seq, 90).unwrap();
+            if client.put("cams/top/rgbd", bytes).await.is_err() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        client
+    });
+    // Queries a second apart: 1, 2, 3 and 4 s in.
+    let record = ["--seconds", "5", "--clock-query-s", "1"];
+    let summary = record_agents(&router, &out, &["front", "side"], 10.0, 55, &record, &[]).await?;
+    mvsa_tests::close_session(top.await?).await?;
+    let unanswered = summary.clock_unanswered.get("top").copied();
+    assert!(unanswered >= Some(3), "{summary:?}");
+    assert_eq!(summary.clock_unanswered.len(), 1, "{summary:?}");
+    assert!(!summary.clock_offsets_ms.contains_key("top"), "{summary:?}");
+    for camera in ["front", "side"] {
+        assert!(summary.clock_offsets_ms.contains_key(camera), "{summary:?}");
+    }
     router.close().await
 }
 
