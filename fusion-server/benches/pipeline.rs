@@ -8,7 +8,9 @@
 //!    p50/p99 (measured at a subscriber of the live steps), and the server's resident memory
 //!    over the run (`--rss-minutes` for the long one).
 //! 3. Ceiling: pre-encoded frames of three cameras pushed faster than the server can keep up,
-//!    pacing off; the step rate it sustains against the inference-only bound.
+//!    pacing off; the step rate it sustains against the inference-only bound, measured again
+//!    right after it: on a shared machine the bound drifts by up to 2x between runs a minute
+//!    apart, so the ratio is taken against the mean of the two and both are printed.
 
 // A benchmark should stop loudly at the first surprise.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -254,7 +256,8 @@ async fn live_run(fps: f64, seconds: f64, rss_every: Duration) -> Result<()> {
     router.close().await
 }
 
-async fn ceiling(spec: &DomainSpec, seconds: f64, bound: f64) -> Result<()> {
+/// Offers sets at 1.5 times `bound` for `seconds`; returns the sets per second served.
+async fn ceiling(spec: &DomainSpec, seconds: f64, bound: f64) -> Result<f64> {
     let router = TestRouter::start().await?;
     let data = tempfile::tempdir()?;
     // Pre-encoded frames, as the agents send them (JPEG RGB + PNG depth).
@@ -335,14 +338,12 @@ async fn ceiling(spec: &DomainSpec, seconds: f64, bound: f64) -> Result<()> {
     let steps = live.lock().unwrap().steps;
     let achieved = steps as f64 / elapsed;
     println!(
-        "ceiling: offered {:.0} sets/s for {elapsed:.0} s ({k} sets), served {steps} steps = {achieved:.1} sets/s; inference-only bound {bound:.1} sets/s; ratio {:.2} (intake/sync drops: unmatched {}, partial {})",
-        rate,
-        achieved / bound,
-        summary.sync.unmatched,
-        summary.sync.partial_sets
+        "ceiling: offered {rate:.0} sets/s for {elapsed:.0} s ({k} sets), served {steps} steps = {achieved:.1} sets/s (intake/sync drops: unmatched {}, partial {})",
+        summary.sync.unmatched, summary.sync.partial_sets
     );
     mvsa_tests::close_session(client).await?;
-    router.close().await
+    router.close().await?;
+    Ok(achieved)
 }
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
@@ -369,6 +370,12 @@ async fn main() -> Result<()> {
     } else {
         live_run(30.0, flag("--seconds", 20.0), Duration::from_secs(5)).await?;
     }
-    ceiling(&spec, flag("--ceiling-seconds", 10.0), cached).await?;
+    let achieved = ceiling(&spec, flag("--ceiling-seconds", 10.0), cached).await?;
+    let after = inference_only(&spec, EncoderMode::Cached, sets)?;
+    let bound = (cached + after) / 2.0;
+    println!(
+        "ceiling ratio: {achieved:.1} sets/s served against the inference-only bound {bound:.1} sets/s (mean of {cached:.1} before and {after:.1} after): {:.2}",
+        achieved / bound
+    );
     Ok(())
 }
