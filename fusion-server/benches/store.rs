@@ -7,16 +7,16 @@
 //! closes it and measures what a restart pays: `StepStore::open` (the server serves nothing
 //! until it returns), the resident memory it leaves (RSS after minus before), and one query of 1000 steps from
 //! the middle of the history (a disk read) and one of the newest (from memory). Then the
-//! scrub's own pace, unthrottled: every closed segment verified (`store::verify_segment`), MiB
-//! per second, which its default rate limit (`scrub::SCRUB_RATE`) must stay under.
+//! scrub's own pace, unthrottled: one pass over every closed segment (`scrub::pass`, as the
+//! server's scrub thread runs it, with no rate limit), MiB per second, which its default rate
+//! limit (`scrub::SCRUB_RATE`) must stay under.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::{Duration, Instant};
 
-use mvsa_fusion_server::store::{
-    Durability, Range, ReadPlan, StepStore, StoreConfig, Verdict, verify_segment,
-};
+use mvsa_fusion_server::scrub::{self, Scrub, ScrubConfig};
+use mvsa_fusion_server::store::{Durability, Range, ReadPlan, StepStore, StoreConfig};
 use mvsa_proto::{ExpertId, Prediction, Step, ViewContribution};
 
 /// Steps per day of one expert at the domain's 10 Hz.
@@ -140,16 +140,18 @@ fn main() {
         );
         let (got_new, new_t) = read(newest);
         assert_eq!((got_old, got_new), (1000, 1000));
+        let unthrottled = ScrubConfig {
+            rate_bytes_per_s: u64::MAX,
+            ..ScrubConfig::default()
+        };
+        let state = Scrub::new(&unthrottled, None);
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        let closed = store.closed_segments();
         let t = Instant::now();
-        let mut scrubbed = 0u64;
-        for seg in store.closed_segments() {
-            let verdict = verify_segment(&seg, &mut |n| {
-                scrubbed += n;
-                true
-            });
-            assert_eq!(verdict, Some(Verdict::Sound), "{seg:?}");
-        }
-        let scrub_mib_s = scrubbed as f64 / f64::from(1 << 20) / t.elapsed().as_secs_f64();
+        let pass = scrub::pass(&closed, unthrottled, &state, None, &stop).unwrap();
+        let scrub_mib_s = pass.bytes as f64 / f64::from(1 << 20) / t.elapsed().as_secs_f64();
+        assert!(pass.corrupt.is_empty(), "{:?}", pass.corrupt);
+        assert_eq!(pass.segments, closed.len() as u64);
         println!(
             "{d:<6} {n:>8} {:>8.0} {write_s:>9.1} {open_s:>8.2} {rss_growth:>15.1} {:>13.2} {:>16.2} {scrub_mib_s:>13.0}",
             bytes as f64 / (1 << 20) as f64,

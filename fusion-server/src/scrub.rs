@@ -309,15 +309,25 @@ pub fn pass(
     let (mut read, mut checked) = (0u64, 0u64);
     let mut corrupt = Vec::new();
     for seg in segments {
+        // The status's byte count is brought up to date every MiB and at each segment's end,
+        // not at every record.
+        let mut unshown = 0u64;
         let mut pace = |n: u64| {
             read += n;
-            scrub.lock().bytes_read += n;
+            unshown += n;
+            if unshown >= 1 << 20 {
+                scrub.lock().bytes_read += std::mem::take(&mut unshown);
+            }
             sleep_unless_stopped(throttle.wait(n, Instant::now()), stop)
         };
-        let Some(verdict) = store::verify_segment(seg, &mut pace) else {
-            scrub.lock().running = false;
+        let verdict = store::verify_segment(seg, &mut pace);
+        let mut status = scrub.lock();
+        status.bytes_read += unshown;
+        let Some(verdict) = verdict else {
+            status.running = false;
             return None;
         };
+        drop(status);
         match verdict {
             Verdict::Sound => checked += 1,
             Verdict::Gone => {}
