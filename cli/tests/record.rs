@@ -220,6 +220,22 @@ async fn a_frozen_camera_is_not_recorded_after_a_second() -> anyhow::Result<()> 
     router.close().await
 }
 
+/// The top camera, published by hand on `client`: 60 grey 160x96 frames at 10 Hz, stamped
+/// `early_ns` before the host clock. The task hands the session back when done.
+fn publish_top(client: zenoh::Session, early_ns: u64) -> tokio::task::JoinHandle<zenoh::Session> {
+    tokio::spawn(async move {
+        for seq in 0u64..60 {
+            let stamp = mvsa_edge_agent::unix_now_ns() - early_ns;
+            let bytes = mvsa_tests::uniform_frame("top", 160, 96, stamp, seq, 90).unwrap();
+            if client.put("cams/top/rgbd", bytes).await.is_err() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        client
+    })
+}
+
 /// A camera whose host clock is 300 ms behind the others' is named in the summary, with
 /// that offset, while the recording goes on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -232,18 +248,8 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
     // Its host clock, queried, reads 300 ms behind too.
     let behind = |now: u64| (now - 300_000_000).to_string();
     let clock = mvsa_tests::serve_clock(&client, "top", Duration::ZERO, behind).await?;
-    // The top camera is this test: grey 160x96 frames at 10 Hz, stamped 300 ms early.
-    let top = tokio::spawn(async move {
-        for seq in 0u64..60 {
-            let stamp = mvsa_edge_agent::unix_now_ns() - 300_000_000;
-            let bytes = mvsa_tests::uniform_frame("top", 160, 96, stamp, seq, 90).unwrap();
-            if client.put("cams/top/rgbd", bytes).await.is_err() {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-        client
-    });
+    // The top camera is this test: stamped 300 ms early.
+    let top = publish_top(client, 300_000_000);
     let summary = record_agents(
         &router,
         &out,
@@ -292,17 +298,7 @@ async fn a_camera_whose_host_gives_no_clock_reading_is_named() -> anyhow::Result
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
     let client = router.client().await?;
-    let top = tokio::spawn(async move {
-        for seq in 0u64..60 {
-            let stamp = mvsa_edge_agent::unix_now_ns();
-            let bytes = mvsa_tests::uniform_frame("top", 160, 96, stamp, seq, 90).unwrap();
-            if client.put("cams/top/rgbd", bytes).await.is_err() {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-        client
-    });
+    let top = publish_top(client, 0);
     // Queries a second apart: 1, 2, 3 and 4 s in.
     let record = ["--seconds", "5", "--clock-query-s", "1"];
     let summary = record_agents(&router, &out, &["front", "side"], 10.0, 55, &record, &[]).await?;
