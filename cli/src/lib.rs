@@ -1,10 +1,12 @@
 //! The `mvsa` command's subcommands: the end-to-end demo, `record`, `get` (a z_get for MVSA's
-//! queryables) and `health` (the containers' healthcheck).
+//! queryables), `health` (the containers' healthcheck) and `verify-store` (the offline check of
+//! a step store).
 
 pub mod demo;
 pub mod get;
 pub mod health;
 pub mod record;
+pub mod verify_store;
 
 /// A `--seconds`-like flag: a positive, finite number of seconds that a `Duration` can hold
 /// (`Duration::from_secs_f64` panics past about 1.8e19 s).

@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use mvsa_cli::{demo, get, health, record};
+use mvsa_cli::{demo, get, health, record, verify_store};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -20,6 +20,9 @@ enum Command {
     Get(get::GetArgs),
     /// Check that a router, cameras or queryables answer (exit 0/1): a container healthcheck.
     Health(health::HealthArgs),
+    /// Check a fusion server's step store offline, reading only: exit 0 sound, 1 a fault found
+    /// (steps lost or hidden), 2 no store to read.
+    VerifyStore(verify_store::VerifyStoreArgs),
 }
 
 #[tokio::main]
@@ -30,6 +33,16 @@ async fn main() -> ExitCode {
         )
         .init();
     let result = match Command::parse() {
+        Command::VerifyStore(args) => {
+            return match verify_store::run(&args) {
+                Ok(true) => ExitCode::SUCCESS,
+                Ok(false) => ExitCode::from(1),
+                Err(e) => {
+                    eprintln!("error: {}", mvsa_domain::error_chain(e.as_ref()));
+                    ExitCode::from(2)
+                }
+            };
+        }
         Command::Demo(args) => demo::run(args).await,
         Command::Get(args) => get::run(args).await,
         Command::Health(args) => health::run(args).await,

@@ -5,13 +5,15 @@
 //! - [`sync`]: approximate-time synchronization with a maximum wait.
 //! - [`experts`]: detector, trackers and per-expert masking for domains with several experts.
 //! - [`engine`]: the state graph, the cached action encoder, the temporal head, the decision.
-//! - [`store`]: the durable step store; [`scrub`]: its background verification.
+//! - [`store`]: the durable step store; [`scrub`]: its background verification; [`audit`]:
+//!   its offline check (`mvsa verify-store`).
 //! - [`query`]: `mvsa/trajectory` parameters and formats.
 //! - [`metrics`]: counters and the Prometheus text.
 //! - [`server`]: the running server; [`args`]: its command line; [`client`]: paging through
 //!   `mvsa/trajectory` from Rust.
 
 pub mod args;
+pub mod audit;
 pub mod client;
 pub mod engine;
 pub mod experts;

@@ -4,12 +4,12 @@
 //!
 //! A restart does not find such a record: a closed segment is not read at open, its summary
 //! stands for it while the file keeps its size (`store`'s module docs). A query over it finds
-//! it, and serves the steps before it ([`crate::store::Page::corrupt`]), but only when someone
+//! it, and serves the steps around it ([`crate::store::Page::corrupt`]), but only when someone
 //! asks, perhaps months later. The scrub reads each closed segment with
 //! [`store::verify_segment`]: every record's checksum and decoding, the steps' seqs and times,
 //! the file's size, against the store's index. It reports what it finds (an ERROR naming the
 //! segment and the byte, `store_scrub` in `mvsa/status`, `mvsa_store_scrub_*` metrics) and
-//! changes nothing: with no second copy there is nothing to repair from, and the steps before
+//! changes nothing: with no second copy there is nothing to repair from, and the steps around
 //! the fault are still served.
 //!
 //! A pass runs every [`ScrubConfig::every`] (default a day), reading at most

@@ -543,7 +543,9 @@ impl Server {
         })
         .await
         .map_err(|e| anyhow!("joining the server threads: {e}"))?;
-        lock(&shared.store).flush()?;
+        // Closed, not only synced: the data directory is free for the next server at once,
+        // whatever still holds `shared` (an aborted task not yet dropped).
+        lock(&shared.store).close()?;
         let stored = total_stored(&shared);
         session.close().await.map_err(|e| anyhow!("zenoh: {e}"))?;
         let rejected = shared.metrics.rejected_by_cause();

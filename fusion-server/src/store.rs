@@ -15,11 +15,17 @@
 //! counted. A closed segment is not read at open: the summary written beside it when it closed
 //! (`seg-<first seq>.idx`: steps, bytes, first and last time) stands for it while the file is
 //! the size it records, so a restart costs the same at any history length. A closed segment
-//! without a valid summary is scanned (corruption inside it stops its read there and is
-//! counted, without deleting anything) and summarised; a record that goes bad after its
-//! segment was summarised ends that segment's part of a read ([`Page::corrupt`]). So that such
-//! a record is found before a query needs it, the server's scrub (`crate::scrub`) reads every
-//! closed segment through [`verify_segment`] in the background.
+//! without a valid summary is scanned and summarised.
+//!
+//! A record that does not read (a flipped bit, a bad sector, unsynced writes landing out of
+//! order in a power cut) costs its own step only: scans and reads find the next record that
+//! reads past it, byte by byte (a record reads only with its length, CRC-32, exact decoding
+//! and a seq after the last all right). Nothing is deleted but bytes after the newest
+//! segment's last step that reads. A segment a scan finds such bytes in is counted
+//! ([`Recovery::corrupt_segments`]) and never summarised, so each start reports it again; a
+//! record that goes bad after its segment was summarised is found by the read over it
+//! ([`Page::corrupt`]), and, before a query needs it, by the server's scrub (`crate::scrub`),
+//! which reads every closed segment through [`verify_segment`] in the background.
 //!
 //! Retention ([`Retention`], off by default): whole closed segments are deleted, oldest first,
 //! once their newest step is older than `max_age` behind the expert's newest step (capture
@@ -30,7 +36,7 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::fs::{self, File, OpenOptions};
-use std::io::{self, BufReader, Read, Write};
+use std::io::{self, BufReader, Read, Seek, Write};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -108,6 +114,55 @@ pub enum StoreError {
         got: u64,
         expected: u64,
     },
+    #[error(
+        "step store {}: in use by another process ({holder}, holding {}); one fusion server \
+         per data directory: two would write the same files",
+        dir.display(),
+        dir.join(LOCK_FILE).display()
+    )]
+    InUse { dir: PathBuf, holder: String },
+    #[error("step store: closed, step {seq} not stored")]
+    Closed { seq: u64 },
+}
+
+/// The file in the data directory a store holds an exclusive lock on while it is open (the
+/// kernel lets go of it when the process ends, however it ends). It holds the holder's pid.
+pub const LOCK_FILE: &str = "lock";
+
+/// Takes the data directory's lock, or says who holds it.
+fn take_lock(dir: &Path) -> Result<File, StoreError> {
+    let path = dir.join(LOCK_FILE);
+    let mut file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(io_err(&path))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(fs::TryLockError::WouldBlock) => {
+            let mut pid = String::new();
+            let _ = file.read_to_string(&mut pid);
+            let holder = match pid.trim() {
+                "" => "pid unknown".to_owned(),
+                pid => format!("pid {pid}"),
+            };
+            return Err(StoreError::InUse {
+                dir: dir.to_owned(),
+                holder,
+            });
+        }
+        Err(fs::TryLockError::Error(e)) => return Err(io_err(&path)(e)),
+    }
+    // Who holds it, for the next one refused (a courtesy: the lock is what counts).
+    let written = file
+        .set_len(0)
+        .and_then(|()| writeln!(file, "{}", std::process::id()));
+    if let Err(e) = written {
+        tracing::warn!(path = %path.display(), "step store: lock file not written: {e}");
+    }
+    Ok(file)
 }
 
 fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
@@ -124,7 +179,8 @@ pub struct Recovery {
     pub steps: u64,
     /// Bytes of torn records cut from the end of newest segments.
     pub truncated_bytes: u64,
-    /// Older segments whose read stopped at a corrupt record.
+    /// Segments a scan found bytes in that do not read, between steps or (in a closed one)
+    /// after the last: kept as they are, the steps around them served.
     pub corrupt_segments: u64,
 }
 
@@ -138,6 +194,11 @@ struct Segment {
     count: u64,
     first_time_ns: u64,
     last_time_ns: u64,
+    /// The seq after its last step (`first_seq` while it is empty).
+    end_seq: u64,
+    /// Runs of bytes between its steps that do not read (found by a scan: a segment with any
+    /// is never summarised, so each start scans it again and reports it).
+    holes: u64,
 }
 
 #[derive(Debug)]
@@ -160,8 +221,8 @@ pub struct Page {
     pub steps: Vec<Step>,
     /// More steps matched than `limit`.
     pub truncated: bool,
-    /// Segments whose read stopped at a record that does not read (bit rot, or a file changed
-    /// under the store): the steps before it are in the page, the segments after it too.
+    /// Segments whose read met a record that does not read (bit rot, or a file changed under
+    /// the store): the steps on both sides of it are in the page.
     pub corrupt: Vec<PathBuf>,
 }
 
@@ -181,18 +242,23 @@ pub struct StepStore {
     experts: BTreeMap<String, ExpertLog>,
     recovery: Recovery,
     retired: Retired,
+    /// The data directory's lock ([`LOCK_FILE`]), `None` once closed.
+    lock: Option<File>,
 }
 
 impl StepStore {
-    /// Opens (creating it if needed) the store and indexes what it holds.
+    /// Opens (creating it if needed) the store and indexes what it holds. Refused
+    /// ([`StoreError::InUse`]) while another store, in this process or another, has it open.
     pub fn open(config: StoreConfig) -> Result<Self, StoreError> {
         let root = config.dir.join("steps");
         fs::create_dir_all(&root).map_err(io_err(&root))?;
+        let lock = take_lock(&config.dir)?;
         let mut store = Self {
             config,
             experts: BTreeMap::new(),
             recovery: Recovery::default(),
             retired: Retired::default(),
+            lock: Some(lock),
         };
         let entries = fs::read_dir(&root).map_err(io_err(&root))?;
         let mut dirs = Vec::new();
@@ -226,9 +292,7 @@ impl StepStore {
             let first = path
                 .file_name()
                 .and_then(|n| n.to_str())
-                .and_then(|n| n.strip_prefix("seg-"))
-                .and_then(|n| n.strip_suffix(".log"))
-                .and_then(|n| n.parse::<u64>().ok());
+                .and_then(|n| first_seq_in_name(n, "log"));
             if let Some(first) = first {
                 files.push((first, path));
             }
@@ -258,28 +322,34 @@ impl StepStore {
                 continue;
             }
             let scan = scan_segment(&path)?;
-            if scan.bad_tail > 0 {
-                if i == newest {
-                    tracing::warn!(
-                        path = %path.display(),
-                        bytes = scan.bad_tail,
-                        "step store: cutting a torn record off the newest segment (a crash mid-write)"
-                    );
-                    let f = OpenOptions::new()
-                        .write(true)
-                        .open(&path)
-                        .map_err(io_err(&path))?;
-                    f.set_len(scan.valid_bytes).map_err(io_err(&path))?;
-                    f.sync_all().map_err(io_err(&path))?;
-                    self.recovery.truncated_bytes += scan.bad_tail;
-                } else {
-                    tracing::error!(
-                        path = %path.display(),
-                        valid_bytes = scan.valid_bytes,
-                        "step store: corrupt record inside an older segment; reading stops there"
-                    );
-                    self.recovery.corrupt_segments += 1;
-                }
+            // Only bytes past the last step that reads are cut, and only from the newest
+            // segment: what a crash mid-write leaves. Bytes that do not read between steps
+            // that do are kept as they are, and the steps on both sides served.
+            if scan.bad_tail > 0 && i == newest {
+                tracing::warn!(
+                    path = %path.display(),
+                    bytes = scan.bad_tail,
+                    "step store: cutting a torn record off the newest segment (a crash mid-write)"
+                );
+                let f = OpenOptions::new()
+                    .write(true)
+                    .open(&path)
+                    .map_err(io_err(&path))?;
+                f.set_len(scan.valid_bytes).map_err(io_err(&path))?;
+                f.sync_all().map_err(io_err(&path))?;
+                self.recovery.truncated_bytes += scan.bad_tail;
+            }
+            let corrupt = !scan.holes.is_empty() || (scan.bad_tail > 0 && i < newest);
+            if corrupt {
+                tracing::error!(
+                    path = %path.display(),
+                    at_byte = scan.holes.first().copied().unwrap_or(scan.valid_bytes),
+                    holes = scan.holes.len(),
+                    steps = scan.steps.len(),
+                    "step store: records that do not read inside a segment; they are kept on \
+                     disk as they are, and the steps around them served"
+                );
+                self.recovery.corrupt_segments += 1;
             }
             self.recovery.steps += scan.steps.len() as u64;
             let seg = Segment {
@@ -289,11 +359,13 @@ impl StepStore {
                 count: scan.steps.len() as u64,
                 first_time_ns: scan.steps.first().map_or(u64::MAX, |s| s.time_ns),
                 last_time_ns: scan.steps.last().map_or(0, |s| s.time_ns),
+                end_seq: scan.steps.last().map_or(first_seq, |s| s.seq + 1),
+                holes: scan.holes.len() as u64,
             };
             // A closed segment of a store written before summaries (or whose summary was
-            // lost): summarised now, so the next start does not scan it again. Not one whose
-            // read stopped at a corrupt record: that is reported at every start.
-            if i < newest && scan.bad_tail == 0 {
+            // lost): summarised now, so the next start does not scan it again. Not a corrupt
+            // one: that is reported at every start.
+            if i < newest && !corrupt {
                 write_summary(&seg);
             }
             if i == newest {
@@ -310,7 +382,7 @@ impl StepStore {
                 .iter()
                 .rev()
                 .find(|s| s.count > 0)
-                .map_or(0, |s| s.first_seq + s.count),
+                .map_or(0, |s| s.end_seq),
         };
         // The newest steps in memory: the newest segment's, then older ones' tails.
         let cap = self.config.recent_steps;
@@ -360,6 +432,9 @@ impl StepStore {
     /// Appends one step (its seq must be [`StepStore::next_seq`]) and makes it durable per the
     /// configured policy before returning.
     pub fn append(&mut self, step: &Step) -> Result<(), StoreError> {
+        if self.lock.is_none() {
+            return Err(StoreError::Closed { seq: step.seq });
+        }
         let expert = step.expert.as_str().to_owned();
         let payload =
             bincode::serde::encode_to_vec(step, bincode::config::standard()).map_err(|e| {
@@ -432,8 +507,9 @@ impl StepStore {
                 f.sync_data().map_err(io_err(&path))?;
             }
             log.file = None;
-            // Closed: summarised for the next start (its directory entry is synced below).
-            if let Some(closed) = log.segments.last().filter(|s| s.count > 0) {
+            // Closed: summarised for the next start (its directory entry is synced below),
+            // unless a scan found bytes in it that do not read.
+            if let Some(closed) = log.segments.last().filter(|s| s.count > 0 && s.holes == 0) {
                 write_summary(closed);
             }
             let path = log.dir.join(format!("seg-{:020}.log", step.seq));
@@ -453,6 +529,8 @@ impl StepStore {
                 count: 0,
                 first_time_ns: u64::MAX,
                 last_time_ns: 0,
+                end_seq: step.seq,
+                holes: 0,
             });
             if let Ok(d) = File::open(&log.dir) {
                 let _ = d.sync_all();
@@ -509,6 +587,7 @@ impl StepStore {
         seg.count += 1;
         seg.first_time_ns = seg.first_time_ns.min(step.time_ns);
         seg.last_time_ns = seg.last_time_ns.max(step.time_ns);
+        seg.end_seq = step.seq + 1;
         log.next_seq += 1;
         if log.recent.len() == config.recent_steps {
             log.recent.pop_front();
@@ -517,6 +596,21 @@ impl StepStore {
         if rotate {
             retire(log, config.retention, &mut self.retired);
         }
+        Ok(())
+    }
+
+    /// Syncs what is unsynced, closes the segments and lets go of the data directory, so
+    /// another store can open it at once (a handle still held elsewhere, say by a query
+    /// finishing, no longer keeps it). Appends are refused after; reads go on.
+    pub fn close(&mut self) -> Result<(), StoreError> {
+        if self.lock.is_none() {
+            return Ok(());
+        }
+        self.flush()?;
+        for log in self.experts.values_mut() {
+            log.file = None;
+        }
+        self.lock = None;
         Ok(())
     }
 
@@ -589,6 +683,18 @@ impl StepStore {
     }
 }
 
+/// The first seq in a segment file's name, `seg-<first seq>.<ext>` (`log` for the segment,
+/// `idx` for its summary).
+pub(crate) fn first_seq_in_name(name: &str, ext: &str) -> Option<u64> {
+    let digits = name
+        .strip_prefix("seg-")?
+        .strip_suffix(ext)?
+        .strip_suffix('.')?;
+    (!digits.is_empty() && digits.bytes().all(|b| b.is_ascii_digit()))
+        .then(|| digits.parse().ok())
+        .flatten()
+}
+
 /// A closed segment and what the store's index holds it to contain.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ClosedSegment {
@@ -609,8 +715,8 @@ pub enum Verdict {
     Sound,
     /// Deleted (by retention) since it was listed.
     Gone,
-    /// The first fault, `at_byte` into the file: a read over the segment stops there (the
-    /// steps before it are served).
+    /// The first fault, `at_byte` into the file: the step there is lost, a read serves the
+    /// steps on both sides of it.
     Corrupt { at_byte: u64, reason: String },
 }
 
@@ -769,7 +875,7 @@ fn retire(log: &mut ExpertLog, retention: Retention, retired: &mut Retired) {
 
 impl Drop for StepStore {
     fn drop(&mut self) {
-        if let Err(e) = self.flush() {
+        if let Err(e) = self.close() {
             tracing::error!("step store: final sync failed: {e}");
         }
     }
@@ -801,31 +907,42 @@ impl ReadPlan {
                         Err(e) => return Err(io_err(&path)(e)),
                     };
                     let mut reader = BufReader::new(file.take(bytes));
+                    let mut at = 0u64;
+                    let mut last = None;
                     loop {
-                        let step = match read_record(&mut reader) {
-                            Ok(Some((step, _))) => step,
+                        let record = match read_record(&mut reader) {
                             Ok(None) => break,
-                            // A closed segment is not scanned at open (its summary stands for
-                            // it): a record that went bad since ends its read here.
+                            Ok(Some((step, used))) if last.is_none_or(|l| step.seq > l) => {
+                                Some((step, used))
+                            }
+                            Ok(Some(_)) => None,
                             Err(e)
                                 if matches!(
                                     e.kind(),
                                     io::ErrorKind::InvalidData | io::ErrorKind::UnexpectedEof
                                 ) =>
                             {
-                                corrupt.push(path.clone());
-                                break;
+                                None
                             }
                             Err(e) => return Err(io_err(&path)(e)),
                         };
-                        if step.time_ns > range.until_ns {
-                            return Ok(cut(steps, range.limit, corrupt));
-                        }
-                        if step.time_ns >= range.since_ns {
-                            steps.push(step);
-                            if steps.len() > range.limit {
-                                return Ok(cut(steps, range.limit, corrupt));
+                        // A record that went bad since the segment was indexed (a closed
+                        // segment is not scanned at open while its summary stands), or one a
+                        // scan found: the rest of the extent is read past it.
+                        let Some((step, used)) = record else {
+                            corrupt.push(path.clone());
+                            let rest = read_past_fault(&path, at, bytes, last)?;
+                            for step in rest.steps {
+                                if admit(&mut steps, step, range) {
+                                    return Ok(cut(steps, range.limit, corrupt));
+                                }
                             }
+                            break;
+                        };
+                        at += used;
+                        last = Some(step.seq);
+                        if admit(&mut steps, step, range) {
+                            return Ok(cut(steps, range.limit, corrupt));
                         }
                     }
                 }
@@ -833,6 +950,37 @@ impl ReadPlan {
             }
         }
     }
+}
+
+/// Adds `step` to a page of `range` being read oldest first; true once the page is done (past
+/// `until`, or one step over `limit`).
+fn admit(steps: &mut Vec<Step>, step: Step, range: Range) -> bool {
+    if step.time_ns > range.until_ns {
+        return true;
+    }
+    if step.time_ns >= range.since_ns {
+        steps.push(step);
+        return steps.len() > range.limit;
+    }
+    false
+}
+
+/// The steps of the segment at `path` from byte `from` (a record that does not read) to
+/// `bytes`, found past it as the scan at open finds them.
+fn read_past_fault(
+    path: &Path,
+    from: u64,
+    bytes: u64,
+    after: Option<u64>,
+) -> Result<Parsed, StoreError> {
+    let mut data = Vec::new();
+    File::open(path)
+        .and_then(|mut f| {
+            f.seek(io::SeekFrom::Start(from))?;
+            f.take(bytes.saturating_sub(from)).read_to_end(&mut data)
+        })
+        .map_err(io_err(path))?;
+    Ok(parse_records(&data, after))
 }
 
 fn cut(mut steps: Vec<Step>, limit: usize, corrupt: Vec<PathBuf>) -> Page {
@@ -871,23 +1019,27 @@ fn select<'a>(steps: impl Iterator<Item = &'a Step>, range: Range) -> Page {
 
 struct Scan {
     steps: Vec<Step>,
+    /// Where the last step that reads ends.
     valid_bytes: u64,
+    /// Bytes past it.
     bad_tail: u64,
+    /// Where each run of bytes that does not read, before a step that does, starts.
+    holes: Vec<u64>,
 }
 
 /// What a closed segment holds, kept beside it as `seg-<first seq>.idx` (JSON) so that opening
 /// the store need not scan it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-struct SegmentSummary {
-    version: u32,
-    bytes: u64,
-    count: u64,
-    first_time_ns: u64,
-    last_time_ns: u64,
+pub(crate) struct SegmentSummary {
+    pub version: u32,
+    pub bytes: u64,
+    pub count: u64,
+    pub first_time_ns: u64,
+    pub last_time_ns: u64,
 }
 
 impl SegmentSummary {
-    const VERSION: u32 = 1;
+    pub const VERSION: u32 = 1;
 
     fn of(seg: &Segment) -> Self {
         Self {
@@ -907,12 +1059,15 @@ impl SegmentSummary {
             count: self.count,
             first_time_ns: self.first_time_ns,
             last_time_ns: self.last_time_ns,
+            // Only a segment without holes is summarised: its steps run on from the first.
+            end_seq: first_seq + self.count,
+            holes: 0,
         }
     }
 }
 
 /// The summary file of the segment at `segment`.
-fn summary_path(segment: &Path) -> PathBuf {
+pub(crate) fn summary_path(segment: &Path) -> PathBuf {
     segment.with_extension("idx")
 }
 
@@ -947,39 +1102,83 @@ fn write_summary(seg: &Segment) {
     }
 }
 
-/// The steps of the first `bytes` of the segment at `path`, up to a record that does not read.
+/// The steps that read in the first `bytes` of the segment at `path`.
 fn read_steps(path: &Path, bytes: u64) -> Result<Vec<Step>, StoreError> {
     let mut data = Vec::new();
     File::open(path)
         .and_then(|f| f.take(bytes).read_to_end(&mut data))
         .map_err(io_err(path))?;
-    Ok(parse_records(&data).0)
+    Ok(parse_records(&data, None).steps)
 }
 
-/// The records from the front of `data` up to the first that does not read, and the bytes they
-/// take.
-fn parse_records(data: &[u8]) -> (Vec<Step>, usize) {
-    let mut steps = Vec::new();
+/// What the records in a run of segment bytes hold.
+#[derive(Debug, Default)]
+pub(crate) struct Parsed {
+    /// Every step that reads, in order.
+    pub steps: Vec<Step>,
+    /// Where each of them starts.
+    pub offsets: Vec<usize>,
+    /// Where the last of them ends: the bytes past it hold no record that reads (a torn
+    /// write, or nothing).
+    pub end: usize,
+    /// The runs of bytes that do not read between two steps that do (or before the first).
+    pub holes: Vec<Hole>,
+}
+
+/// A run of bytes that does not read, and the step that reads after it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Hole {
+    pub at: usize,
+    pub len: usize,
+    /// Its index in [`Parsed::steps`].
+    pub next: usize,
+}
+
+/// Reads the records of `data`. Past one that does not read (a flipped bit, a sector gone
+/// bad, or writes an interval policy left unsynced landing out of order in a power cut) the
+/// next that does is found byte by byte: a record only reads with its length, its CRC-32 and
+/// an exact decoding right, and only if its seq follows the last step's (`after`, for the
+/// first). So one bad record costs its own step, not every step stored after it: the scan at
+/// open used to stop at the first, and cut the newest segment there, deleting the steps
+/// after it that had been stored and served.
+pub(crate) fn parse_records(data: &[u8], after: Option<u64>) -> Parsed {
+    let mut parsed = Parsed::default();
+    let mut last = after;
+    let mut fault: Option<usize> = None;
     let mut at = 0usize;
     while at < data.len() {
-        match parse_record(&data[at..]) {
+        match parse_record(&data[at..]).filter(|(step, _)| last.is_none_or(|l| step.seq > l)) {
             Some((step, used)) => {
-                steps.push(step);
+                if let Some(start) = fault.take() {
+                    parsed.holes.push(Hole {
+                        at: start,
+                        len: at - start,
+                        next: parsed.steps.len(),
+                    });
+                }
+                last = Some(step.seq);
+                parsed.steps.push(step);
+                parsed.offsets.push(at);
                 at += used;
+                parsed.end = at;
             }
-            None => break,
+            None => {
+                fault.get_or_insert(at);
+                at += 1;
+            }
         }
     }
-    (steps, at)
+    parsed
 }
 
 fn scan_segment(path: &Path) -> Result<Scan, StoreError> {
     let data = fs::read(path).map_err(io_err(path))?;
-    let (steps, at) = parse_records(&data);
+    let parsed = parse_records(&data, None);
     Ok(Scan {
-        steps,
-        valid_bytes: at as u64,
-        bad_tail: (data.len() - at) as u64,
+        valid_bytes: parsed.end as u64,
+        bad_tail: (data.len() - parsed.end) as u64,
+        holes: parsed.holes.iter().map(|h| h.at as u64).collect(),
+        steps: parsed.steps,
     })
 }
 
@@ -1159,12 +1358,14 @@ pub(crate) mod tests {
             .map(|s| s.seq)
             .collect();
         assert_eq!(recent, vec![35, 36, 37, 38, 39]);
-        // The read stops in the bad segment and goes on after it.
+        // The read loses the bad record's step only: it finds the next record past it.
         let page = store.plan("sorter", all(1000)).read().unwrap();
         let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
-        let expected: Vec<u64> = (0..40)
-            .filter(|&q| q < bad_first || q >= next_first)
-            .collect();
+        let expected: Vec<u64> = (0..40).filter(|&q| q != bad_first).collect();
+        assert!(
+            next_first > bad_first + 1,
+            "the bad segment holds more steps"
+        );
         assert_eq!(seqs, expected);
         assert_eq!(page.corrupt, vec![bad.clone()]);
         drop(store);
@@ -1384,6 +1585,183 @@ pub(crate) mod tests {
         let store = StepStore::open(config).unwrap();
         assert_eq!(store.len("sorter"), 2);
         assert!(store.recovery().truncated_bytes > 0);
+    }
+
+    /// A record in the middle of the segment being written goes bad (bit rot): the start used
+    /// to cut the file there, deleting the stored and served steps after it. Now only the bad
+    /// record's step is lost; the file is kept as it is, counted at every start, and appends go
+    /// on after the last step that reads. A torn write after them is still cut.
+    #[test]
+    fn a_bad_record_inside_the_newest_segment_costs_its_step_not_the_ones_after_it() {
+        let (_dir, config, seg) = three_steps_stored();
+        let mut bytes = fs::read(&seg).unwrap();
+        bytes[12] ^= 0x10;
+        let good_len = bytes.len() as u64;
+        // And a torn record after the last.
+        bytes.extend_from_slice(&[40, 0, 0, 0, 1, 2, 3]);
+        fs::write(&seg, &bytes).unwrap();
+        let mut store = StepStore::open(config.clone()).unwrap();
+        let recovery = store.recovery().clone();
+        assert_eq!(
+            (
+                recovery.steps,
+                recovery.truncated_bytes,
+                recovery.corrupt_segments
+            ),
+            (2, 7, 1)
+        );
+        assert_eq!(fs::read(&seg).unwrap(), bytes[..good_len as usize]);
+        assert_eq!((store.len("sorter"), store.next_seq("sorter")), (2, 3));
+        let seqs = |store: &StepStore| {
+            let page = store.plan("sorter", all(1000)).read().unwrap();
+            page.steps.iter().map(|s| s.seq).collect::<Vec<_>>()
+        };
+        assert_eq!(seqs(&store), vec![1, 2]);
+        store.append(&step("sorter", 3)).unwrap();
+        drop(store);
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.recovery().corrupt_segments, 1, "reported again");
+        assert_eq!(store.recovery().truncated_bytes, 0);
+        assert_eq!(seqs(&store), vec![1, 2, 3]);
+        // Read from disk (no window), the bad record is met, named and read past.
+        let (path, bytes) = (seg.clone(), fs::metadata(&seg).unwrap().len());
+        let page = ReadPlan::Disk {
+            extents: vec![(path, bytes)],
+            range: all(1000),
+        }
+        .read()
+        .unwrap();
+        let read: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+        assert_eq!(read, vec![1, 2, 3]);
+        assert_eq!(page.corrupt, vec![seg]);
+    }
+
+    /// The next seq after a restart whose newest segment is empty comes from the segment before
+    /// it; if that one has a bad record it is its last step's seq + 1, not its first + its
+    /// count (one short: the next step would have reused a seq stored before).
+    #[test]
+    fn the_next_seq_past_a_segment_with_a_bad_record_is_after_its_last_step() {
+        let (dir, config) = forty_steps_in_small_segments();
+        let segments = segment_files(dir.path(), "sorter");
+        let path = |first: u64| dir.path().join(format!("steps/sorter/seg-{first:020}.log"));
+        let (newest, _) = segments[segments.len() - 1];
+        let (before, _) = segments[segments.len() - 2];
+        // The segment before the newest: its summary gone, its first record bad.
+        fs::remove_file(path(before).with_extension("idx")).unwrap();
+        let mut bytes = fs::read(path(before)).unwrap();
+        bytes[12] ^= 0x10;
+        fs::write(path(before), &bytes).unwrap();
+        // The newest: a torn first record only (cut at open, leaving it empty).
+        fs::write(path(newest), [30, 0, 0, 0, 9]).unwrap();
+        let mut store = StepStore::open(config.clone()).unwrap();
+        assert_eq!(store.recovery().corrupt_segments, 1);
+        assert_eq!(store.next_seq("sorter"), newest);
+        store.append(&step("sorter", newest)).unwrap();
+        drop(store);
+        let store = StepStore::open(config).unwrap();
+        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+        let expected: Vec<u64> = (0..=newest).filter(|&q| q != before).collect();
+        assert_eq!(seqs, expected);
+    }
+
+    /// Two stores on one data directory would write the same segments: the second is refused
+    /// while the first is open, named by its pid, and opens once the first is closed (which
+    /// then refuses appends, so nothing it still holds can write there).
+    #[test]
+    fn a_second_store_on_the_same_data_directory_is_refused_until_the_first_closes() {
+        let (dir, config, _seg) = three_steps_stored();
+        let mut first = StepStore::open(config.clone()).unwrap();
+        let err = StepStore::open(config.clone()).unwrap_err();
+        assert!(matches!(err, StoreError::InUse { .. }), "{err:?}");
+        let text = err.to_string();
+        assert!(
+            text.contains(&format!("pid {}", std::process::id())),
+            "{text}"
+        );
+        assert!(
+            text.contains("one fusion server per data directory"),
+            "{text}"
+        );
+        assert!(text.contains(&dir.path().join(LOCK_FILE).display().to_string()));
+        first.close().unwrap();
+        let mut second = StepStore::open(config).unwrap();
+        assert!(matches!(
+            first.append(&step("sorter", 3)),
+            Err(StoreError::Closed { seq: 3 })
+        ));
+        // Reads go on after the close.
+        assert_eq!(first.plan("sorter", all(10)).read().unwrap().steps.len(), 3);
+        second.append(&step("sorter", 3)).unwrap();
+        drop(first);
+        assert_eq!(second.len("sorter"), 4);
+    }
+
+    /// `step` as the store writes it: `[len][crc][payload]`.
+    fn record(step: &Step) -> Vec<u8> {
+        let payload = bincode::serde::encode_to_vec(step, bincode::config::standard()).unwrap();
+        let mut out = (payload.len() as u32).to_le_bytes().to_vec();
+        out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+        out.extend_from_slice(&payload);
+        out
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 512, ..Default::default() })]
+
+        /// Damage of any kind to the records of a segment costs exactly the steps whose bytes
+        /// it touched: the read past it finds every record after it, and no record that is
+        /// not one.
+        #[test]
+        fn damage_costs_exactly_the_records_it_touches(
+            n in 2usize..16,
+            at in 0usize..10_000,
+            len in 1usize..200,
+            kind in 0u8..3,
+            fill in proptest::prelude::any::<u8>(),
+        ) {
+            let steps: Vec<Step> = (0..n as u64).map(|q| step("sorter", 10 + q)).collect();
+            let records: Vec<Vec<u8>> = steps.iter().map(record).collect();
+            let mut starts = vec![0usize];
+            for r in &records {
+                starts.push(starts.last().unwrap() + r.len());
+            }
+            let mut data: Vec<u8> = records.concat();
+            let at = at % data.len();
+            // Which records the damage touches, and the data after it.
+            let touched = |from: usize, to: usize| -> Vec<usize> {
+                (0..n).filter(|&k| starts[k] < to && from < starts[k + 1]).collect()
+            };
+            let lost = match kind {
+                // One byte changed (a flipped bit, or another value).
+                0 => {
+                    data[at] ^= fill.max(1);
+                    touched(at, at + 1)
+                }
+                // A run overwritten (a bad sector reads as zeros or junk).
+                1 => {
+                    let end = (at + len).min(data.len());
+                    data[at..end].iter_mut().for_each(|b| *b = fill);
+                    touched(at, end)
+                        .into_iter()
+                        .filter(|&k| records[k][..] != data[starts[k]..starts[k + 1]])
+                        .collect()
+                }
+                // Junk inserted at a record's start (a torn write left mid-file).
+                _ => {
+                    let k = at % n;
+                    data.splice(starts[k]..starts[k], std::iter::repeat_n(fill, len));
+                    Vec::new()
+                }
+            };
+            let parsed = parse_records(&data, None);
+            let got: Vec<u64> = parsed.steps.iter().map(|s| s.seq).collect();
+            let want: Vec<u64> = (0..n).filter(|k| !lost.contains(k)).map(|k| 10 + k as u64).collect();
+            proptest::prop_assert_eq!(&got, &want, "lost {:?}", lost);
+            // Holes only between steps that read; the tail past the last is the rest.
+            proptest::prop_assert!(parsed.holes.iter().all(|h| h.next < parsed.steps.len()));
+            proptest::prop_assert_eq!(parsed.offsets.len(), parsed.steps.len());
+        }
     }
 
     /// Verifies `seg` to the end, returning the verdict and the bytes `pace` was told of.

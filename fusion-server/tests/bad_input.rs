@@ -882,12 +882,25 @@ async fn a_closed_segment_gone_bad_on_disk_is_found_by_the_scrub_and_named() -> 
     );
     assert!(metrics.contains("\nmvsa_store_scrub_passes_total 1\n"));
     // Nothing changed: the file is as it was, and a query still gets every step but the bad
-    // segment's from its second on.
+    // record's (the bad segment's second).
     assert_eq!(std::fs::read(&bad.path)?, bytes);
     let page: TrajectoryPage =
         serde_json::from_value(get_json(&client, "mvsa/trajectory?limit=1000").await?)?;
-    let lost = bad.count - 1;
-    assert_eq!(page.steps.len() as u64, 60 - lost);
+    let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+    let lost = bad.first_seq + 1;
+    assert_eq!(seqs, (0..60).filter(|&q| q != lost).collect::<Vec<_>>());
+    // A second server on the same data directory is refused, naming the first.
+    let Err(rival) = Server::start(server_config(&router, data.path())?).await else {
+        anyhow::bail!("a second server started on the same data directory");
+    };
+    let err = mvsa_domain::error_chain(rival.as_ref());
+    assert!(
+        err.contains(&format!(
+            "in use by another process (pid {}",
+            std::process::id()
+        )),
+        "{err}"
+    );
     server.stop().await?;
 
     // Restarted: the finding is there at once, from the kept pass, with no new pass due.
