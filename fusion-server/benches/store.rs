@@ -9,12 +9,14 @@
 //! the middle of the history (a disk read) and one of the newest (from memory). Then the
 //! scrub's own pace, unthrottled: one pass over every closed segment (`scrub::pass`, as the
 //! server's scrub thread runs it, with no rate limit), MiB per second, which its default rate
-//! limit (`scrub::SCRUB_RATE`) must stay under.
+//! limit (`scrub::SCRUB_RATE`) must stay under. Last, `mvsa verify-store`'s audit of the whole
+//! store (`audit::audit`, every segment the newest included), MiB per second.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::{Duration, Instant};
 
+use mvsa_fusion_server::audit;
 use mvsa_fusion_server::scrub::{self, Scrub, ScrubConfig};
 use mvsa_fusion_server::store::{Durability, Range, ReadPlan, StepStore, StoreConfig};
 use mvsa_proto::{ExpertId, Prediction, Step, ViewContribution};
@@ -95,7 +97,7 @@ fn main() {
             |v| v.split(',').filter_map(|d| d.trim().parse().ok()).collect(),
         );
     println!(
-        "days    steps      MiB   write s   open s   open RSS +MiB   1000 old ms   1000 newest ms   scrub MiB/s"
+        "days    steps      MiB   write s   open s   open RSS +MiB   1000 old ms   1000 newest ms   scrub MiB/s   verify-store MiB/s"
     );
     for d in days {
         let n = (d * STEPS_PER_DAY) as u64;
@@ -152,8 +154,13 @@ fn main() {
         let scrub_mib_s = pass.bytes as f64 / f64::from(1 << 20) / t.elapsed().as_secs_f64();
         assert!(pass.corrupt.is_empty(), "{:?}", pass.corrupt);
         assert_eq!(pass.segments, closed.len() as u64);
+        let t = Instant::now();
+        let found = audit::audit(dir.path()).unwrap();
+        let audit_mib_s = bytes as f64 / f64::from(1 << 20) / t.elapsed().as_secs_f64();
+        assert_eq!((found.faults(), found.notes()), (0, 0), "{found:?}");
+        assert_eq!(found.experts[0].steps, n);
         println!(
-            "{d:<6} {n:>8} {:>8.0} {write_s:>9.1} {open_s:>8.2} {rss_growth:>15.1} {:>13.2} {:>16.2} {scrub_mib_s:>13.0}",
+            "{d:<6} {n:>8} {:>8.0} {write_s:>9.1} {open_s:>8.2} {rss_growth:>15.1} {:>13.2} {:>16.2} {scrub_mib_s:>13.0} {audit_mib_s:>20.0}",
             bytes as f64 / (1 << 20) as f64,
             old_t.as_secs_f64() * 1e3,
             new_t.as_secs_f64() * 1e3,

@@ -243,6 +243,16 @@ fn audit_expert(expert: &str, dir: &Path) -> ExpertAudit {
     for (i, (first_seq, path)) in segments.iter().enumerate() {
         let data = match fs::read(path) {
             Ok(data) => data,
+            // Listed, then gone: a running server's retention deleted it meanwhile.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                out.findings.push(note(
+                    path,
+                    None,
+                    "deleted while it was being checked (by a running server's retention)",
+                ));
+                due = None;
+                continue;
+            }
             Err(e) => {
                 out.findings
                     .push(fault(path, None, format!("cannot be read: {e}")));
