@@ -1,9 +1,11 @@
 //! The fault harness behind `docker/harness.sh`: brings up `docker/docker-compose.yml`, waits
 //! until trajectories flow, then injects the faults a factory floor does (a camera host killed,
-//! cut off, frozen; the fusion server and the router restarted) and checks from outside the
-//! containers, with a Zenoh client session through the router's published port, that MVSA
-//! detects each one, recovers by itself and loses no step it had already served. Prints one
-//! table row per fault; exits 1 on any failure.
+//! cut off, frozen; the fusion server recreated and killed, the router restarted) and checks
+//! from outside the containers, with a Zenoh client session through the router's published
+//! port, that MVSA detects each one, recovers by itself and loses no step it had already served.
+//! Then `mvsa verify-store` must find the store sound beside the running server, and a second
+//! fusion server on its volume must be refused. Prints one table row per fault and check; exits
+//! 1 on any failure.
 //!
 //! Started by `docker/harness.sh` (which checks the engine and builds the images); run it
 //! directly only with the images built:
@@ -381,6 +383,17 @@ struct Row {
     ok: bool,
 }
 
+/// How [`Harness::service_restart`] takes a service down and up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Bounce {
+    /// A new container (`rm` then `up`): only the named volume carries over.
+    Recreate,
+    /// `docker restart`: SIGTERM, then a start.
+    Restart,
+    /// `docker kill` (SIGKILL), then a start.
+    Kill,
+}
+
 /// What a fault left behind, for [`Harness::finish`].
 #[derive(Default)]
 struct Observed {
@@ -604,7 +617,7 @@ impl Harness {
         )
     }
 
-    fn service_restart(&mut self, name: &str, service: &str, recreate: bool) -> Result<()> {
+    fn service_restart(&mut self, name: &str, service: &str, how: Bounce) -> Result<()> {
         let before = self
             .s
             .steps(0)?
@@ -617,7 +630,7 @@ impl Harness {
         let t_fault = Instant::now();
         // A new container (only the named volume carries the store over), or the same one
         // restarted. Both return once it runs again, so poll while they run.
-        let child = if recreate {
+        let child = if how == Bounce::Recreate {
             // `rm -v` drops the container's anonymous volumes: only the named one remains.
             let quoted: Vec<String> = self.s.compose.iter().map(|a| shell_quote(a)).collect();
             let compose = quoted.join(" ");
@@ -628,6 +641,17 @@ impl Harness {
                     "{compose} rm -s -f -v {service} && {compose} up -d --no-deps {service}"
                 ))
                 .env("MVSA_ROUTER_PORT", self.s.port.to_string())
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()?
+        } else if how == Bounce::Kill {
+            // SIGKILL: no chance to close anything (a crash, an OOM kill, a power cut to the
+            // process), then started again; the restart policy may start it first, and a
+            // `start` of a running container does nothing.
+            let id = self.s.container(service)?;
+            Command::new("sh")
+                .arg("-c")
+                .arg(format!("docker kill {id} && docker start {id}"))
                 .stdout(Stdio::null())
                 .stderr(Stdio::piped())
                 .spawn()?
@@ -777,8 +801,9 @@ impl Harness {
             lease + 10.0,
             lease + 10.0,
         )?;
-        self.service_restart("recreate fusion server", "fusion", true)?;
-        self.service_restart("restart router", "router", false)?;
+        self.service_restart("recreate fusion server", "fusion", Bounce::Recreate)?;
+        self.service_restart("kill fusion server", "fusion", Bounce::Kill)?;
+        self.service_restart("restart router", "router", Bounce::Restart)?;
         let c = self.s.container("cam-top")?;
         self.camera_fault(
             "pause camera past lease",
@@ -789,6 +814,94 @@ impl Harness {
             lease + 10.0,
             lease + 10.0,
         )
+    }
+
+    /// The store the faults left, checked beside the running server: `mvsa verify-store` in a
+    /// container of its own on the same volume must find it sound and see the server's lock
+    /// (one kernel: a lock taken in one container holds in another), and a second fusion
+    /// server on the volume must be refused.
+    fn check_store(&mut self) -> Result<()> {
+        let t = Instant::now();
+        let out = self.s.dc(
+            &[
+                "run",
+                "--rm",
+                "--no-deps",
+                "-T",
+                "--entrypoint",
+                "/usr/local/bin/mvsa",
+                "fusion",
+                "verify-store",
+                "--data-dir",
+                "/data",
+            ],
+            false,
+        )?;
+        let took = t.elapsed().as_secs_f64();
+        for line in out.stdout.lines() {
+            log(&format!("verify-store: {line}"));
+        }
+        let verdict = out.stdout.lines().last().unwrap_or("").to_owned();
+        let mut why = Vec::new();
+        if !out.ok || !verdict.starts_with("sound: 0 faults") {
+            why.push(format!("verify-store: {verdict} {}", out.stderr.trim()));
+        }
+        if !out
+            .stdout
+            .lines()
+            .next()
+            .unwrap_or("")
+            .contains("open in a server")
+        {
+            why.push("verify-store did not see the running server's lock".to_owned());
+        }
+        for w in &why {
+            log(&format!("verify store: FAIL: {w}"));
+        }
+        self.rows.push(Row {
+            name: "verify store, server running".to_owned(),
+            detect_s: took,
+            recover_s: 0.0,
+            lost: 0,
+            note: verdict,
+            ok: why.is_empty(),
+        });
+
+        let t = Instant::now();
+        let out = self
+            .s
+            .dc(&["run", "--rm", "--no-deps", "-T", "fusion"], false)?;
+        let took = t.elapsed().as_secs_f64();
+        let refused = out
+            .stderr
+            .lines()
+            .chain(out.stdout.lines())
+            .find(|l| l.contains("in use by another process"))
+            .map(str::to_owned);
+        if refused.is_none() {
+            log(&format!(
+                "second fusion server: FAIL: not refused (exit ok {}): {}",
+                out.ok,
+                head(&out.stderr)
+            ));
+        }
+        let note = refused
+            .as_deref()
+            .and_then(|l| l.find("(pid").map(|i| &l[i..]))
+            .and_then(|l| l.split(',').next())
+            .map_or_else(
+                || "not refused".to_owned(),
+                |p| format!("refused, in use {p})"),
+            );
+        self.rows.push(Row {
+            name: "second fusion server".to_owned(),
+            detect_s: took,
+            recover_s: 0.0,
+            lost: 0,
+            note,
+            ok: !out.ok && refused.is_some(),
+        });
+        Ok(())
     }
 
     /// Every sequence number from the first to the last step is still served.
@@ -893,7 +1006,8 @@ fn main() -> ExitCode {
     let result = h
         .up()
         .and_then(|()| h.run_faults())
-        .and_then(|()| h.final_check());
+        .and_then(|()| h.final_check())
+        .and_then(|()| h.check_store());
     let failed = result.err().map(|e| format!("{e:#}"));
     if let Some(e) = &failed {
         log(&format!("FAIL: {e}"));
@@ -913,7 +1027,7 @@ fn main() -> ExitCode {
     );
     println!("{}", h.table());
     let bad = h.rows.iter().any(|r| !r.ok);
-    if failed.is_some() || bad || h.rows.len() < 5 {
+    if failed.is_some() || bad || h.rows.len() < 8 {
         println!(
             "docker harness: FAILED{}",
             failed.map(|e| format!(": {e}")).unwrap_or_default()
