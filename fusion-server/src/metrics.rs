@@ -215,6 +215,8 @@ pub struct Snapshot {
     pub retired: crate::store::Retired,
     /// The store's scrub (`None`: off).
     pub scrub: Option<crate::scrub::ScrubStatus>,
+    /// What the store's open found and cut.
+    pub store_open: crate::store::Recovery,
 }
 
 /// The Prometheus text exposition of everything.
@@ -411,6 +413,16 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
             scrub.corrupt.len()
         );
     }
+    let _ = writeln!(
+        out,
+        "# HELP mvsa_store_open_corrupt_segments Segments the store's open found bytes in that do \
+         not read, between steps or after a closed one's last (kept; the steps around them \
+         served; `mvsa verify-store` names them).\n# TYPE mvsa_store_open_corrupt_segments \
+         gauge\nmvsa_store_open_corrupt_segments {}\n# HELP mvsa_store_open_truncated_bytes \
+         Bytes of a torn write the store's open cut from the end of the newest segments.\n# TYPE \
+         mvsa_store_open_truncated_bytes gauge\nmvsa_store_open_truncated_bytes {}",
+        s.store_open.corrupt_segments, s.store_open.truncated_bytes
+    );
     let _ = writeln!(
         out,
         "# HELP mvsa_steps_stored Steps in the durable store, per expert.\n# TYPE mvsa_steps_stored gauge"

@@ -242,6 +242,7 @@ impl Shared {
                 .collect(),
             retired: store.retired(),
             scrub: self.scrub.as_ref().map(Scrub::status),
+            store_open: store.recovery().clone(),
         }
     }
 }
@@ -1452,6 +1453,8 @@ struct Status {
     clock_off_from_cameras: bool,
     /// The store's background verification (`null`: off).
     store_scrub: Option<ScrubStatus>,
+    /// What the store's open found: steps, torn bytes cut, corrupt segments.
+    store_open: crate::store::Recovery,
 }
 
 fn status(s: &Shared) -> Status {
@@ -1544,6 +1547,7 @@ fn status(s: &Shared) -> Status {
         rejected,
         clock_off_from_cameras: clocks.own_clock_off(),
         store_scrub: snap.scrub,
+        store_open: snap.store_open,
         model: ModelStatus {
             id: s.model_id.clone(),
             variant: s.model_variant.clone(),

@@ -901,9 +901,15 @@ async fn a_closed_segment_gone_bad_on_disk_is_found_by_the_scrub_and_named() -> 
         )),
         "{err}"
     );
+    assert_eq!(
+        status["store_open"]["corrupt_segments"], 0,
+        "the summary stands for it"
+    );
     server.stop().await?;
 
     // Restarted: the finding is there at once, from the kept pass, with no new pass due.
+    // Without the bad segment's summary the open scans it too, and shows what it found.
+    std::fs::remove_file(bad.path.with_extension("idx"))?;
     let server = Server::start(server_config(&router, data.path())?).await?;
     // (Its queryable reaches the client through the router a moment after the start.)
     let status = eventually_async(Duration::from_secs(10), "the restarted server", || async {
@@ -914,6 +920,25 @@ async fn a_closed_segment_gone_bad_on_disk_is_found_by_the_scrub_and_named() -> 
     assert_eq!(scrub["passes"], 0, "{scrub}");
     assert_eq!(scrub["corrupt"][0]["at_byte"], second, "{scrub}");
     assert!(scrub["last_pass"]["finished_unix_ms"].as_u64().unwrap() > 0);
+    let open = &status["store_open"];
+    assert_eq!(
+        (
+            &open["corrupt_segments"],
+            &open["truncated_bytes"],
+            &open["steps"]
+        ),
+        (
+            &serde_json::json!(1),
+            &serde_json::json!(0),
+            &serde_json::json!(59)
+        ),
+        "{open}"
+    );
+    let metrics = get_metrics(&client).await?;
+    assert!(
+        metrics.contains("\nmvsa_store_open_corrupt_segments 1\n"),
+        "{metrics}"
+    );
     server.stop().await?;
     close_session(client).await?;
     router.close().await
