@@ -7,26 +7,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 use mvsa_fusion_server::store::{StepStore, StoreConfig};
-use mvsa_proto::{ExpertId, Prediction, Step};
-
-fn step(seq: u64) -> Step {
-    let prediction = |name: &str, label: &str| Prediction {
-        name: name.into(),
-        label: label.into(),
-        index: Some(0),
-        prob: 0.9,
-    };
-    Step {
-        expert: ExpertId::new("sorter").unwrap(),
-        seq,
-        time_ns: 1_000_000_000 + seq * 100_000_000,
-        span_ns: 0,
-        states: vec![prediction("onion_loc", "at_home")],
-        action: prediction("action", "claim"),
-        views: Vec::new(),
-        model_id: "m".into(),
-    }
-}
+use mvsa_tests::stored_step;
 
 fn verify(data_dir: &Path, flags: &[&str]) -> (Option<i32>, String, String) {
     let Output {
@@ -54,7 +35,7 @@ fn verify_store_tells_a_sound_store_from_one_with_a_bad_record() {
     config.segment_max_bytes = 300;
     let mut store = StepStore::open(config).unwrap();
     for seq in 0..20 {
-        store.append(&step(seq)).unwrap();
+        store.append(&stored_step(seq).unwrap()).unwrap();
     }
     drop(store);
 

@@ -11,7 +11,9 @@ use std::time::Duration;
 
 use mvsa_fusion_server::Server;
 use mvsa_proto::{CameraId, Step, TrajectoryPage, encode_frame};
-use mvsa_tests::{TestRouter, close_session, eventually_async, init_tracing, serve_clock};
+use mvsa_tests::{
+    TestRouter, close_session, eventually_async, init_tracing, serve_clock, stored_step,
+};
 use support::*;
 
 fn frame(camera: &str, w: u32, h: u32, capture_ns: u64) -> Vec<u8> {
@@ -813,26 +815,6 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
     Ok(top)
 }
 
-/// A step of the onion domain's one expert, for a store written by hand.
-fn stored_step(seq: u64) -> Step {
-    let prediction = |name: &str, label: &str| mvsa_proto::Prediction {
-        name: name.into(),
-        label: label.into(),
-        index: Some(0),
-        prob: 0.9,
-    };
-    Step {
-        expert: mvsa_proto::ExpertId::new("sorter").unwrap(),
-        seq,
-        time_ns: 1_000_000_000 + seq * 100_000_000,
-        span_ns: 3,
-        states: vec![prediction("onion_loc", "at_home")],
-        action: prediction("action", "claim"),
-        views: Vec::new(),
-        model_id: "earlier".into(),
-    }
-}
-
 /// A record gone bad inside a closed segment keeps the file's size, so a restart trusts the
 /// segment's summary and does not see it; the scrub reads every closed segment and names it in
 /// `mvsa/status` and the metrics, keeps the finding across a restart, and changes nothing.
@@ -846,7 +828,7 @@ async fn a_closed_segment_gone_bad_on_disk_is_found_by_the_scrub_and_named() -> 
     config.segment_max_bytes = 512;
     let mut store = StepStore::open(config.clone())?;
     for seq in 0..60 {
-        store.append(&stored_step(seq))?;
+        store.append(&stored_step(seq)?)?;
     }
     let closed = store.closed_segments();
     drop(store);

@@ -42,6 +42,27 @@ pub fn uniform_frame(
     })?)
 }
 
+/// Step `seq` of the onion domain's one expert, `sorter`, 100 ms after the one before from 1 s:
+/// for a step store written by hand (no views, one state variable).
+pub fn stored_step(seq: u64) -> Result<mvsa_proto::Step> {
+    let prediction = |name: &str, label: &str| mvsa_proto::Prediction {
+        name: name.into(),
+        label: label.into(),
+        index: Some(0),
+        prob: 0.9,
+    };
+    Ok(mvsa_proto::Step {
+        expert: mvsa_proto::ExpertId::new("sorter")?,
+        seq,
+        time_ns: 1_000_000_000 + seq * 100_000_000,
+        span_ns: 3,
+        states: vec![prediction("onion_loc", "at_home")],
+        action: prediction("action", "claim"),
+        views: Vec::new(),
+        model_id: "earlier".into(),
+    })
+}
+
 /// `program` run in a child whose files may grow to at most `blocks` blocks of 512 bytes
 /// (`ulimit -f`, RLIMIT_FSIZE), with SIGXFSZ ignored: a write past the limit is cut short and
 /// then fails with EFBIG (os error 27), as a write to a full disk is cut short and fails with
