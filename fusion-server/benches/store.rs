@@ -76,7 +76,7 @@ fn rss_mib() -> f64 {
 
 fn read(plan: ReadPlan) -> (usize, Duration) {
     let t = Instant::now();
-    let page = plan.read().unwrap();
+    let page = plan.read();
     (page.steps.len(), t.elapsed())
 }
 

@@ -116,7 +116,7 @@ pub struct Metrics {
     /// Per expert (domain order): steps in which no view found the expert (stored `unknown`).
     pub experts_unseen: Mutex<BTreeMap<String, u64>>,
     pub store_errors: AtomicU64,
-    /// Reads that stopped at a record that does not read, one per segment.
+    /// Segment reads that met a record that does not read, or an I/O error, one per segment.
     pub store_corrupt_reads: AtomicU64,
     pub publish_errors: AtomicU64,
     /// (key, result) -> count.
@@ -355,7 +355,8 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
     );
     counter(
         "mvsa_store_corrupt_reads_total",
-        "Segment reads that stopped at a record that does not read (the steps before it served).",
+        "Segment reads that met a record that does not read (the steps around it served) or an \
+         I/O error (the steps before it served).",
         vec![(String::new(), m.store_corrupt_reads.load(Ordering::Relaxed))],
     );
     counter(

@@ -636,34 +636,33 @@ fn answer_trajectory(s: &Shared, q: Query, key: &str, expert: usize) {
         }
     };
     let plan = lock(&s.store).plan(expert.as_str(), parsed.range);
-    let page = match plan.read() {
-        Ok(page) => {
-            for path in &page.corrupt {
-                s.metrics
-                    .store_corrupt_reads
-                    .fetch_add(1, Ordering::Relaxed);
-                if let Some(suppressed) = s.log.check("store/corrupt") {
-                    tracing::error!(
-                        suppressed,
-                        path = %path.display(),
-                        "step store: a record of this segment does not read; the query got the \
-                         steps before it and those of the segments after it"
-                    );
-                }
-            }
-            page
+    let page = plan.read();
+    for path in &page.corrupt {
+        s.metrics
+            .store_corrupt_reads
+            .fetch_add(1, Ordering::Relaxed);
+        if let Some(suppressed) = s.log.check("store/corrupt") {
+            tracing::error!(
+                suppressed,
+                path = %path.display(),
+                "step store: a record of this segment does not read; the query got every step \
+                 around it"
+            );
         }
-        Err(e) => {
-            s.metrics.query(key, "store_error");
-            tracing::error!("query {}: {e}", q.selector());
-            let body = serde_json::json!({ "error": e.to_string() }).to_string();
-            let _ = q
-                .reply_err(body)
-                .encoding(Encoding::APPLICATION_JSON)
-                .wait();
-            return;
+    }
+    for (path, error) in &page.unreadable {
+        s.metrics
+            .store_corrupt_reads
+            .fetch_add(1, Ordering::Relaxed);
+        if let Some(suppressed) = s.log.check("store/unreadable") {
+            tracing::error!(
+                suppressed,
+                path = %path.display(),
+                "step store: this segment cannot be read ({error}); the query got its steps \
+                 before the fault and those of the segments after it"
+            );
         }
-    };
+    }
     let page = TrajectoryPage {
         domain: s.spec.name.clone(),
         expert: Some(expert.clone()),

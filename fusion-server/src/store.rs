@@ -224,6 +224,9 @@ pub struct Page {
     /// Segments whose read met a record that does not read (bit rot, or a file changed under
     /// the store): the steps on both sides of it are in the page.
     pub corrupt: Vec<PathBuf>,
+    /// Segments that could not be opened or read (an I/O error, say a bad sector), with the
+    /// error: the steps read from them before it are in the page, the segments after them too.
+    pub unreadable: Vec<(PathBuf, String)>,
 }
 
 /// Which steps a query wants: `since <= time_ns <= until`, oldest first, at most `limit`.
@@ -893,61 +896,76 @@ pub enum ReadPlan {
 
 impl ReadPlan {
     /// Reads the page (from disk for [`ReadPlan::Disk`]; only up to each extent's valid bytes).
-    pub fn read(self) -> Result<Page, StoreError> {
+    /// It cannot fail: a segment that cannot be opened or read (a bad sector: an I/O error) is
+    /// named in [`Page::unreadable`] and the read goes on with the next, so one bad sector
+    /// costs the steps of its segment from the fault on, not every query over it.
+    pub fn read(self) -> Page {
         match self {
-            ReadPlan::Memory(page) => Ok(page),
+            ReadPlan::Memory(page) => page,
             ReadPlan::Disk { extents, range } => {
                 let mut steps = Vec::new();
                 let mut corrupt = Vec::new();
+                let mut unreadable = Vec::new();
                 for (path, bytes) in extents {
-                    let file = match File::open(&path) {
-                        Ok(f) => f,
-                        // Retired by retention after the plan was made: its steps are gone.
-                        Err(e) if e.kind() == io::ErrorKind::NotFound => continue,
-                        Err(e) => return Err(io_err(&path)(e)),
-                    };
-                    let mut reader = BufReader::new(file.take(bytes));
-                    let mut at = 0u64;
-                    let mut last = None;
-                    loop {
-                        let record = match read_record(&mut reader) {
-                            Ok(None) => break,
-                            Ok(Some((step, used))) if last.is_none_or(|l| step.seq > l) => {
-                                Some((step, used))
-                            }
-                            Ok(Some(_)) => None,
-                            Err(e)
-                                if matches!(
-                                    e.kind(),
-                                    io::ErrorKind::InvalidData | io::ErrorKind::UnexpectedEof
-                                ) =>
-                            {
-                                None
-                            }
-                            Err(e) => return Err(io_err(&path)(e)),
-                        };
-                        // A record that went bad since the segment was indexed (a closed
-                        // segment is not scanned at open while its summary stands), or one a
-                        // scan found: the rest of the extent is read past it.
-                        let Some((step, used)) = record else {
-                            corrupt.push(path.clone());
-                            let rest = read_past_fault(&path, at, bytes, last)?;
-                            for step in rest.steps {
-                                if admit(&mut steps, step, range) {
-                                    return Ok(cut(steps, range.limit, corrupt));
-                                }
-                            }
-                            break;
-                        };
-                        at += used;
-                        last = Some(step.seq);
-                        if admit(&mut steps, step, range) {
-                            return Ok(cut(steps, range.limit, corrupt));
-                        }
+                    match read_extent(&path, bytes, range, &mut steps, &mut corrupt) {
+                        Ok(true) => break,
+                        Ok(false) => {}
+                        Err(e) => unreadable.push((path, e.to_string())),
                     }
                 }
-                Ok(cut(steps, range.limit, corrupt))
+                let mut page = cut(steps, range.limit, corrupt);
+                page.unreadable = unreadable;
+                page
             }
+        }
+    }
+}
+
+/// Reads the steps of `range` in the first `bytes` of the segment at `path` into `steps`; true
+/// once the page is done. A record that does not read is named in `corrupt` and read past.
+fn read_extent(
+    path: &Path,
+    bytes: u64,
+    range: Range,
+    steps: &mut Vec<Step>,
+    corrupt: &mut Vec<PathBuf>,
+) -> io::Result<bool> {
+    let file = match File::open(path) {
+        Ok(f) => f,
+        // Retired by retention after the plan was made: its steps are gone.
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(false),
+        Err(e) => return Err(e),
+    };
+    let mut reader = BufReader::new(file.take(bytes));
+    let mut at = 0u64;
+    let mut last = None;
+    loop {
+        let record = match read_record(&mut reader) {
+            Ok(None) => return Ok(false),
+            Ok(Some((step, used))) if last.is_none_or(|l| step.seq > l) => Some((step, used)),
+            Ok(Some(_)) => None,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::InvalidData | io::ErrorKind::UnexpectedEof
+                ) =>
+            {
+                None
+            }
+            Err(e) => return Err(e),
+        };
+        // A record that went bad since the segment was indexed (a closed segment is not
+        // scanned at open while its summary stands), or one a scan found: the rest of the
+        // extent is read past it.
+        let Some((step, used)) = record else {
+            corrupt.push(path.to_owned());
+            let rest = read_past_fault(path, at, bytes, last)?;
+            return Ok(rest.steps.into_iter().any(|step| admit(steps, step, range)));
+        };
+        at += used;
+        last = Some(step.seq);
+        if admit(steps, step, range) {
+            return Ok(true);
         }
     }
 }
@@ -967,19 +985,11 @@ fn admit(steps: &mut Vec<Step>, step: Step, range: Range) -> bool {
 
 /// The steps of the segment at `path` from byte `from` (a record that does not read) to
 /// `bytes`, found past it as the scan at open finds them.
-fn read_past_fault(
-    path: &Path,
-    from: u64,
-    bytes: u64,
-    after: Option<u64>,
-) -> Result<Parsed, StoreError> {
+fn read_past_fault(path: &Path, from: u64, bytes: u64, after: Option<u64>) -> io::Result<Parsed> {
     let mut data = Vec::new();
-    File::open(path)
-        .and_then(|mut f| {
-            f.seek(io::SeekFrom::Start(from))?;
-            f.take(bytes.saturating_sub(from)).read_to_end(&mut data)
-        })
-        .map_err(io_err(path))?;
+    let mut f = File::open(path)?;
+    f.seek(io::SeekFrom::Start(from))?;
+    f.take(bytes.saturating_sub(from)).read_to_end(&mut data)?;
     Ok(parse_records(&data, after))
 }
 
@@ -990,6 +1000,7 @@ fn cut(mut steps: Vec<Step>, limit: usize, corrupt: Vec<PathBuf>) -> Page {
         steps,
         truncated,
         corrupt,
+        unreadable: Vec::new(),
     }
 }
 
@@ -1006,7 +1017,7 @@ fn select<'a>(steps: impl Iterator<Item = &'a Step>, range: Range) -> Page {
             return Page {
                 steps: out,
                 truncated: true,
-                corrupt: Vec::new(),
+                ..Page::default()
             };
         }
         out.push(s.clone());
@@ -1305,7 +1316,7 @@ pub(crate) mod tests {
         assert_eq!(store.next_seq("sorter"), 40);
         assert_eq!(store.len("sorter"), 40);
         assert_eq!(store.recovery().steps, 40);
-        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let page = store.plan("sorter", all(1000)).read();
         let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
         assert_eq!(seqs, (0..40).collect::<Vec<_>>());
         assert!(!page.truncated);
@@ -1320,7 +1331,7 @@ pub(crate) mod tests {
             limit: 10,
         };
         assert!(matches!(store.plan("sorter", near), ReadPlan::Memory(_)));
-        assert_eq!(store.plan("sorter", near).read().unwrap().steps.len(), 3);
+        assert_eq!(store.plan("sorter", near).read().steps.len(), 3);
     }
 
     /// A restart used to scan every step ever stored (1.2 s per day of one expert at 10 Hz,
@@ -1359,7 +1370,7 @@ pub(crate) mod tests {
             .collect();
         assert_eq!(recent, vec![35, 36, 37, 38, 39]);
         // The read loses the bad record's step only: it finds the next record past it.
-        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let page = store.plan("sorter", all(1000)).read();
         let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
         let expected: Vec<u64> = (0..40).filter(|&q| q != bad_first).collect();
         assert!(
@@ -1416,7 +1427,7 @@ pub(crate) mod tests {
             until_ns: step("sorter", 14).time_ns,
             limit: 4,
         };
-        let page = store.plan("sorter", range).read().unwrap();
+        let page = store.plan("sorter", range).read();
         assert_eq!(
             page.steps.iter().map(|s| s.seq).collect::<Vec<_>>(),
             vec![5, 6, 7, 8]
@@ -1430,8 +1441,7 @@ pub(crate) mod tests {
                     ..range
                 },
             )
-            .read()
-            .unwrap();
+            .read();
         assert_eq!(page.steps.len(), 10);
         assert!(!page.truncated);
     }
@@ -1529,7 +1539,7 @@ pub(crate) mod tests {
         }
         let store = StepStore::open(config).unwrap();
         assert_eq!(store.recovery().truncated_bytes, 0);
-        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let page = store.plan("sorter", all(1000)).read();
         let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
         assert_eq!(seqs, (0..stored + 3).collect::<Vec<_>>());
     }
@@ -1570,7 +1580,7 @@ pub(crate) mod tests {
         drop(store);
         let store = StepStore::open(config).unwrap();
         assert_eq!(store.recovery().truncated_bytes, 0);
-        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let page = store.plan("sorter", all(1000)).read();
         let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
         assert_eq!(seqs, vec![0, 1, 2, 3]);
     }
@@ -1613,7 +1623,7 @@ pub(crate) mod tests {
         assert_eq!(fs::read(&seg).unwrap(), bytes[..good_len as usize]);
         assert_eq!((store.len("sorter"), store.next_seq("sorter")), (2, 3));
         let seqs = |store: &StepStore| {
-            let page = store.plan("sorter", all(1000)).read().unwrap();
+            let page = store.plan("sorter", all(1000)).read();
             page.steps.iter().map(|s| s.seq).collect::<Vec<_>>()
         };
         assert_eq!(seqs(&store), vec![1, 2]);
@@ -1629,8 +1639,7 @@ pub(crate) mod tests {
             extents: vec![(path, bytes)],
             range: all(1000),
         }
-        .read()
-        .unwrap();
+        .read();
         let read: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
         assert_eq!(read, vec![1, 2, 3]);
         assert_eq!(page.corrupt, vec![seg]);
@@ -1659,7 +1668,7 @@ pub(crate) mod tests {
         store.append(&step("sorter", newest)).unwrap();
         drop(store);
         let store = StepStore::open(config).unwrap();
-        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let page = store.plan("sorter", all(1000)).read();
         let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
         let expected: Vec<u64> = (0..=newest).filter(|&q| q != before).collect();
         assert_eq!(seqs, expected);
@@ -1691,10 +1700,39 @@ pub(crate) mod tests {
             Err(StoreError::Closed { seq: 3 })
         ));
         // Reads go on after the close.
-        assert_eq!(first.plan("sorter", all(10)).read().unwrap().steps.len(), 3);
+        assert_eq!(first.plan("sorter", all(10)).read().steps.len(), 3);
         second.append(&step("sorter", 3)).unwrap();
         drop(first);
         assert_eq!(second.len("sorter"), 4);
+    }
+
+    /// A segment that cannot be read (an I/O error, as a bad sector gives; here a directory in
+    /// its place, whose read fails with EISDIR) is named and the read goes on with the next
+    /// segment; it used to fail the whole query, and every query over it after. A start over it
+    /// is refused, naming the file (the operator decides: restore it or move it away).
+    #[test]
+    fn a_segment_that_cannot_be_read_is_named_and_the_read_goes_on() {
+        let (_dir, config) = forty_steps_in_small_segments();
+        let store = StepStore::open(config.clone()).unwrap();
+        let bad = store.closed_segments()[2].clone();
+        fs::remove_file(&bad.path).unwrap();
+        fs::create_dir(&bad.path).unwrap();
+        let page = store.plan("sorter", all(1000)).read();
+        let seqs: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+        let lost = bad.first_seq..bad.first_seq + bad.count;
+        assert_eq!(
+            seqs,
+            (0..40).filter(|q| !lost.contains(q)).collect::<Vec<_>>()
+        );
+        let [(path, error)] = &page.unreadable[..] else {
+            panic!("{:?}", page.unreadable)
+        };
+        assert_eq!(path, &bad.path);
+        assert!(error.contains("os error 21"), "{error}");
+        assert!(page.corrupt.is_empty());
+        drop(store);
+        let err = StepStore::open(config).unwrap_err().to_string();
+        assert!(err.contains(&bad.path.display().to_string()), "{err}");
     }
 
     /// `step` as the store writes it: `[len][crc][payload]`.
@@ -1953,11 +1991,11 @@ pub(crate) mod tests {
         // Sequence numbers go on; a query from the start begins at the oldest kept step.
         assert_eq!(store.next_seq("sorter"), 200);
         assert_eq!(store.len("sorter"), 200 - first_kept);
-        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let page = store.plan("sorter", all(1000)).read();
         assert_eq!(page.steps.first().unwrap().seq, first_kept);
         assert_eq!(page.steps.len() as u64, 200 - first_kept);
         // The early plan's segments are gone: it reads nothing rather than failing.
-        assert!(early.read().unwrap().steps.is_empty());
+        assert!(early.read().steps.is_empty());
         // Their summaries went with them; every closed segment kept has its own.
         let summaries: Vec<u64> = files_ending(dir.path(), "sorter", ".idx")
             .iter()
@@ -2008,7 +2046,7 @@ pub(crate) mod tests {
         let retired = store.retired();
         assert_eq!(retired.failed, failed, "{retired:?}");
         assert!(retired.segments > 0 && !path.exists(), "{retired:?}");
-        let page = store.plan("sorter", all(1000)).read().unwrap();
+        let page = store.plan("sorter", all(1000)).read();
         assert_eq!(page.steps.first().unwrap().seq, retired.steps);
     }
 
@@ -2024,7 +2062,7 @@ pub(crate) mod tests {
             for seq in 0..300 {
                 store.append(&step("sorter", seq)).unwrap();
             }
-            let page = store.plan("sorter", all(1000)).read().unwrap();
+            let page = store.plan("sorter", all(1000)).read();
             let oldest = page.steps.first().unwrap().time_ns;
             let newest = page.steps.last().unwrap().time_ns;
             assert_eq!(page.steps.last().unwrap().seq, 299);
