@@ -47,7 +47,7 @@ pub struct DemoArgs {
     /// Where the in-process router listens [default: an ephemeral port on 127.0.0.1].
     #[arg(long)]
     pub listen: Option<String>,
-    /// The model directory [default: models/<domain>].
+    /// The model directory (default: `models/<domain>`).
     #[arg(long)]
     pub models: Option<PathBuf>,
     /// The trajectory store [default: a new folder under the system temp dir].

@@ -23,7 +23,7 @@ pub struct Args {
     /// Domain: a built-in name (onion_sorting, patrol) or a spec TOML file.
     #[arg(long, default_value = "onion_sorting")]
     pub domain: String,
-    /// The trainer's model directory (default: models/<domain>).
+    /// The trainer's model directory (default: `models/<domain>`).
     #[arg(long)]
     pub models: Option<PathBuf>,
     /// Where the trajectory store lives.
@@ -88,7 +88,7 @@ pub struct Args {
     #[arg(long)]
     pub recompute_window: bool,
     /// Detector directory (`detector.onnx` + `detector.json`, from `mvsa-trainer detector`)
-    /// for domains with several experts (default: models/detectors/<domain> when it exists).
+    /// for domains with several experts (default: `models/detectors/<domain>` when it exists).
     #[arg(long)]
     pub detector: Option<PathBuf>,
     /// The detector class the experts are.

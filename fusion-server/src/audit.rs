@@ -5,7 +5,7 @@
 //!
 //! What it reads, for every expert: every segment whole, record by record (length, CRC-32,
 //! decoding, the expert, seqs ascending), reading past a bad record as the store does
-//! ([`store::parse_records`]); each segment's first seq against its name; each closed segment's
+//! (`store::parse_records`); each segment's first seq against its name; each closed segment's
 //! summary against its records (a start trusts the summary); the seqs from one segment to the
 //! next (a segment file missing from a restored backup shows as steps no segment holds); and
 //! files in the store that are not its own. A finding is a [`Severity::Fault`] (steps lost,

@@ -283,7 +283,7 @@ pub enum ClockChange {
 /// rarely join a set, so its view is absent from most steps though every frame arrives. It is
 /// judged off past the tolerance and agreeing again within half of it. Between two cameras, a
 /// delay within half the tolerance of zero by this server's clock marks the camera that is
-/// right (see [`clock_outliers`]).
+/// right (see `clock_outliers`).
 #[derive(Debug, Clone)]
 pub struct ClockWatch {
     delays: Vec<CaptureDelay>,
@@ -594,7 +594,7 @@ impl Cadence {
 /// [`SyncConfig::min_interval_ns`] assumes), and two cameras' kept frames of one slot are about
 /// a camera period apart at most.
 ///
-/// Which slot a frame is in is judged on its tracked time (see [`Cadence`]), not its jittering
+/// Which slot a frame is in is judged on its tracked time (see `Cadence`), not its jittering
 /// stamp, and each camera's slot boundaries give way to its frames: a frame within
 /// [`Pacer::CLEARANCE_NS`] of a boundary pushes this camera's boundaries away from it (by up to
 /// [`Pacer::GIVE_NS`] or a quarter of a camera period, easing back when no frame is near). A

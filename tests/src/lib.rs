@@ -149,7 +149,7 @@ where
 /// normally).
 const QUIET: &str = "warn,zenoh_link_unixsock_stream::unicast=error";
 
-/// Sets up `tracing` once for a test binary, honouring `RUST_LOG` (default: [`QUIET`]).
+/// Sets up `tracing` once for a test binary, honouring `RUST_LOG` (default: `QUIET`).
 pub fn init_tracing() {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(

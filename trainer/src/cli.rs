@@ -33,7 +33,7 @@ pub enum Command {
     /// Train one variant on a dataset, score it on held-out episodes, export a model directory.
     Train(TrainArgs),
     /// Cross-validate MVSA-Net, baselines and ablations by episode; write report.md/.json.
-    /// Resumable: finished (variant, fold) results under <out>/results are reused.
+    /// Resumable: finished (variant, fold) results under `<out>/results` are reused.
     Evaluate(EvaluateArgs),
     /// Export a checkpoint written by `train --checkpoint` to a model directory.
     Export(ExportArgs),
@@ -41,14 +41,14 @@ pub enum Command {
     /// clean, then with one view degraded at a time (the report's robustness conditions), with
     /// the gated experts' own accuracies and gating weights. Prints JSON.
     Score(ScoreArgs),
-    /// Train the object detector on the dataset's ground-truth boxes, export <out>/detector.onnx
-    /// (YOLOv8 layout), score mAP@0.5 per class on held-out episodes, write <out>/detector.json.
+    /// Train the object detector on the dataset's ground-truth boxes, export `<out>/detector.onnx`
+    /// (YOLOv8 layout), score mAP@0.5 per class on held-out episodes, write `<out>/detector.json`.
     Detector(DetectorArgs),
     /// Measure each expert's reference colour on the dataset's labelled boxes and write it into
     /// a detector card as its recommended tracker configuration (the appearance rule).
     ExpertColours(ExpertColoursArgs),
     /// Onion status from the detector by the paper's rules against the ground truth and beside
-    /// the classifier head's held-out accuracy; writes <out>/status_rules.json and .md.
+    /// the classifier head's held-out accuracy; writes `<out>/status_rules.json` and .md.
     OnionStatus(OnionStatusArgs),
 }
 
@@ -266,7 +266,7 @@ pub struct TrainArgs {
     /// Model directory to write.
     #[arg(long)]
     pub out: PathBuf,
-    /// mvsa, no_gating, no_depth, no_state_action or single_view:<view>.
+    /// mvsa, no_gating, no_depth, no_state_action or `single_view:<view>`.
     #[arg(long, default_value = "mvsa")]
     pub variant: String,
     #[command(flatten)]
