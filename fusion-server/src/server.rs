@@ -637,30 +637,29 @@ fn answer_trajectory(s: &Shared, q: Query, key: &str, expert: usize) {
     };
     let plan = lock(&s.store).plan(expert.as_str(), parsed.range);
     let page = plan.read();
-    for path in &page.corrupt {
+    let faults = page.corrupt.iter().map(|path| {
+        (
+            path,
+            "store/corrupt",
+            "a record of this segment does not read; the query got every step around it".to_owned(),
+        )
+    });
+    let faults = faults.chain(page.unreadable.iter().map(|(path, error)| {
+        (
+            path,
+            "store/unreadable",
+            format!(
+                "this segment cannot be read ({error}); the query got its steps before the \
+                 fault and those of the segments after it"
+            ),
+        )
+    }));
+    for (path, kind, what) in faults {
         s.metrics
             .store_corrupt_reads
             .fetch_add(1, Ordering::Relaxed);
-        if let Some(suppressed) = s.log.check("store/corrupt") {
-            tracing::error!(
-                suppressed,
-                path = %path.display(),
-                "step store: a record of this segment does not read; the query got every step \
-                 around it"
-            );
-        }
-    }
-    for (path, error) in &page.unreadable {
-        s.metrics
-            .store_corrupt_reads
-            .fetch_add(1, Ordering::Relaxed);
-        if let Some(suppressed) = s.log.check("store/unreadable") {
-            tracing::error!(
-                suppressed,
-                path = %path.display(),
-                "step store: this segment cannot be read ({error}); the query got its steps \
-                 before the fault and those of the segments after it"
-            );
+        if let Some(suppressed) = s.log.check(kind) {
+            tracing::error!(suppressed, path = %path.display(), "step store: {what}");
         }
     }
     let page = TrajectoryPage {
