@@ -661,6 +661,46 @@ mod tests {
         assert_eq!(e.steps, 40 - e.steps_lost);
     }
 
+    /// Each expert's log is read on its own: a fault is named under its expert, a file beside
+    /// the experts' folders under the first, and the other expert stays sound.
+    #[test]
+    fn findings_go_to_their_expert() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut store = StepStore::open(StoreConfig::new(dir.path())).unwrap();
+        for seq in 0..4 {
+            for expert in ["robot_a", "robot_b"] {
+                store
+                    .append(&crate::store::tests::step(expert, seq))
+                    .unwrap();
+            }
+        }
+        drop(store);
+        let seg = dir
+            .path()
+            .join("steps/robot_b/seg-00000000000000000000.log");
+        let mut bytes = fs::read(&seg).unwrap();
+        bytes[12] ^= 0x10;
+        fs::write(&seg, &bytes).unwrap();
+        fs::write(dir.path().join("steps/README"), "kept by hand").unwrap();
+        let audit = super::audit(dir.path()).unwrap();
+        let names: Vec<&str> = audit.experts.iter().map(|e| e.expert.as_str()).collect();
+        assert_eq!(names, ["robot_a", "robot_b"]);
+        let [a, b] = &audit.experts[..] else { panic!() };
+        assert_eq!((a.steps, a.steps_lost), (4, 0));
+        assert_eq!((b.steps, b.steps_lost), (3, 1));
+        assert_eq!(
+            a.findings.iter().map(|f| f.severity).collect::<Vec<_>>(),
+            [Severity::Note],
+            "{a:?}"
+        );
+        assert!(a.findings[0].path.ends_with("steps/README"));
+        let [fault] = &b.findings[..] else {
+            panic!("{b:?}")
+        };
+        assert_eq!((fault.severity, fault.at_byte), (Severity::Fault, Some(0)));
+        assert!(fault.what.contains("1 step (seq 0) lost"), "{fault:?}");
+    }
+
     /// The store as the server leaves it after a restart over a bad record inside its newest
     /// segment: the audit and the store agree on what is lost.
     #[test]
