@@ -13,7 +13,6 @@
 //! cut a torn write, scan a segment without a summary; files it ignores).
 
 use std::fs::{self, File};
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
@@ -135,14 +134,7 @@ fn holder(data_dir: &Path) -> Option<String> {
             let _ = file.unlock();
             None
         }
-        Err(_) => {
-            let mut pid = String::new();
-            let _ = file.read_to_string(&mut pid);
-            Some(match pid.trim() {
-                "" => "pid unknown".to_owned(),
-                pid => format!("pid {pid}"),
-            })
-        }
+        Err(_) => Some(store::lock_holder(&mut file)),
     }
 }
 

@@ -129,6 +129,16 @@ pub enum StoreError {
 /// kernel lets go of it when the process ends, however it ends). It holds the holder's pid.
 pub const LOCK_FILE: &str = "lock";
 
+/// Who holds the lock file `file`, as its holder wrote it: `pid N`.
+pub(crate) fn lock_holder(file: &mut File) -> String {
+    let mut pid = String::new();
+    let _ = file.read_to_string(&mut pid);
+    match pid.trim() {
+        "" => "pid unknown".to_owned(),
+        pid => format!("pid {pid}"),
+    }
+}
+
 /// Takes the data directory's lock, or says who holds it.
 fn take_lock(dir: &Path) -> Result<File, StoreError> {
     let path = dir.join(LOCK_FILE);
@@ -142,15 +152,9 @@ fn take_lock(dir: &Path) -> Result<File, StoreError> {
     match file.try_lock() {
         Ok(()) => {}
         Err(fs::TryLockError::WouldBlock) => {
-            let mut pid = String::new();
-            let _ = file.read_to_string(&mut pid);
-            let holder = match pid.trim() {
-                "" => "pid unknown".to_owned(),
-                pid => format!("pid {pid}"),
-            };
             return Err(StoreError::InUse {
                 dir: dir.to_owned(),
-                holder,
+                holder: lock_holder(&mut file),
             });
         }
         Err(fs::TryLockError::Error(e)) => return Err(io_err(&path)(e)),
