@@ -161,8 +161,9 @@ async fn a_camera_faster_than_the_domain_is_recorded_at_its_rate() -> anyhow::Re
         .steps(0)
         .map(|s| s.map(|s| s.record.t_ns))
         .collect::<Result<_, _>>()?;
-    // After the few frames kept while the rates are measured: steps a domain period apart.
-    let gaps_ms: Vec<f64> = times[8..]
+    // Steps a domain period apart from the first on (a camera plainly faster is thinned from
+    // its second frame, before its rate is measured).
+    let gaps_ms: Vec<f64> = times
         .windows(2)
         .map(|w| (w[1] - w[0]) as f64 * 1e-6)
         .collect();
@@ -171,6 +172,7 @@ async fn a_camera_faster_than_the_domain_is_recorded_at_its_rate() -> anyhow::Re
         gaps_ms.len() >= 15 && (95.0..105.0).contains(&mean),
         "{gaps_ms:?}"
     );
+    assert!(gaps_ms.iter().all(|&g| g >= 50.0), "{gaps_ms:?}");
     router.close().await
 }
 

@@ -86,8 +86,9 @@ fn period_ns(frame_rate_hz: f64) -> f64 {
 
 /// A camera's frame rate, measured from the capture stamps and sequence numbers of the frames
 /// it delivered: the mean capture interval per sequence step (so dropped frames do not lower
-/// it), smoothed over about the last ten intervals. A gap of more than 10 sequence numbers or
-/// a stamp that does not advance (a restart) starts the measure over.
+/// it), smoothed over about the last ten intervals (the plain mean of the first ten, so no one
+/// early interval outweighs the rest for long). A gap of more than 10 sequence numbers or a
+/// stamp that does not advance (a restart) starts the measure over.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct FrameRate {
     last: Option<(u64, u64)>,
@@ -105,8 +106,12 @@ impl FrameRate {
             let steps = seq.wrapping_sub(s0);
             if (1..=10).contains(&steps) && capture_ns > t0 {
                 let period = (capture_ns - t0) as f64 / steps as f64;
-                self.period_ns = Some(self.period_ns.map_or(period, |p| p * 0.9 + period * 0.1));
                 self.intervals += 1;
+                let weight = (1.0 / self.intervals as f64).max(0.1);
+                self.period_ns = Some(
+                    self.period_ns
+                        .map_or(period, |p| p * (1.0 - weight) + period * weight),
+                );
             } else {
                 *self = Self::default();
             }
@@ -603,6 +608,10 @@ impl Cadence {
 /// and 150 ms in turn); now its kept frames stay a period apart until its drift carries them
 /// clearly across, once.
 ///
+/// The rate decides after [`Pacer::MEASURED`] intervals; before that a camera already plainly
+/// faster ([`Pacer::EARLY_START`]: 30 FPS shows as about 3 times 10 Hz from its second frame)
+/// is thinned from its second frame, so its first frames do not make steps at its own rate.
+///
 /// A camera at about the domain's rate is not thinned: jitter would carry two of its frames
 /// into one slot. A frame not after the last kept one is kept, for the synchronizer to refuse.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -614,6 +623,8 @@ pub struct Pacer {
     give_ns: f64,
     /// The last kept frame's slot, capture stamp and tracked time.
     last: Option<(i64, u64, f64)>,
+    /// Thinning was started by [`Pacer::EARLY_START`], before the rate was measured.
+    early: bool,
 }
 
 impl Pacer {
@@ -623,6 +634,10 @@ impl Pacer {
     pub const STOP: f64 = 1.1;
     /// Intervals measured before the rate decides (a few camera periods).
     pub const MEASURED: u64 = 5;
+    /// Before that, thinning starts above this ratio, judged from the intervals seen so far
+    /// (at 10 Hz: 18 FPS and up), which a few milliseconds of jitter on one interval cannot
+    /// make of a camera at or near the domain's rate.
+    pub const EARLY_START: f64 = 1.8;
     /// How far from a slot boundary a frame's tracked time is kept.
     pub const CLEARANCE_NS: f64 = 2e6;
     /// How far a camera's slot boundaries may move from the shared ones.
@@ -640,16 +655,23 @@ impl Pacer {
         self.rate.observe(capture_ns, seq);
         let time = self.cadence.track(capture_ns, seq);
         let camera_period = self.rate.hz().map(|hz| 1e9 / hz);
-        if let Some(hz) = self
-            .rate
-            .hz()
-            .filter(|_| self.rate.intervals >= Self::MEASURED)
-        {
+        if let Some(hz) = self.rate.hz() {
             let ratio = hz / domain_hz;
-            if ratio > Self::START {
+            if self.rate.intervals < Self::MEASURED {
+                // Still measuring: only a camera plainly faster is thinned (its first frames
+                // would otherwise make steps at its own rate), and once measured its rate
+                // decides afresh. Thinning decided by a measured rate (before a restart of
+                // the measure) goes on.
+                if !self.thinning || self.early {
+                    self.early = ratio > Self::EARLY_START;
+                    self.thinning = self.early;
+                }
+            } else if ratio > Self::START {
                 self.thinning = true;
-            } else if ratio < Self::STOP {
+                self.early = false;
+            } else if ratio < Self::STOP || self.early {
                 self.thinning = false;
+                self.early = false;
             }
         }
         let period = period_ns(domain_hz);
@@ -1720,25 +1742,52 @@ mod tests {
 
     #[test]
     fn a_faster_camera_is_thinned_to_the_domain_rate() {
-        // 30 FPS from 1 s on (stamps 33.3 ms apart): after the first five frames (kept while
-        // the rate is measured), one frame per 100 ms slot, every third: slots 12 to 109.
+        // 30 FPS from 1 s on (stamps 33.3 ms apart): one frame per 100 ms slot, every third,
+        // from the first frame on (its second shows it plainly fast): slots 10 to 109.
         let at_30 = kept((0..300u64).map(|k| 1_000 * MS + k * 1_000 * MS / 30));
-        let settled = &at_30[5..];
         assert!(
-            gaps(settled).iter().all(|&g| (99..=100).contains(&g)),
+            gaps(&at_30).iter().all(|&g| (99..=100).contains(&g)),
             "{:?}",
-            gaps(settled)
+            gaps(&at_30)
         );
-        assert_eq!(at_30.len(), 5 + 98);
+        assert_eq!(at_30.len(), 100);
         // 15 FPS: alternately one and two camera periods, a domain period on average.
         let at_15 = kept((0..150u64).map(|k| 1_000 * MS + k * 1_000 * MS / 15));
         let settled = gaps(&at_15[6..]);
         assert!(settled.iter().all(|&g| g == 67 || g == 133), "{settled:?}");
         let mean = settled.iter().sum::<u64>() as f64 / settled.len() as f64;
         assert!((mean - 100.0).abs() < 1.0, "{mean}");
-        // 60 FPS: every sixth.
+        // 60 FPS: every sixth, from the first frame on.
         let at_60 = kept((0..600u64).map(|k| 1_000 * MS + k * 1_000 * MS / 60));
-        assert!(gaps(&at_60[8..]).iter().all(|&g| (99..=101).contains(&g)));
+        assert!(gaps(&at_60).iter().all(|&g| (99..=101).contains(&g)));
+    }
+
+    #[test]
+    fn a_plainly_faster_camera_is_thinned_before_its_rate_is_measured_and_a_near_one_is_not() {
+        // 30 FPS with ±3 ms of jitter, from its first frame: no two kept frames closer than
+        // half a period, the first ones included.
+        for seed in 0..20 {
+            let at_30 = kept(jittered(30.0, 0.0, 1_000.0, 60, seed));
+            assert!(gaps(&at_30).iter().all(|&g| g >= 50), "{at_30:?}");
+            assert!((19..=21).contains(&at_30.len()), "{at_30:?}");
+        }
+        // A 12 FPS camera whose second stamp is 40 ms early: its first interval reads 23 FPS
+        // and its second frame is left out, but the mean of two intervals reads 12 FPS, so
+        // thinning stops at once and every later frame is kept.
+        let mut pacer = Pacer::default();
+        let admitted: Vec<bool> = (0..40u64)
+            .map(|k| 1_000 * MS + k * 1_000 * MS / 12 - if k == 1 { 40 * MS } else { 0 })
+            .enumerate()
+            .map(|(seq, t)| pacer.admit(t, seq as u64, 10.0))
+            .collect();
+        assert!(!pacer.thinning());
+        assert_eq!(admitted.iter().filter(|&&a| !a).count(), 1, "{admitted:?}");
+        assert!(!admitted[1]);
+        assert!((pacer.rate().hz().unwrap() - 12.0).abs() < 0.1);
+        // At the domain's rate, jittering: never thinned, not even at the start.
+        for seed in 0..20 {
+            assert_eq!(kept(jittered(10.0, 0.0, 1_000.0, 30, seed)).len(), 30);
+        }
     }
 
     #[test]

@@ -354,8 +354,9 @@ async fn cameras_faster_than_the_domain_are_paced_to_its_rate() -> anyhow::Resul
     .await?;
     let metrics = get_metrics(&client).await?;
     server.stop().await?;
-    // The first few frames of each camera are kept while its rate is measured.
-    let gaps_ms: Vec<f64> = steps[10..]
+    // From the first step on: a camera plainly faster is thinned from its second frame, before
+    // its rate is measured (it used to keep its first five, making steps 33 ms apart).
+    let gaps_ms: Vec<f64> = steps
         .windows(2)
         .map(|w| (w[1].time_ns - w[0].time_ns) as f64 * 1e-6)
         .collect();
