@@ -21,7 +21,7 @@ enum Command {
     /// Check that a router, cameras or queryables answer (exit 0/1): a container healthcheck.
     Health(health::HealthArgs),
     /// Check a fusion server's step store offline, reading only: exit 0 sound, 1 a fault found
-    /// (steps lost or hidden), 2 no store to read.
+    /// (steps lost or hidden), 2 no store to read (or one of a format this build does not read).
     VerifyStore(verify_store::VerifyStoreArgs),
 }
 

@@ -1,7 +1,8 @@
 //! `mvsa verify-store`: the offline check of a fusion server's step store
 //! ([`mvsa_fusion_server::audit`]). It only reads, so it can run on a restored backup before a
 //! server starts on it, or beside a running server. Exit 0 when nothing is lost or hidden, 1
-//! when a fault was found, 2 when there is no store to read.
+//! when a fault was found, 2 when there is no store to read or one of a format this build
+//! does not read.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -23,7 +24,7 @@ pub struct VerifyStoreArgs {
 /// Audits the store and prints what it found; `Ok(true)` when it found no fault.
 pub fn run(args: &VerifyStoreArgs) -> Result<bool> {
     let audit = audit::audit(&args.data_dir)
-        .with_context(|| format!("no step store to check in {}", args.data_dir.display()))?;
+        .with_context(|| format!("cannot check a step store in {}", args.data_dir.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&audit)?);
     } else {
@@ -41,6 +42,9 @@ fn short<'a>(path: &'a Path, dir: &Path) -> std::borrow::Cow<'a, str> {
 pub fn render(audit: &Audit) -> String {
     let mut out = String::new();
     let _ = write!(out, "step store {}", audit.dir.display());
+    if let Some(format) = &audit.format {
+        let _ = write!(out, " ({format})");
+    }
     if let Some(holder) = &audit.in_use_by {
         let _ = write!(
             out,

@@ -41,6 +41,13 @@ fn verify_store_tells_a_sound_store_from_one_with_a_bad_record() {
 
     let (code, out, err) = verify(dir.path(), &[]);
     assert_eq!(code, Some(0), "{out}{err}");
+    assert!(
+        out.starts_with(&format!(
+            "step store {} (layout 1, step record 1)\n",
+            dir.path().display()
+        )),
+        "{out}"
+    );
     assert!(out.contains("sorter: "), "{out}");
     assert!(out.contains("20 steps, seqs 0..=19, over 1.9 s"), "{out}");
     assert!(out.ends_with("sound: 0 faults, 0 notes\n"), "{out}");
@@ -76,5 +83,25 @@ fn verify_store_tells_a_sound_store_from_one_with_a_bad_record() {
     let empty = tempfile::tempdir().unwrap();
     let (code, out, err) = verify(empty.path(), &[]);
     assert_eq!(code, Some(2), "{out}{err}");
-    assert!(err.contains("no step store to check in"), "{err}");
+    assert!(err.contains("cannot check a step store in"), "{err}");
+    assert!(
+        err.contains("a data directory holds its steps in a `steps` folder"),
+        "{err}"
+    );
+
+    // A store of a format this build does not read: exit 2, naming it, the files untouched.
+    let format_file = dir.path().join("store.json");
+    std::fs::write(
+        &format_file,
+        r#"{"layout": 1, "step_record": 2, "written_by": "mvsa-fusion-server 9.1.0"}"#,
+    )
+    .unwrap();
+    let (code, out, err) = verify(dir.path(), &[]);
+    assert_eq!(code, Some(2), "{out}{err}");
+    assert!(
+        err.contains("its steps are stored in layout 1, step record 2"),
+        "{err}"
+    );
+    assert!(err.contains("written by mvsa-fusion-server 9.1.0"), "{err}");
+    assert_eq!(std::fs::read(&seg).unwrap(), bytes);
 }

@@ -8,7 +8,9 @@
 //! (`store::parse_records`); each segment's first seq against its name; each closed segment's
 //! summary against its records (a start trusts the summary); the seqs from one segment to the
 //! next (a segment file missing from a restored backup shows as steps no segment holds); and
-//! files in the store that are not its own. A finding is a [`Severity::Fault`] (steps lost,
+//! files in the store that are not its own; and the format the store records (`store.json`):
+//! a store of a format this build does not read is not audited, as a server would not open it.
+//! A finding is a [`Severity::Fault`] (steps lost,
 //! hidden, or described wrongly to the server) or a [`Severity::Note`] (what a start will do:
 //! cut a torn write, scan a segment without a summary; files it ignores).
 
@@ -17,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::store::{self, LOCK_FILE, SegmentSummary};
+use crate::store::{self, FORMAT_FILE, LOCK_FILE, SegmentSummary, StoreError, StoreFormat};
 
 /// What [`audit`] found in a data directory.
 #[derive(Debug, Clone, Serialize)]
@@ -26,6 +28,9 @@ pub struct Audit {
     /// The process holding the store open (`pid N`), if one does: its newest segments may be
     /// mid-write.
     pub in_use_by: Option<String>,
+    /// The format the store records ([`FORMAT_FILE`]); `None` when it records none (written
+    /// before stores did, or the file does not read: a finding says which).
+    pub format: Option<StoreFormat>,
     pub experts: Vec<ExpertAudit>,
 }
 
@@ -80,8 +85,52 @@ pub struct Finding {
 }
 
 /// Reads the step store under `data_dir`. An error only when there is no store to read (no
-/// `steps` folder, or one that cannot be listed); everything wrong inside it is a finding.
+/// `steps` folder, or one that cannot be listed) or one this build does not read (its format
+/// file records another format); everything wrong inside it is a finding.
 pub fn audit(data_dir: &Path) -> std::io::Result<Audit> {
+    let format_path = data_dir.join(FORMAT_FILE);
+    let (format, format_finding) = match store::read_format(data_dir) {
+        Ok(Some(found)) if !found.readable() => {
+            let refused = StoreError::Format {
+                dir: data_dir.to_owned(),
+                found,
+            };
+            return Err(std::io::Error::other(refused.to_string()));
+        }
+        Ok(Some(found)) => (Some(found), None),
+        Ok(None) => (
+            None,
+            Some(note(
+                &format_path,
+                None,
+                format!(
+                    "absent: a store written before stores recorded their format (or none \
+                     yet), read as {}, the only one there was; the next start records it",
+                    StoreFormat::this_build()
+                ),
+            )),
+        ),
+        Err(StoreError::FormatFile { reason, .. }) => (
+            None,
+            Some(fault(
+                &format_path,
+                None,
+                format!(
+                    "does not read ({reason}): a server refuses to start until it is restored, \
+                     or removed if this build wrote the store; the steps were read as {}",
+                    StoreFormat::this_build()
+                ),
+            )),
+        ),
+        Err(e) => (
+            None,
+            Some(fault(
+                &format_path,
+                None,
+                format!("cannot be read ({e}): a server refuses to start"),
+            )),
+        ),
+    };
     let root = data_dir.join("steps");
     let entries = fs::read_dir(&root).map_err(|e| {
         std::io::Error::new(
@@ -105,23 +154,30 @@ pub fn audit(data_dir: &Path) -> std::io::Result<Audit> {
     let mut audit = Audit {
         dir: data_dir.to_owned(),
         in_use_by: holder(data_dir),
+        format,
         experts: experts
             .iter()
             .map(|(name, dir)| audit_expert(name, dir))
             .collect(),
     };
-    // A file beside the experts' folders is not the store's: counted on the first expert, or
-    // on an empty entry when there is none.
-    if !strays.is_empty() {
+    // What is not an expert's (the format file, a file beside the experts' folders) is
+    // counted on the first expert, or on an empty entry when there is none. A missing format
+    // file is noted only where there are steps it would have described.
+    strays.sort();
+    let mut store_findings: Vec<Finding> = strays
+        .iter()
+        .map(|path| note(path, None, "not the store's: ignored"))
+        .collect();
+    if let Some(finding) = format_finding
+        && (finding.severity == Severity::Fault || audit.experts.iter().any(|e| e.segments > 0))
+    {
+        store_findings.insert(0, finding);
+    }
+    if !store_findings.is_empty() {
         if audit.experts.is_empty() {
             audit.experts.push(ExpertAudit::default());
         }
-        strays.sort();
-        for path in strays {
-            audit.experts[0]
-                .findings
-                .push(note(&path, None, "not the store's: ignored"));
-        }
+        audit.experts[0].findings.splice(0..0, store_findings);
     }
     Ok(audit)
 }
@@ -476,28 +532,9 @@ fn audit_summary(path: &Path, data: &[u8], parsed: &store::Parsed, out: &mut Exp
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::tests::forty_steps_in_small_segments;
+    use crate::store::tests::{forty_steps_in_small_segments, snapshot};
     use crate::store::{StepStore, StoreConfig};
     use std::io::Write;
-
-    /// Every file under `dir` with its bytes, to show the audit wrote nothing.
-    fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-        let mut out = Vec::new();
-        let mut todo = vec![dir.to_owned()];
-        while let Some(d) = todo.pop() {
-            for entry in fs::read_dir(&d).unwrap() {
-                let path = entry.unwrap().path();
-                if path.is_dir() {
-                    todo.push(path);
-                } else {
-                    let bytes = fs::read(&path).unwrap();
-                    out.push((path, bytes));
-                }
-            }
-        }
-        out.sort();
-        out
-    }
 
     /// The segment files of `sorter` in `dir`, by first seq.
     fn segments(dir: &Path) -> Vec<(u64, PathBuf)> {
@@ -545,6 +582,55 @@ mod tests {
         let err = super::audit(dir.path()).unwrap_err().to_string();
         assert!(err.contains("steps"), "{err}");
         assert!(err.contains("a data directory holds its steps"), "{err}");
+    }
+
+    /// The format the store records: this build's is read and shown; none (a store written
+    /// before stores recorded it) is a note; one that does not read is a fault, the steps read
+    /// as this build's; another format is not audited, naming it.
+    #[test]
+    fn the_stores_format_is_checked_before_its_steps() {
+        let (dir, _config) = forty_steps_in_small_segments();
+        let format_file = dir.path().join(FORMAT_FILE);
+        let audit = super::audit(dir.path()).unwrap();
+        assert_eq!(audit.format, Some(StoreFormat::this_build()));
+        assert_eq!((audit.faults(), audit.notes()), (0, 0));
+
+        fs::remove_file(&format_file).unwrap();
+        let audit = super::audit(dir.path()).unwrap();
+        assert_eq!(audit.format, None);
+        assert_eq!(
+            (audit.faults(), audit.notes(), audit.experts[0].steps),
+            (0, 1, 40)
+        );
+        let finding = &audit.experts[0].findings[0];
+        assert_eq!(finding.path, format_file);
+        assert!(
+            finding.what.contains("read as layout 1, step record 1"),
+            "{finding:?}"
+        );
+
+        fs::write(&format_file, b"{\"layout\": 1, \"step_rec").unwrap();
+        let before = snapshot(dir.path());
+        let audit = super::audit(dir.path()).unwrap();
+        assert_eq!(before, snapshot(dir.path()), "the audit wrote");
+        assert_eq!((audit.faults(), audit.experts[0].steps), (1, 40));
+        let [(None, what)] = &faults_of(&audit, &format_file)[..] else {
+            panic!("{audit:?}")
+        };
+        assert!(what.contains("a server refuses to start"), "{what}");
+
+        fs::write(
+            &format_file,
+            b"{\"layout\": 1, \"step_record\": 2, \"written_by\": \"mvsa-fusion-server 9.1.0\"}",
+        )
+        .unwrap();
+        let err = super::audit(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("stored in layout 1, step record 2"), "{err}");
+        assert!(
+            err.contains("this build reads layout 1, step record 1 only"),
+            "{err}"
+        );
+        assert_eq!(before.len(), snapshot(dir.path()).len());
     }
 
     fn faults_of(audit: &Audit, path: &Path) -> Vec<(Option<u64>, String)> {

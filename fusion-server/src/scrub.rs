@@ -20,8 +20,7 @@
 //! start).
 
 use std::collections::BTreeSet;
-use std::fs::{self, File};
-use std::io::Write;
+use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, MutexGuard};
@@ -117,13 +116,8 @@ impl PassRecord {
 
     /// Keeps the pass in `data_dir` (a temporary file renamed over it).
     fn save(&self, data_dir: &Path) -> std::io::Result<()> {
-        let path = data_dir.join(RECORD_FILE);
-        let tmp = data_dir.join(format!("{RECORD_FILE}.tmp"));
         let body = serde_json::to_vec_pretty(self).map_err(std::io::Error::other)?;
-        let mut f = File::create(&tmp)?;
-        f.write_all(&body)?;
-        f.sync_data()?;
-        fs::rename(&tmp, &path)
+        store::replace_file(&data_dir.join(RECORD_FILE), &body)
     }
 }
 

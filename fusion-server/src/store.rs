@@ -123,6 +123,123 @@ pub enum StoreError {
     InUse { dir: PathBuf, holder: String },
     #[error("step store: closed, step {seq} not stored")]
     Closed { seq: u64 },
+    #[error(
+        "step store {}: its steps are stored in {found} ({}, written by {}); this build reads \
+         {} only. Nothing was read or changed: run a build that reads that format, or give \
+         this one another data directory",
+        dir.display(),
+        dir.join(FORMAT_FILE).display(),
+        if found.written_by.is_empty() { "a build that did not say" } else { &found.written_by },
+        StoreFormat::this_build()
+    )]
+    Format { dir: PathBuf, found: StoreFormat },
+    #[error(
+        "step store {}: {} does not read ({reason}); it records which format the steps are \
+         stored in, so nothing was read or changed. Restore it with the store, or, if this \
+         build wrote the store, remove it and the next start records this build's format",
+        dir.display(),
+        dir.join(FORMAT_FILE).display()
+    )]
+    FormatFile { dir: PathBuf, reason: String },
+}
+
+/// The file in the data directory that records which format its steps are stored in. A store
+/// refuses to open over steps of another format ([`StoreError::Format`]): it would read every
+/// one of them as a record that does not read, and cut the newest segment down to nothing.
+pub const FORMAT_FILE: &str = "store.json";
+
+/// Which format a data directory's steps are stored in ([`FORMAT_FILE`]).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct StoreFormat {
+    /// The store's own layout: `steps/<expert>/seg-<first seq>.log` segments of records
+    /// `[length u32 LE][crc32 u32 LE][payload]`, each closed one summarised beside it.
+    pub layout: u32,
+    /// The payload's encoding: [`mvsa_proto::STEP_RECORD_VERSION`] of the build that wrote it.
+    pub step_record: u32,
+    /// The build that recorded the format (for the operator; not compared).
+    #[serde(default)]
+    pub written_by: String,
+}
+
+impl StoreFormat {
+    /// The layout this build writes and the only one it reads.
+    pub const LAYOUT: u32 = 1;
+
+    /// The format this build writes and the only one it reads.
+    pub fn this_build() -> Self {
+        Self {
+            layout: Self::LAYOUT,
+            step_record: mvsa_proto::STEP_RECORD_VERSION,
+            written_by: concat!("mvsa-fusion-server ", env!("CARGO_PKG_VERSION")).to_owned(),
+        }
+    }
+
+    /// Whether this build reads steps stored in this format.
+    pub fn readable(&self) -> bool {
+        self.layout == Self::LAYOUT && self.step_record == mvsa_proto::STEP_RECORD_VERSION
+    }
+}
+
+impl std::fmt::Display for StoreFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "layout {}, step record {}",
+            self.layout, self.step_record
+        )
+    }
+}
+
+/// What [`FORMAT_FILE`] in `dir` records; `None` when there is none (a new data directory, or
+/// one written before stores recorded their format: its steps are in layout 1, step record 1,
+/// the only format there was).
+pub fn read_format(dir: &Path) -> Result<Option<StoreFormat>, StoreError> {
+    let path = dir.join(FORMAT_FILE);
+    let text = match fs::read(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(io_err(&path)(e)),
+    };
+    serde_json::from_slice(&text)
+        .map(Some)
+        .map_err(|e| StoreError::FormatFile {
+            dir: dir.to_owned(),
+            reason: e.to_string(),
+        })
+}
+
+/// Refuses a data directory whose steps this build does not read; records this build's format
+/// in one that has none yet.
+fn check_format(dir: &Path) -> Result<(), StoreError> {
+    match read_format(dir)? {
+        Some(found) if found.readable() => Ok(()),
+        Some(found) => Err(StoreError::Format {
+            dir: dir.to_owned(),
+            found,
+        }),
+        None => {
+            let path = dir.join(FORMAT_FILE);
+            let body = serde_json::to_vec_pretty(&StoreFormat::this_build())
+                .map_err(|e| io_err(&path)(io::Error::other(e)))?;
+            replace_file(&path, &body).map_err(io_err(&path))
+        }
+    }
+}
+
+/// Writes `body` to `path` through a temporary file renamed over it and synced, directory
+/// included, so a crash leaves the old file or the new one, never half of one.
+pub(crate) fn replace_file(path: &Path, body: &[u8]) -> io::Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    let mut f = File::create(&tmp)?;
+    f.write_all(body)?;
+    f.sync_data()?;
+    fs::rename(&tmp, path)?;
+    match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => File::open(dir)?.sync_all(),
+        _ => Ok(()),
+    }
 }
 
 /// The file in the data directory a store holds an exclusive lock on while it is open (the
@@ -255,11 +372,14 @@ pub struct StepStore {
 
 impl StepStore {
     /// Opens (creating it if needed) the store and indexes what it holds. Refused
-    /// ([`StoreError::InUse`]) while another store, in this process or another, has it open.
+    /// ([`StoreError::InUse`]) while another store, in this process or another, has it open,
+    /// and ([`StoreError::Format`]) over steps stored in a format this build does not read.
     pub fn open(config: StoreConfig) -> Result<Self, StoreError> {
         let root = config.dir.join("steps");
         fs::create_dir_all(&root).map_err(io_err(&root))?;
         let lock = take_lock(&config.dir)?;
+        // Before any segment is read, let alone cut.
+        check_format(&config.dir)?;
         let mut store = Self {
             config,
             experts: BTreeMap::new(),
@@ -1100,15 +1220,9 @@ fn read_summary(segment: &Path) -> Option<SegmentSummary> {
 /// of that segment at the next start.
 fn write_summary(seg: &Segment) {
     let path = summary_path(&seg.path);
-    let tmp = path.with_extension("idx.tmp");
     let written = serde_json::to_vec(&SegmentSummary::of(seg))
         .map_err(io::Error::other)
-        .and_then(|body| {
-            let mut f = File::create(&tmp)?;
-            f.write_all(&body)?;
-            f.sync_data()?;
-            fs::rename(&tmp, &path)
-        });
+        .and_then(|body| replace_file(&path, &body));
     if let Err(e) = written {
         tracing::warn!(
             path = %path.display(),
@@ -1708,6 +1822,105 @@ pub(crate) mod tests {
         second.append(&step("sorter", 3)).unwrap();
         drop(first);
         assert_eq!(second.len("sorter"), 4);
+    }
+
+    /// Every file under `dir` with its bytes, to show that nothing was written.
+    pub(crate) fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+        let mut out = Vec::new();
+        let mut todo = vec![dir.to_owned()];
+        while let Some(d) = todo.pop() {
+            for entry in fs::read_dir(&d).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    todo.push(path);
+                } else {
+                    let bytes = fs::read(&path).unwrap();
+                    out.push((path, bytes));
+                }
+            }
+        }
+        out.sort();
+        out
+    }
+
+    /// A store records the format of its steps; one written in a format this build does not
+    /// read (a newer build's, say, after a rollback) is refused by name, and nothing in it is
+    /// read or changed. Before, every step in it would have read as a damaged record and the
+    /// start would have cut the newest segment down to nothing.
+    #[test]
+    fn a_store_of_another_format_is_refused_and_left_as_it_is() {
+        let (dir, config, seg) = three_steps_stored();
+        let format_file = dir.path().join(FORMAT_FILE);
+        let recorded: StoreFormat =
+            serde_json::from_slice(&fs::read(&format_file).unwrap()).unwrap();
+        assert_eq!(recorded, StoreFormat::this_build());
+        assert!(recorded.readable());
+        for (layout, step_record, by) in [
+            (1, 2, "\"written_by\": \"mvsa-fusion-server 9.1.0\""),
+            (2, 1, "\"written_by\": \"\""),
+        ] {
+            fs::write(
+                &format_file,
+                format!("{{\"layout\": {layout}, \"step_record\": {step_record}, {by}}}"),
+            )
+            .unwrap();
+            let before = snapshot(dir.path());
+            let err = StepStore::open(config.clone()).unwrap_err();
+            assert!(matches!(err, StoreError::Format { .. }), "{err:?}");
+            let text = err.to_string();
+            for part in [
+                &format!("stored in layout {layout}, step record {step_record}"),
+                "this build reads layout 1, step record 1 only",
+                "Nothing was read or changed",
+                &format_file.display().to_string(),
+            ] {
+                assert!(text.contains(part), "{part:?} in {text}");
+            }
+            let by = if layout == 1 {
+                "mvsa-fusion-server 9.1.0"
+            } else {
+                "a build that did not say"
+            };
+            assert!(text.contains(&format!("written by {by}")), "{text}");
+            assert_eq!(snapshot(dir.path()), before);
+            assert_eq!(
+                fs::read(&seg).unwrap().len(),
+                3 * record(&step("sorter", 0)).len()
+            );
+        }
+        // A format file that does not read is refused too, naming it.
+        fs::write(&format_file, b"{\"layout\": 1, \"step_rec").unwrap();
+        let before = snapshot(dir.path());
+        let err = StepStore::open(config.clone()).unwrap_err();
+        assert!(matches!(err, StoreError::FormatFile { .. }), "{err:?}");
+        assert!(
+            err.to_string().contains("store.json does not read"),
+            "{err}"
+        );
+        assert_eq!(snapshot(dir.path()), before);
+        // The lock was let go each time: a store of this format opens.
+        fs::write(
+            &format_file,
+            serde_json::to_vec(&StoreFormat::this_build()).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(StepStore::open(config).unwrap().len("sorter"), 3);
+    }
+
+    /// A store written before stores recorded their format (layout 1, step record 1, the only
+    /// one there was) opens as before, and its format is recorded then.
+    #[test]
+    fn a_store_written_before_formats_were_recorded_opens_and_records_its_format() {
+        let (dir, config, _seg) = three_steps_stored();
+        let format_file = dir.path().join(FORMAT_FILE);
+        fs::remove_file(&format_file).unwrap();
+        let mut store = StepStore::open(config).unwrap();
+        assert_eq!(store.plan("sorter", all(10)).read().steps.len(), 3);
+        store.append(&step("sorter", 3)).unwrap();
+        let recorded: StoreFormat =
+            serde_json::from_slice(&fs::read(&format_file).unwrap()).unwrap();
+        assert_eq!(recorded, StoreFormat::this_build());
+        assert!(!dir.path().join("store.json.tmp").exists());
     }
 
     /// A segment that cannot be read (an I/O error, as a bad sector gives; here a directory in

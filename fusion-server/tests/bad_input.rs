@@ -444,18 +444,32 @@ async fn a_camera_whose_picture_freezes_is_an_absent_view_after_a_second() -> an
 
 /// The binary refuses a data directory or domain spec it cannot use with one line naming each
 /// cause once: anyhow's chain printed the OS error and the TOML error of a message that embeds
-/// its source twice (`mvsa_domain::error_chain` prints for every MVSA binary).
+/// its source twice (`mvsa_domain::error_chain` prints for every MVSA binary). A data
+/// directory whose steps are stored in a format this build does not read is one of them.
 #[test]
 fn a_refused_start_names_each_cause_once() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("not-a-dir");
     std::fs::write(&file, "root:x:0:0\n").unwrap();
+    let newer = dir.path().join("newer");
+    std::fs::create_dir_all(newer.join("steps/sorter")).unwrap();
+    let segment = newer.join("steps/sorter/seg-00000000000000000000.log");
+    std::fs::write(&segment, b"a newer build's records").unwrap();
+    std::fs::write(
+        newer.join("store.json"),
+        r#"{"layout": 1, "step_record": 2, "written_by": "mvsa-fusion-server 9.1.0"}"#,
+    )
+    .unwrap();
     for (flags, cause) in [
         (
             ["--data-dir", file.to_str().unwrap()],
             "Not a directory (os error 20)",
         ),
         (["--domain", file.to_str().unwrap()], "key with no value"),
+        (
+            ["--data-dir", newer.to_str().unwrap()],
+            "its steps are stored in layout 1, step record 2",
+        ),
     ] {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-server"))
             .args(flags)
@@ -470,6 +484,8 @@ fn a_refused_start_names_each_cause_once() {
         assert!(stderr.starts_with("error: "), "{flags:?}: {stderr}");
         assert_eq!(stderr.matches(cause).count(), 1, "{flags:?}: {stderr}");
     }
+    // Left as it was: not read as damaged records and cut.
+    assert_eq!(std::fs::read(&segment).unwrap(), b"a newer build's records");
 }
 
 /// A camera whose host clock is 300 ms behind the others': every frame arrives, but its stamps

@@ -36,6 +36,14 @@ pub struct ViewContribution {
     pub capture_ns: Option<u64>,
 }
 
+/// The version of [`Step`]'s bincode encoding (bincode 2, standard configuration: field
+/// order, integer encoding, every type inside it). The fusion server's step store records it
+/// with the steps it keeps and refuses to open a store of another version, rather than read
+/// every step in it as damaged and cut the newest segment. Bump it with any change to `Step`,
+/// [`Prediction`] or [`ViewContribution`] (a golden test, `proto/tests/step_record.rs`, fails
+/// until then), and give the store a way to read the old one.
+pub const STEP_RECORD_VERSION: u32 = 1;
+
 /// One state-action step of one expert.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Step {
