@@ -337,7 +337,23 @@ fn audit_expert(expert: &str, dir: &Path) -> ExpertAudit {
         if data.len() > parsed.end {
             let tail = (data.len() - parsed.end) as u64;
             let at = Some(parsed.end as u64);
-            if i == newest {
+            if i == newest && tail > store::TORN_WRITE_MAX_BYTES {
+                let next = if parsed.steps.is_empty() {
+                    "and no step reads: a server refuses to start on it"
+                } else {
+                    "the next start keeps them (the segment counted corrupt) and goes on in a \
+                     new segment"
+                };
+                out.findings.push(fault(
+                    path,
+                    at,
+                    format!(
+                        "{tail} bytes after the last step that reads, more than a torn write \
+                         leaves (at most {}): {next}",
+                        store::TORN_WRITE_MAX_BYTES
+                    ),
+                ));
+            } else if i == newest {
                 out.findings.push(note(
                     path,
                     at,
@@ -631,6 +647,31 @@ mod tests {
             "{err}"
         );
         assert_eq!(before.len(), snapshot(dir.path()).len());
+    }
+
+    /// More bytes after the newest segment's last step than a torn write leaves is a fault,
+    /// saying what the next start does with them.
+    #[test]
+    fn a_newest_tail_longer_than_a_torn_write_is_a_fault() {
+        let (dir, _config) = forty_steps_in_small_segments();
+        let segs = segments(dir.path());
+        let newest = &segs[segs.len() - 1].1;
+        let stored = fs::read(newest).unwrap();
+        let junk = vec![0x5a; store::TORN_WRITE_MAX_BYTES as usize + 1];
+        fs::write(newest, [&stored[..], &junk].concat()).unwrap();
+        let audit = super::audit(dir.path()).unwrap();
+        let [(Some(at), what)] = &faults_of(&audit, newest)[..] else {
+            panic!("{audit:?}")
+        };
+        assert_eq!(*at, stored.len() as u64);
+        assert!(what.contains("more than a torn write leaves"), "{what}");
+        assert!(what.contains("goes on in a new segment"), "{what}");
+        fs::write(newest, &junk).unwrap();
+        let audit = super::audit(dir.path()).unwrap();
+        let [(Some(0), what)] = &faults_of(&audit, newest)[..] else {
+            panic!("{audit:?}")
+        };
+        assert!(what.contains("a server refuses to start on it"), "{what}");
     }
 
     fn faults_of(audit: &Audit, path: &Path) -> Vec<(Option<u64>, String)> {

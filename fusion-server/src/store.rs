@@ -21,7 +21,8 @@
 //! order in a power cut) costs its own step only: scans and reads find the next record that
 //! reads past it, byte by byte (a record reads only with its length, CRC-32, exact decoding
 //! and a seq after the last all right). Nothing is deleted but bytes after the newest
-//! segment's last step that reads. A segment a scan finds such bytes in is counted
+//! segment's last step that reads, and only as many as a torn write leaves
+//! ([`TORN_WRITE_MAX_BYTES`]). A segment a scan finds such bytes in is counted
 //! ([`Recovery::corrupt_segments`]) and never summarised, so each start reports it again; a
 //! record that goes bad after its segment was summarised is found by the read over it
 //! ([`Page::corrupt`]), and, before a query needs it, by the server's scrub (`crate::scrub`),
@@ -44,6 +45,12 @@ use mvsa_proto::Step;
 
 /// Largest record the store writes or accepts back.
 const MAX_RECORD_BYTES: u32 = 1 << 20;
+
+/// The most bytes a crash mid-write leaves after the newest segment's last step that reads: one
+/// record, torn (every step before it was synced; a refused write's torn bytes are cut before
+/// the next). A start cuts a tail up to this long; a longer one is not a torn write, and is
+/// kept (see [`StepStore::open`]).
+pub const TORN_WRITE_MAX_BYTES: u64 = 8 + MAX_RECORD_BYTES as u64;
 
 /// When appended steps reach the disk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -133,6 +140,14 @@ pub enum StoreError {
         StoreFormat::this_build()
     )]
     Format { dir: PathBuf, found: StoreFormat },
+    #[error(
+        "step store: {} holds {bytes} bytes and no step that reads: not what a crash leaves (a \
+         torn write is at most {TORN_WRITE_MAX_BYTES} bytes) but steps of another format (a \
+         store.json removed?) or a file that is not the store's. Nothing was changed: restore \
+         it, or move it away and the log goes on after the segment before it",
+        path.display()
+    )]
+    NothingReads { path: PathBuf, bytes: u64 },
     #[error(
         "step store {}: {} does not read ({reason}); it records which format the steps are \
          stored in, so nothing was read or changed. Restore it with the store, or, if this \
@@ -334,6 +349,9 @@ struct ExpertLog {
     /// The newest segment may hold bytes past its `bytes`: a refused write whose cut failed
     /// too. They are cut before anything else is appended.
     torn: bool,
+    /// The newest segment holds more bytes after its last step than a torn write leaves: they
+    /// are kept, and the next step starts a new segment.
+    sealed: bool,
 }
 
 /// A page of steps read from the store.
@@ -374,6 +392,12 @@ impl StepStore {
     /// Opens (creating it if needed) the store and indexes what it holds. Refused
     /// ([`StoreError::InUse`]) while another store, in this process or another, has it open,
     /// and ([`StoreError::Format`]) over steps stored in a format this build does not read.
+    ///
+    /// A torn write (at most [`TORN_WRITE_MAX_BYTES`] after the newest segment's last step that
+    /// reads) is cut. More than that is no torn write: it is kept as it is, the segment counted
+    /// corrupt, and the next step starts a new segment; and a newest segment holding more than
+    /// that and no step that reads at all refuses the open ([`StoreError::NothingReads`]), as
+    /// steps of another format whose `store.json` is gone would.
     pub fn open(config: StoreConfig) -> Result<Self, StoreError> {
         let root = config.dir.join("steps");
         fs::create_dir_all(&root).map_err(io_err(&root))?;
@@ -434,6 +458,7 @@ impl StepStore {
             dirty: false,
             last_sync: Instant::now(),
             torn: false,
+            sealed: false,
         };
         let newest = files.len().saturating_sub(1);
         let mut newest_steps = Vec::new();
@@ -450,9 +475,26 @@ impl StepStore {
             }
             let scan = scan_segment(&path)?;
             // Only bytes past the last step that reads are cut, and only from the newest
-            // segment: what a crash mid-write leaves. Bytes that do not read between steps
-            // that do are kept as they are, and the steps on both sides served.
-            if scan.bad_tail > 0 && i == newest {
+            // segment, and only as many as a crash mid-write leaves. Bytes that do not read
+            // between steps that do are kept as they are, and the steps on both sides served.
+            let sealed = i == newest && scan.bad_tail > TORN_WRITE_MAX_BYTES;
+            if sealed && scan.steps.is_empty() {
+                return Err(StoreError::NothingReads {
+                    path,
+                    bytes: scan.bad_tail,
+                });
+            }
+            if sealed {
+                tracing::error!(
+                    path = %path.display(),
+                    at_byte = scan.valid_bytes,
+                    bytes = scan.bad_tail,
+                    "step store: more bytes after the newest segment's last step that reads than \
+                     a torn write leaves (at most {TORN_WRITE_MAX_BYTES}); kept as they are, not \
+                     cut, and the next step starts a new segment"
+                );
+                log.sealed = true;
+            } else if scan.bad_tail > 0 && i == newest {
                 tracing::warn!(
                     path = %path.display(),
                     bytes = scan.bad_tail,
@@ -466,7 +508,7 @@ impl StepStore {
                 f.sync_all().map_err(io_err(&path))?;
                 self.recovery.truncated_bytes += scan.bad_tail;
             }
-            let corrupt = !scan.holes.is_empty() || (scan.bad_tail > 0 && i < newest);
+            let corrupt = !scan.holes.is_empty() || (scan.bad_tail > 0 && (i < newest || sealed));
             if corrupt {
                 tracing::error!(
                     path = %path.display(),
@@ -594,6 +636,7 @@ impl StepStore {
                     dirty: false,
                     last_sync: Instant::now(),
                     torn: false,
+                    sealed: false,
                 },
             );
         }
@@ -619,10 +662,11 @@ impl StepStore {
         }
         log.torn = false;
         let record_len = 8 + payload.len() as u64;
-        let rotate = log
-            .segments
-            .last()
-            .is_none_or(|s| s.bytes > 0 && s.bytes + record_len > config.segment_max_bytes);
+        let rotate = log.sealed
+            || log
+                .segments
+                .last()
+                .is_none_or(|s| s.bytes > 0 && s.bytes + record_len > config.segment_max_bytes);
         if rotate {
             // Kept open until synced: a failed sync is tried again at the next append.
             if let Some(f) = &log.file {
@@ -636,9 +680,14 @@ impl StepStore {
             log.file = None;
             // Closed: summarised for the next start (its directory entry is synced below),
             // unless a scan found bytes in it that do not read.
-            if let Some(closed) = log.segments.last().filter(|s| s.count > 0 && s.holes == 0) {
+            if let Some(closed) = log
+                .segments
+                .last()
+                .filter(|s| s.count > 0 && s.holes == 0 && !log.sealed)
+            {
                 write_summary(closed);
             }
+            log.sealed = false;
             let path = log.dir.join(format!("seg-{:020}.log", step.seq));
             // Created before the directory is synced: the new file's directory entry (and the
             // closed segment's summary) must survive a power cut too. (The sync used to come
@@ -1841,6 +1890,69 @@ pub(crate) mod tests {
         }
         out.sort();
         out
+    }
+
+    /// More bytes after the newest segment's last step than a torn write leaves are not one:
+    /// they are kept (the segment counted corrupt, never cut) and the next step starts a new
+    /// segment. A tail a torn write could leave is cut as before, up to the bound exactly.
+    #[test]
+    fn a_tail_longer_than_a_torn_write_is_kept_and_the_next_step_starts_a_new_segment() {
+        let (dir, config, seg) = three_steps_stored();
+        let stored = fs::read(&seg).unwrap();
+        let torn = TORN_WRITE_MAX_BYTES as usize;
+        // A tail of the largest torn write: cut.
+        fs::write(&seg, [&stored[..], &vec![0x5a; torn]].concat()).unwrap();
+        let store = StepStore::open(config.clone()).unwrap();
+        assert_eq!(store.recovery().truncated_bytes, TORN_WRITE_MAX_BYTES);
+        assert_eq!(store.recovery().corrupt_segments, 0);
+        assert_eq!(fs::read(&seg).unwrap(), stored);
+        drop(store);
+        // One byte more: kept, counted, and the next step goes to a new segment.
+        let long = [&stored[..], &vec![0x5a; torn + 1]].concat();
+        fs::write(&seg, &long).unwrap();
+        let mut store = StepStore::open(config.clone()).unwrap();
+        assert_eq!(store.recovery().truncated_bytes, 0);
+        assert_eq!(store.recovery().corrupt_segments, 1);
+        assert_eq!((store.len("sorter"), store.next_seq("sorter")), (3, 3));
+        store.append(&step("sorter", 3)).unwrap();
+        store.append(&step("sorter", 4)).unwrap();
+        assert_eq!(fs::read(&seg).unwrap(), long);
+        let next = dir.path().join("steps/sorter/seg-00000000000000000003.log");
+        assert_eq!(
+            fs::read(&next).unwrap(),
+            [record(&step("sorter", 3)), record(&step("sorter", 4))].concat()
+        );
+        assert!(!summary_path(&seg).exists());
+        drop(store);
+        // And so at every start after: the steps on both sides served, nothing cut.
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.recovery().corrupt_segments, 1);
+        let seqs: Vec<u64> = store
+            .plan("sorter", all(10))
+            .read()
+            .steps
+            .iter()
+            .map(|s| s.seq)
+            .collect();
+        assert_eq!(seqs, [0, 1, 2, 3, 4]);
+        assert_eq!(fs::read(&seg).unwrap(), long);
+    }
+
+    /// A newest segment with more bytes than a torn write and no step that reads (steps of
+    /// another format whose `store.json` was removed, or a file that is not the store's) is
+    /// not cut to nothing: the open is refused, naming it.
+    #[test]
+    fn a_newest_segment_where_nothing_reads_refuses_the_open() {
+        let (dir, config, seg) = three_steps_stored();
+        let junk = vec![0x5a; TORN_WRITE_MAX_BYTES as usize + 1];
+        fs::write(&seg, &junk).unwrap();
+        let before = snapshot(dir.path());
+        let err = StepStore::open(config).unwrap_err();
+        assert!(matches!(err, StoreError::NothingReads { .. }), "{err:?}");
+        let text = err.to_string();
+        assert!(text.contains(&seg.display().to_string()), "{text}");
+        assert!(text.contains("no step that reads"), "{text}");
+        assert_eq!(snapshot(dir.path()), before);
     }
 
     /// A store records the format of its steps; one written in a format this build does not
