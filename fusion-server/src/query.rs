@@ -206,7 +206,7 @@ pub fn render(
             .map(|b| (b, "application/json"))
             .map_err(|e| e.to_string()),
         Format::Bincode => bincode::serde::encode_to_vec(page, bincode::config::standard())
-            .map(|b| (b, "application/octet-stream"))
+            .map(|b| (b, mvsa_proto::TRAJECTORY_PAGE_BINCODE_ENCODING))
             .map_err(|e| e.to_string()),
         Format::Mdp => {
             let rows = page

@@ -146,7 +146,7 @@ async fn bad_frames_and_queries_are_refused_counted_and_harmless() -> anyhow::Re
     let (bin, enc) = get(&client, "mvsa/trajectory/sorter?limit=5;format=bincode")
         .await?
         .unwrap();
-    assert_eq!(enc, "application/octet-stream");
+    assert_eq!(enc, "application/octet-stream;mvsa.trajectory_page.v1");
     let (from_bin, _): (TrajectoryPage, usize) =
         bincode::serde::decode_from_slice(&bin, bincode::config::standard())?;
     assert_eq!(from_bin, page);

@@ -15,4 +15,7 @@ pub use frame::{
     WIRE_VERSION, WireError, decode_frame, encode_frame,
 };
 pub use ids::{CameraId, ExpertId, IdError, MAX_ID_LEN, validate_id};
-pub use trajectory::{Prediction, STEP_RECORD_VERSION, Step, TrajectoryPage, ViewContribution};
+pub use trajectory::{
+    Prediction, STEP_RECORD_VERSION, Step, TRAJECTORY_PAGE_BINCODE_ENCODING, TrajectoryPage,
+    ViewContribution,
+};

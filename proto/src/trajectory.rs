@@ -44,6 +44,13 @@ pub struct ViewContribution {
 /// until then), and give the store a way to read the old one.
 pub const STEP_RECORD_VERSION: u32 = 1;
 
+/// The Zenoh encoding of a `mvsa/trajectory` reply in `format=bincode`: a [`TrajectoryPage`]
+/// in bincode 2's standard configuration, its steps as [`STEP_RECORD_VERSION`] encodes them
+/// (the schema's last number; a test keeps the two equal). A client can check it before it
+/// decodes.
+pub const TRAJECTORY_PAGE_BINCODE_ENCODING: &str =
+    "application/octet-stream;mvsa.trajectory_page.v1";
+
 /// One state-action step of one expert.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Step {

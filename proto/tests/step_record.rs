@@ -4,7 +4,10 @@
 // Outside #[test] functions too, a test should stop loudly at the first surprise.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use mvsa_proto::{ExpertId, Prediction, STEP_RECORD_VERSION, Step, ViewContribution};
+use mvsa_proto::{
+    ExpertId, Prediction, STEP_RECORD_VERSION, Step, TRAJECTORY_PAGE_BINCODE_ENCODING,
+    ViewContribution,
+};
 
 fn step() -> Step {
     Step {
@@ -72,4 +75,11 @@ fn a_steps_encoding_is_pinned_to_its_record_version() {
     let (back, read): (Step, usize) =
         bincode::serde::decode_from_slice(&bytes, bincode::config::standard()).unwrap();
     assert_eq!((back, read), (step(), bytes.len()));
+}
+
+#[test]
+fn the_bincode_replys_encoding_names_the_step_record_version() {
+    let (_, version) = TRAJECTORY_PAGE_BINCODE_ENCODING.rsplit_once(".v").unwrap();
+    assert_eq!(version.parse::<u32>().unwrap(), STEP_RECORD_VERSION);
+    assert!(TRAJECTORY_PAGE_BINCODE_ENCODING.starts_with("application/octet-stream;"));
 }
