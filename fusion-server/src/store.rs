@@ -354,6 +354,23 @@ struct ExpertLog {
     sealed: bool,
 }
 
+impl ExpertLog {
+    /// An expert's log in `dir` with no segment yet.
+    fn new(dir: PathBuf) -> Self {
+        Self {
+            dir,
+            segments: Vec::new(),
+            file: None,
+            recent: VecDeque::new(),
+            next_seq: 0,
+            dirty: false,
+            last_sync: Instant::now(),
+            torn: false,
+            sealed: false,
+        }
+    }
+}
+
 /// A page of steps read from the store.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Page {
@@ -449,17 +466,7 @@ impl StepStore {
             }
         }
         files.sort();
-        let mut log = ExpertLog {
-            dir: dir.to_owned(),
-            segments: Vec::new(),
-            file: None,
-            recent: VecDeque::new(),
-            next_seq: 0,
-            dirty: false,
-            last_sync: Instant::now(),
-            torn: false,
-            sealed: false,
-        };
+        let mut log = ExpertLog::new(dir.to_owned());
         let newest = files.len().saturating_sub(1);
         let mut newest_steps = Vec::new();
         for (i, (first_seq, path)) in files.into_iter().enumerate() {
@@ -625,20 +632,7 @@ impl StepStore {
             if let Ok(d) = File::open(self.config.dir.join("steps")) {
                 let _ = d.sync_all();
             }
-            self.experts.insert(
-                expert.clone(),
-                ExpertLog {
-                    dir,
-                    segments: Vec::new(),
-                    file: None,
-                    recent: VecDeque::new(),
-                    next_seq: 0,
-                    dirty: false,
-                    last_sync: Instant::now(),
-                    torn: false,
-                    sealed: false,
-                },
-            );
+            self.experts.insert(expert.clone(), ExpertLog::new(dir));
         }
         let config = self.config.clone();
         let Some(log) = self.experts.get_mut(&expert) else {
