@@ -128,6 +128,7 @@ fn main() {
             Range {
                 since_ns: mid,
                 until_ns: u64::MAX,
+                from_seq: 0,
                 limit: 1000,
             },
         );
@@ -137,6 +138,7 @@ fn main() {
             Range {
                 since_ns: T0_NS + n.saturating_sub(1000) * PERIOD_NS,
                 until_ns: u64::MAX,
+                from_seq: 0,
                 limit: 1000,
             },
         );

@@ -1,5 +1,5 @@
 //! The client side of `mvsa/trajectory`, for Rust callers (the demo, tests): every stored step,
-//! paging with `since` until a page is not truncated.
+//! paging with `from_seq` until a page is not truncated.
 
 use std::time::Duration;
 
@@ -9,9 +9,12 @@ use mvsa_proto::{Step, TrajectoryPage};
 /// Every step served on `key` (`mvsa/trajectory` or `mvsa/trajectory/<expert>`), oldest first.
 pub async fn fetch_trajectory(session: &zenoh::Session, key: &str) -> Result<Vec<Step>> {
     let mut steps: Vec<Step> = Vec::new();
-    let mut since = 0u64;
+    let mut from_seq = 0u64;
     loop {
-        let selector = format!("{key}?since={since};limit={}", crate::query::MAX_LIMIT);
+        let selector = format!(
+            "{key}?from_seq={from_seq};limit={}",
+            crate::query::MAX_LIMIT
+        );
         let replies = session
             .get(selector.as_str())
             .timeout(Duration::from_secs(10))
@@ -31,7 +34,7 @@ pub async fn fetch_trajectory(session: &zenoh::Session, key: &str) -> Result<Vec
         let Some(last) = page.steps.last() else {
             return Ok(steps);
         };
-        since = last.time_ns + 1;
+        from_seq = last.seq + 1;
         steps.extend(page.steps);
         if !page.truncated {
             return Ok(steps);

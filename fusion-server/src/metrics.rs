@@ -217,6 +217,8 @@ pub struct Snapshot {
     pub scrub: Option<crate::scrub::ScrubStatus>,
     /// What the store's open found and cut.
     pub store_open: crate::store::Recovery,
+    /// Steps stored earlier than the step before them (the cameras' clocks went back).
+    pub store_time_regressions: u64,
 }
 
 /// The Prometheus text exposition of everything.
@@ -384,6 +386,12 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         vec![(String::new(), s.retired.bytes)],
     );
     counter(
+        "mvsa_store_time_regressions_total",
+        "Steps stored with an earlier time than the step before them (the cameras' clocks went \
+         back between runs; page by from_seq).",
+        vec![(String::new(), s.store_time_regressions)],
+    );
+    counter(
         "mvsa_store_retire_errors_total",
         "Segments retention could not delete (kept, served, tried again at the next pass).",
         vec![(String::new(), s.retired.failed)],
@@ -546,6 +554,15 @@ mod tests {
         assert_eq!(
             m.unfit_of("front"),
             BTreeMap::from([("saturated".to_owned(), 2)])
+        );
+        let snapshot = Snapshot {
+            store_time_regressions: 3,
+            ..Snapshot::default()
+        };
+        let text = render(&m, &snapshot);
+        assert!(
+            text.contains("\nmvsa_store_time_regressions_total 3\n"),
+            "{text}"
         );
     }
 }

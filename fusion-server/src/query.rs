@@ -1,7 +1,8 @@
 //! `mvsa/trajectory` selector parameters and reply bodies.
 //!
 //! Parameters (zenoh separates them with `;`; `&` is accepted too): `since`, `until` (ns since
-//! the Unix epoch or RFC 3339), `limit` (1..=[`MAX_LIMIT`], default [`DEFAULT_LIMIT`]),
+//! the Unix epoch or RFC 3339), `from_seq` (the first seq wanted: the way to page, or to go on
+//! from the live stream), `limit` (1..=[`MAX_LIMIT`], default [`DEFAULT_LIMIT`]),
 //! `format` (`json`, `mdp`, `bincode`). Parameters starting with `_` are zenoh's own and are
 //! ignored. Anything else is an error whose message lists the valid parameters.
 
@@ -23,6 +24,10 @@ pub const VALID: &[(&str, &str)] = &[
     (
         "until",
         "newest step time: ns since the Unix epoch or RFC 3339 (default: now)",
+    ),
+    (
+        "from_seq",
+        "first step seq wanted (default 0); to page on, the last seq + 1",
     ),
     ("limit", "most steps per reply, 1..=10000 (default 1000)"),
     (
@@ -98,11 +103,7 @@ fn parse_time(name: &str, value: &str) -> Result<u64, QueryError> {
 /// Parses a selector's parameter string.
 pub fn parse(parameters: &str) -> Result<TrajectoryQuery, QueryError> {
     let mut q = TrajectoryQuery {
-        range: Range {
-            since_ns: 0,
-            until_ns: u64::MAX,
-            limit: DEFAULT_LIMIT,
-        },
+        range: Range::all(DEFAULT_LIMIT),
         format: Format::Json,
     };
     let mut seen: Vec<&str> = Vec::new();
@@ -121,6 +122,14 @@ pub fn parse(parameters: &str) -> Result<TrajectoryQuery, QueryError> {
         match name {
             "since" => q.range.since_ns = parse_time(name, value)?,
             "until" => q.range.until_ns = parse_time(name, value)?,
+            "from_seq" => {
+                q.range.from_seq = value.parse::<u64>().map_err(|_| {
+                    QueryError::new(
+                        "bad_value",
+                        format!("from_seq={value:?}: a step seq, a whole number from 0"),
+                    )
+                })?;
+            }
             "limit" => {
                 q.range.limit = value
                     .parse::<usize>()
@@ -270,6 +279,16 @@ mod tests {
         let q = parse("since=2026-12-12T20:00:00Z;format=bincode").unwrap();
         assert_eq!(q.range.since_ns, 1_797_105_600_000_000_000);
         assert_eq!(q.format, Format::Bincode);
+        assert_eq!(q.range.from_seq, 0);
+        assert_eq!(
+            parse("from_seq=42;limit=7").unwrap().range,
+            Range {
+                since_ns: 0,
+                until_ns: u64::MAX,
+                from_seq: 42,
+                limit: 7,
+            }
+        );
     }
 
     #[test]
@@ -278,8 +297,10 @@ mod tests {
             (
                 "sinse=4",
                 "unknown_parameter",
-                "valid: since, until, limit, format",
+                "valid: since, until, from_seq, limit, format",
             ),
+            ("from_seq=-1", "bad_value", "a step seq"),
+            ("from_seq=x", "bad_value", "a step seq"),
             ("limit=0", "bad_value", "1 to 10000"),
             ("limit=abc", "bad_value", "1 to 10000"),
             ("limit=10001", "bad_value", "1 to 10000"),
@@ -304,6 +325,7 @@ mod tests {
             Just("until".to_owned()),
             Just("limit".to_owned()),
             Just("format".to_owned()),
+            Just("from_seq".to_owned()),
             Just("_x".to_owned()),
             "[a-z_]{0,6}",
         ];

@@ -243,6 +243,7 @@ impl Shared {
             retired: store.retired(),
             scrub: self.scrub.as_ref().map(Scrub::status),
             store_open: store.recovery().clone(),
+            store_time_regressions: store.time_regressions(),
         }
     }
 }

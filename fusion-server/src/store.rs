@@ -343,6 +343,9 @@ struct ExpertLog {
     segments: Vec<Segment>,
     file: Option<File>,
     recent: VecDeque<Step>,
+    /// The latest time of any step older than `recent`'s (`None`: there is none), so a query
+    /// by time knows when `recent` holds every step it wants, whatever order times came in.
+    evicted_max_ns: Option<u64>,
     next_seq: u64,
     dirty: bool,
     last_sync: Instant,
@@ -362,6 +365,7 @@ impl ExpertLog {
             segments: Vec::new(),
             file: None,
             recent: VecDeque::new(),
+            evicted_max_ns: None,
             next_seq: 0,
             dirty: false,
             last_sync: Instant::now(),
@@ -385,12 +389,31 @@ pub struct Page {
     pub unreadable: Vec<(PathBuf, String)>,
 }
 
-/// Which steps a query wants: `since <= time_ns <= until`, oldest first, at most `limit`.
+/// Which steps a query wants: `since <= time_ns <= until` and `seq >= from_seq`, in seq order
+/// (the order they were stored, which is time order unless the capture clocks went back
+/// between runs: see [`StepStore::time_regressions`]), at most `limit`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Range {
     pub since_ns: u64,
     pub until_ns: u64,
+    pub from_seq: u64,
     pub limit: usize,
+}
+
+impl Range {
+    /// Every step, at most `limit`.
+    pub fn all(limit: usize) -> Self {
+        Self {
+            since_ns: 0,
+            until_ns: u64::MAX,
+            from_seq: 0,
+            limit,
+        }
+    }
+
+    fn wants(&self, step: &Step) -> bool {
+        step.seq >= self.from_seq && (self.since_ns..=self.until_ns).contains(&step.time_ns)
+    }
 }
 
 /// The store. Appends take `&mut self`; [`StepStore::plan`] takes a cheap snapshot that
@@ -401,6 +424,8 @@ pub struct StepStore {
     experts: BTreeMap<String, ExpertLog>,
     recovery: Recovery,
     retired: Retired,
+    /// Steps appended with an earlier time than the step stored before them.
+    time_regressions: u64,
     /// The data directory's lock ([`LOCK_FILE`]), `None` once closed.
     lock: Option<File>,
 }
@@ -426,6 +451,7 @@ impl StepStore {
             experts: BTreeMap::new(),
             recovery: Recovery::default(),
             retired: Retired::default(),
+            time_regressions: 0,
             lock: Some(lock),
         };
         let entries = fs::read_dir(&root).map_err(io_err(&root))?;
@@ -451,6 +477,13 @@ impl StepStore {
     /// What retention has deleted since the store opened.
     pub fn retired(&self) -> Retired {
         self.retired
+    }
+
+    /// Steps appended since the store opened with an earlier time than the step stored before
+    /// them: the cameras' clocks went back between runs (within a run the synchronizer emits
+    /// sets in time order). They are stored in seq order like any other.
+    pub fn time_regressions(&self) -> u64 {
+        self.time_regressions
     }
 
     fn open_expert(&mut self, dir: &Path) -> Result<ExpertLog, StoreError> {
@@ -567,6 +600,8 @@ impl StepStore {
         loop {
             let room = cap - log.recent.len().min(cap);
             let skip = steps.len().saturating_sub(room);
+            let evicted = steps[..skip].iter().map(|s| s.time_ns).max();
+            log.evicted_max_ns = log.evicted_max_ns.max(evicted);
             for step in steps.drain(..).skip(skip).rev() {
                 log.recent.push_front(step);
             }
@@ -577,6 +612,13 @@ impl StepStore {
             let seg = &log.segments[older];
             steps = read_steps(&seg.path, seg.bytes)?;
         }
+        // The segments before the last one read hold only older steps.
+        let unread = log.segments[..older.min(log.segments.len())]
+            .iter()
+            .filter(|s| s.count > 0)
+            .map(|s| s.last_time_ns)
+            .max();
+        log.evicted_max_ns = log.evicted_max_ns.max(unread);
         Ok(log)
     }
 
@@ -759,8 +801,27 @@ impl StepStore {
         seg.last_time_ns = seg.last_time_ns.max(step.time_ns);
         seg.end_seq = step.seq + 1;
         log.next_seq += 1;
-        if log.recent.len() == config.recent_steps {
-            log.recent.pop_front();
+        if let Some(prev) = log.recent.back()
+            && step.time_ns < prev.time_ns
+        {
+            self.time_regressions += 1;
+            if self.time_regressions.is_power_of_two() {
+                tracing::warn!(
+                    expert = %expert,
+                    seq = step.seq,
+                    behind_ms = (prev.time_ns - step.time_ns) / 1_000_000,
+                    regressions = self.time_regressions,
+                    "step store: a step earlier than the step stored before it (the cameras' \
+                     clocks went back between runs): stored in seq order; queries by time \
+                     still find it, but a reader paging with since = last time + 1 would pass \
+                     it over: page with from_seq = last seq + 1"
+                );
+            }
+        }
+        if log.recent.len() == config.recent_steps
+            && let Some(evicted) = log.recent.pop_front()
+        {
+            log.evicted_max_ns = log.evicted_max_ns.max(Some(evicted.time_ns));
         }
         log.recent.push_back(step.clone());
         if rotate {
@@ -813,19 +874,23 @@ impl StepStore {
             return ReadPlan::Memory(Page::default());
         };
         let total: u64 = log.segments.iter().map(|s| s.count).sum();
+        // In memory when every step the range wants is: all of them are, or every older one
+        // is before `from_seq` or before `since`.
         let covered = log.recent.len() as u64 == total
-            || log
-                .recent
-                .front()
-                .is_some_and(|s| s.time_ns < range.since_ns);
+            || log.recent.front().is_some_and(|s| s.seq <= range.from_seq)
+            || log.evicted_max_ns.is_some_and(|t| t < range.since_ns);
         if covered {
             return ReadPlan::Memory(select(log.recent.iter(), range));
         }
+        // Segments' first and last times are their steps' earliest and latest.
         let extents = log
             .segments
             .iter()
             .filter(|s| {
-                s.count > 0 && s.last_time_ns >= range.since_ns && s.first_time_ns <= range.until_ns
+                s.count > 0
+                    && s.end_seq > range.from_seq
+                    && s.last_time_ns >= range.since_ns
+                    && s.first_time_ns <= range.until_ns
             })
             .map(|s| (s.path.clone(), s.bytes))
             .collect();
@@ -1137,13 +1202,11 @@ fn read_extent(
     }
 }
 
-/// Adds `step` to a page of `range` being read oldest first; true once the page is done (past
-/// `until`, or one step over `limit`).
+/// Adds `step` to a page of `range` being read in seq order; true once the page is done (one
+/// step over `limit`). A step past `until` does not end the page: after a run whose capture
+/// clocks were ahead, later steps can be earlier.
 fn admit(steps: &mut Vec<Step>, step: Step, range: Range) -> bool {
-    if step.time_ns > range.until_ns {
-        return true;
-    }
-    if step.time_ns >= range.since_ns {
+    if range.wants(&step) {
         steps.push(step);
         return steps.len() > range.limit;
     }
@@ -1173,13 +1236,7 @@ fn cut(mut steps: Vec<Step>, limit: usize, corrupt: Vec<PathBuf>) -> Page {
 
 fn select<'a>(steps: impl Iterator<Item = &'a Step>, range: Range) -> Page {
     let mut out = Vec::new();
-    for s in steps {
-        if s.time_ns < range.since_ns {
-            continue;
-        }
-        if s.time_ns > range.until_ns {
-            break;
-        }
+    for s in steps.filter(|s| range.wants(s)) {
         if out.len() == range.limit {
             return Page {
                 steps: out,
@@ -1463,11 +1520,7 @@ pub(crate) mod tests {
     }
 
     fn all(range_limit: usize) -> Range {
-        Range {
-            since_ns: 0,
-            until_ns: u64::MAX,
-            limit: range_limit,
-        }
+        Range::all(range_limit)
     }
 
     #[test]
@@ -1489,6 +1542,7 @@ pub(crate) mod tests {
         let near = Range {
             since_ns: step("sorter", 37).time_ns,
             until_ns: u64::MAX,
+            from_seq: 0,
             limit: 10,
         };
         assert!(matches!(store.plan("sorter", near), ReadPlan::Memory(_)));
@@ -1586,6 +1640,7 @@ pub(crate) mod tests {
         let range = Range {
             since_ns: step("sorter", 5).time_ns,
             until_ns: step("sorter", 14).time_ns,
+            from_seq: 0,
             limit: 4,
         };
         let page = store.plan("sorter", range).read();
@@ -1884,6 +1939,110 @@ pub(crate) mod tests {
         }
         out.sort();
         out
+    }
+
+    /// Every query of `store` over `sorter` answers as a filter over `steps` in seq order
+    /// would: each time range from one step's time to another's (and one ns either side), each
+    /// `from_seq`, a limit under and over the matches.
+    fn answers_as_the_filter(store: &StepStore, steps: &[Step]) {
+        let mut times: Vec<u64> = steps.iter().map(|s| s.time_ns).collect();
+        times.extend(steps.iter().map(|s| s.time_ns + 1));
+        times.extend(steps.iter().map(|s| s.time_ns - 1));
+        times.sort();
+        times.dedup();
+        for (i, &since_ns) in times.iter().enumerate().step_by(3) {
+            for &until_ns in times[i..].iter().step_by(5).chain([&u64::MAX]) {
+                for from_seq in [0, 3, 17, 25, 38, 40] {
+                    for limit in [4, 1000] {
+                        let range = Range {
+                            since_ns,
+                            until_ns,
+                            from_seq,
+                            limit,
+                        };
+                        let want: Vec<u64> = steps
+                            .iter()
+                            .filter(|s| range.wants(s))
+                            .map(|s| s.seq)
+                            .collect();
+                        let page = store.plan("sorter", range).read();
+                        let got: Vec<u64> = page.steps.iter().map(|s| s.seq).collect();
+                        let first = &want[..want.len().min(limit)];
+                        assert_eq!(got, first, "{range:?}");
+                        assert_eq!(page.truncated, want.len() > limit, "{range:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Pages by seq reach every step once; and after a restart whose cameras' clocks had gone
+    /// back (the steps after it earlier than those before), queries by time still find every
+    /// step in range, from memory and from disk, before and after another restart. Before,
+    /// a read stopped at the first step past `until`, and the newest steps in memory were
+    /// taken to hold every step after the oldest of them.
+    #[test]
+    fn queries_by_seq_and_by_time_find_every_step_whatever_order_the_times_came_in() {
+        let (_dir, config) = forty_steps_in_small_segments();
+        let store = StepStore::open(config.clone()).unwrap();
+        let mut from_seq = 0;
+        let mut seen = Vec::new();
+        loop {
+            let range = Range {
+                from_seq,
+                ..Range::all(7)
+            };
+            let page = store.plan("sorter", range).read();
+            seen.extend(page.steps.iter().map(|s| s.seq));
+            let Some(last) = page.steps.last() else { break };
+            from_seq = last.seq + 1;
+        }
+        assert_eq!(seen, (0..40).collect::<Vec<_>>());
+        assert!(matches!(
+            store.plan(
+                "sorter",
+                Range {
+                    from_seq: 36,
+                    ..Range::all(10)
+                }
+            ),
+            ReadPlan::Memory(_)
+        ));
+        let all_steps: Vec<Step> = (0..40).map(|q| step("sorter", q)).collect();
+        answers_as_the_filter(&store, &all_steps);
+        drop(store);
+
+        // A second store whose steps 20.. are 1.7 s behind the ones before (a restart after
+        // the cameras' clocks were set back): their times fall among those of steps 3..20.
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = StoreConfig {
+            dir: dir.path().to_owned(),
+            ..config
+        };
+        config.recent_steps = 5;
+        let timed = |seq: u64| {
+            let mut s = step("sorter", seq);
+            if seq >= 20 {
+                s.time_ns -= 1_700 + 50;
+            }
+            s
+        };
+        let steps: Vec<Step> = (0..40).map(timed).collect();
+        let mut store = StepStore::open(config.clone()).unwrap();
+        for s in &steps[..20] {
+            store.append(s).unwrap();
+        }
+        drop(store);
+        let mut store = StepStore::open(config.clone()).unwrap();
+        for s in &steps[20..] {
+            store.append(s).unwrap();
+        }
+        assert_eq!(store.time_regressions(), 1);
+        answers_as_the_filter(&store, &steps);
+        drop(store);
+        let store = StepStore::open(config).unwrap();
+        assert_eq!(store.time_regressions(), 0);
+        answers_as_the_filter(&store, &steps);
     }
 
     /// More bytes after the newest segment's last step than a torn write leaves are not one:
@@ -2295,6 +2454,7 @@ pub(crate) mod tests {
             Range {
                 since_ns: 0,
                 until_ns: u64::MAX,
+                from_seq: 0,
                 limit: 3,
             },
         );

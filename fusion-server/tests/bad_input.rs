@@ -170,6 +170,16 @@ async fn bad_frames_and_queries_are_refused_counted_and_harmless() -> anyhow::Re
             .0,
     )?;
     assert_eq!(ranged.steps, page.steps[1..=3].to_vec());
+    // Paging by seq: from the third step of the page on, two at a time.
+    let from = page.steps[2].seq;
+    let by_seq: TrajectoryPage = serde_json::from_slice(
+        &get(&client, &format!("mvsa/trajectory?from_seq={from};limit=2"))
+            .await?
+            .unwrap()
+            .0,
+    )?;
+    assert_eq!(by_seq.steps, page.steps[2..4].to_vec());
+    assert!(by_seq.truncated);
 
     for a in agents {
         a.stop().await?;

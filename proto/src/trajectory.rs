@@ -77,6 +77,6 @@ pub struct TrajectoryPage {
     /// `None` when the page mixes every expert (the bare `mvsa/trajectory` key).
     pub expert: Option<ExpertId>,
     pub steps: Vec<Step>,
-    /// True when `limit` cut the page: ask again with `since` after the last step's time.
+    /// True when `limit` cut the page: ask again with `from_seq` = the last step's seq + 1.
     pub truncated: bool,
 }
