@@ -321,6 +321,11 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         vec![(String::new(), sync.silences)],
     );
     counter(
+        "mvsa_sync_clock_steps_total",
+        "Times a camera's capture clock went back (its stream started over from the new stamps).",
+        vec![(String::new(), sync.clock_steps)],
+    );
+    counter(
         "mvsa_steps_total",
         "State-action steps stored and published since start.",
         vec![(String::new(), m.steps.load(Ordering::Relaxed))],

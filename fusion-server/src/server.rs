@@ -1082,7 +1082,21 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
                 continue;
             }
         };
-        let pushed = lock(&s.sync).push(index, capture_ns, seq, unix_now_ns(), Prepared { inputs });
+        let (pushed, steps) = {
+            let mut sync = lock(&s.sync);
+            let pushed = sync.push(index, capture_ns, seq, unix_now_ns(), Prepared { inputs });
+            (pushed, sync.take_clock_steps())
+        };
+        for step in steps {
+            tracing::warn!(
+                camera,
+                back_s = format!("{:.3}", step.back_ns as f64 * 1e-9),
+                dropped = step.dropped,
+                "camera's capture clock went back (its sequence runs on): its stream starts over \
+                 from the new stamps (a clock set back on its host: an NTP step, or one that ran \
+                 ahead corrected)"
+            );
+        }
         match pushed {
             Ok(()) => {
                 s.metrics.accepted[index].fetch_add(1, Ordering::Relaxed);
@@ -1428,6 +1442,8 @@ struct SyncStatus {
     seq_gaps: u64,
     /// Times a live camera fell silent.
     silences: u64,
+    /// Times a camera's capture clock went back.
+    clock_steps: u64,
 }
 
 #[derive(Debug, Serialize)]
@@ -1542,6 +1558,7 @@ fn status(s: &Shared) -> Status {
             overflow: snap.sync.overflow,
             seq_gaps: snap.sync.seq_gaps,
             silences: snap.sync.silences,
+            clock_steps: snap.sync.clock_steps,
         },
         rejected,
         clock_off_from_cameras: clocks.own_clock_off(),

@@ -652,6 +652,14 @@ impl Pacer {
 
     /// Takes the camera's next delivered frame; false when it is to be left out.
     pub fn admit(&mut self, capture_ns: u64, seq: u64, domain_hz: f64) -> bool {
+        // Its clock set back (see [`CLOCK_STEP_NS`]): the slots start over from the new stamps,
+        // or every frame up to the old ones would be kept for the synchronizer to refuse.
+        if self
+            .last
+            .is_some_and(|(_, last_ns, _)| capture_ns.saturating_add(CLOCK_STEP_NS) <= last_ns)
+        {
+            self.last = None;
+        }
         self.rate.observe(capture_ns, seq);
         let time = self.cadence.track(capture_ns, seq);
         let camera_period = self.rate.hz().map(|hz| 1e9 / hz);
@@ -761,6 +769,22 @@ pub struct SyncCounters {
     pub seq_gaps: u64,
     /// Times a live camera fell silent (see [`SyncConfig::silent_after_ns`]).
     pub silences: u64,
+    /// Times a camera's capture clock went back (see [`Synchronizer::push`]).
+    pub clock_steps: u64,
+}
+
+/// How far back a camera's stamp must go, its sequence running on, to be taken for its clock
+/// set back rather than a frame out of order: one sender's frames do not come a second out of
+/// order.
+pub const CLOCK_STEP_NS: u64 = 1_000_000_000;
+
+/// A camera's capture clock gone back (by index), by how many ns, and the frames of its
+/// queue dropped with the old timeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ClockStep {
+    pub camera: usize,
+    pub back_ns: u64,
+    pub dropped: usize,
 }
 
 #[derive(Debug)]
@@ -783,6 +807,8 @@ struct Stream<T> {
     heard_ns: Option<u64>,
     /// Live, but heard nothing from for `silent_after`: not waited for.
     silent: bool,
+    /// Its clock went back to before the last set, which no other camera's had (yet).
+    stepped_back: bool,
 }
 
 /// A camera falling silent (`true`) or heard again (`false`), by index.
@@ -798,6 +824,8 @@ pub struct Synchronizer<T> {
     first_heard_ns: Option<u64>,
     /// Silence changes not yet taken (at most two per camera between two takes).
     changes: Vec<SilenceChange>,
+    /// Clock steps not yet taken.
+    steps: Vec<ClockStep>,
     counters: SyncCounters,
 }
 
@@ -814,11 +842,13 @@ impl<T> Synchronizer<T> {
                     last_seq: None,
                     heard_ns: None,
                     silent: false,
+                    stepped_back: false,
                 })
                 .collect(),
             last_set_ns: None,
             first_heard_ns: None,
             changes: Vec::new(),
+            steps: Vec::new(),
             counters: SyncCounters::default(),
         }
     }
@@ -831,6 +861,11 @@ impl<T> Synchronizer<T> {
     /// The cameras that fell silent or were heard again since the last call, in order.
     pub fn take_silence_changes(&mut self) -> Vec<SilenceChange> {
         std::mem::take(&mut self.changes)
+    }
+
+    /// The cameras whose clocks went back since the last call, in order.
+    pub fn take_clock_steps(&mut self) -> Vec<ClockStep> {
+        std::mem::take(&mut self.steps)
     }
 
     /// Notes that a frame of `camera` arrived at `now_ns`: a silent camera is waited for again.
@@ -911,6 +946,17 @@ impl<T> Synchronizer<T> {
 
     /// Queues frame `seq` (the camera's sequence number) of `camera`, captured at
     /// `capture_ns`, received at `now_ns`.
+    ///
+    /// A frame stamped [`CLOCK_STEP_NS`] or more before the camera's previous one while its
+    /// sequence runs on (the next number, or a few frames lost) is its host clock set back
+    /// (an NTP step, a clock that ran ahead corrected): the camera's stream starts over from
+    /// it, its queued frames of the old timeline dropped (counted unmatched), and the step is
+    /// reported ([`Synchronizer::take_clock_steps`]). When every live camera's clock has gone
+    /// back past the last set (hosts stepped back together, as a correction of their one time
+    /// source does), the sets start over from the new timeline; before, every frame was refused
+    /// as out of order until the new stamps passed the old ones, an outage as long as the step.
+    /// A camera set back alone to before the last set is late, as such a frame always is (its
+    /// clock is now off the others').
     pub fn push(
         &mut self,
         camera: usize,
@@ -931,11 +977,36 @@ impl<T> Synchronizer<T> {
         if let Some(previous_ns) = stream.last_pushed_ns
             && capture_ns <= previous_ns
         {
-            self.counters.out_of_order += 1;
-            return Err(PushError::OutOfOrder {
-                capture_ns,
-                previous_ns,
+            let running_on = stream
+                .last_seq
+                .is_some_and(|last| (1..=10).contains(&seq.wrapping_sub(last)));
+            if !(running_on && previous_ns - capture_ns >= CLOCK_STEP_NS) {
+                self.counters.out_of_order += 1;
+                return Err(PushError::OutOfOrder {
+                    capture_ns,
+                    previous_ns,
+                });
+            }
+            let dropped = stream.queue.len();
+            stream.queue.clear();
+            stream.last_pushed_ns = None;
+            stream.stepped_back =
+                last_set.is_some_and(|t| capture_ns.saturating_add(tolerance) < t);
+            self.counters.unmatched += dropped as u64;
+            self.counters.clock_steps += 1;
+            self.steps.push(ClockStep {
+                camera,
+                back_ns: previous_ns - capture_ns,
+                dropped,
             });
+            // Every live camera's clock gone back past the last set: the sets start over.
+            if self.streams.iter().all(|s| s.stepped_back || !s.alive) {
+                self.last_set_ns = None;
+                for s in &mut self.streams {
+                    s.stepped_back = false;
+                }
+            }
+            return self.push(camera, capture_ns, seq, now_ns, item);
         }
         // A camera marked gone whose frame is not after the last set: a straggler sent before it
         // went, whose set went out without it (made alone, it would be a second step of that
@@ -951,6 +1022,7 @@ impl<T> Synchronizer<T> {
             });
         }
         stream.last_pushed_ns = Some(capture_ns);
+        stream.stepped_back = false;
         // A sequence that restarts (a restarted agent) is a gap of unknown length: counted as
         // none, but the frame still follows a gap.
         let missing = stream
@@ -1473,6 +1545,107 @@ mod tests {
             t.push_next(7, 1, 1, "x"),
             Err(PushError::UnknownCamera(7))
         ));
+    }
+
+    /// A camera whose host clock is set back (its stamps far behind its last, its sequence
+    /// running on) starts its stream over from the new stamps; when every camera's clock has
+    /// gone back past the last set, the sets start over, where every frame used to be refused
+    /// as out of order until the stamps caught up. One camera set back alone is late, and the
+    /// other's sets go on. A frame a little out of order is still refused as before.
+    #[test]
+    fn a_camera_clock_set_back_starts_its_stream_over_and_all_set_back_start_the_sets_over() {
+        let mut s = sync(2);
+        let mut sets = Vec::new();
+        // Camera 0's clock alone set back a minute at its frame 10.
+        for k in 0..20u64 {
+            let t = 100_000 * MS + k * 100 * MS;
+            let back = if k >= 10 { 60_000 * MS } else { 0 };
+            let _ = s.push_next(0, t - back, t, "a");
+            s.push_next(1, t, t, "b").unwrap();
+            while let Some(set) = s.poll(t + 250 * MS) {
+                sets.push(set);
+            }
+        }
+        let steps = s.take_clock_steps();
+        assert_eq!(
+            steps,
+            [ClockStep {
+                camera: 0,
+                back_ns: 60_000 * MS - 100 * MS,
+                dropped: steps[0].dropped,
+            }]
+        );
+        assert_eq!(s.counters().clock_steps, 1);
+        assert_eq!(s.counters().out_of_order, 0);
+        assert_eq!(s.counters().late, 10);
+        // Camera 1's sets go on, without camera 0.
+        let later: Vec<&SyncSet<&str>> = sets
+            .iter()
+            .filter(|set| set.time_ns >= 101_000 * MS)
+            .collect();
+        assert!(later.len() >= 8, "{} sets", later.len());
+        assert!(
+            later
+                .iter()
+                .all(|set| set.frames[0].is_none() && set.frames[1].is_some())
+        );
+
+        // Both clocks set back an hour, camera 1 two frames after camera 0: once both are, the
+        // sets start over from the new timeline.
+        let mut s = sync(2);
+        let mut sets = Vec::new();
+        for k in 0..40u64 {
+            let t = 3_600_000 * MS + k * 100 * MS;
+            let back = |lag: u64| {
+                if k >= 20 + lag {
+                    3_600_000 * MS - 2_000 * MS
+                } else {
+                    0
+                }
+            };
+            let _ = s.push_next(0, t - back(0), t, "a");
+            let _ = s.push_next(1, t - back(2), t, "b");
+            while let Some(set) = s.poll(t + 250 * MS) {
+                sets.push(set);
+            }
+        }
+        assert_eq!(s.counters().clock_steps, 2);
+        assert_eq!(s.counters().out_of_order, 0);
+        let after: Vec<&SyncSet<&str>> = sets
+            .iter()
+            .filter(|set| set.time_ns < 3_600_000 * MS)
+            .collect();
+        assert!(after.len() >= 15, "{} sets after the step", after.len());
+        assert!(
+            after[2..]
+                .iter()
+                .all(|set| set.frames.iter().all(Option::is_some))
+        );
+
+        // A frame 590 ms after one at 600 ms is out of order, not a clock step.
+        let mut s = sync(1);
+        s.push_next(0, 600 * MS, 600 * MS, "a").unwrap();
+        assert!(matches!(
+            s.push_next(0, 590 * MS, 610 * MS, "a"),
+            Err(PushError::OutOfOrder { .. })
+        ));
+        assert!(s.take_clock_steps().is_empty());
+    }
+
+    /// A paced camera whose clock is set back goes on being paced from its new stamps.
+    #[test]
+    fn a_paced_camera_set_back_goes_on_being_paced() {
+        let stamps = (0..600u64).map(|k| {
+            let t = 7_200_000 * MS + k * 1_000 * MS / 30;
+            if k >= 300 { t - 3_600_000 * MS } else { t }
+        });
+        let kept = kept(stamps);
+        assert!((198..=202).contains(&kept.len()), "{}", kept.len());
+        let after: Vec<u64> = kept.into_iter().filter(|&t| t < 7_200_000).collect();
+        assert!(
+            gaps(&after[1..]).iter().all(|&g| (99..=101).contains(&g)),
+            "{after:?}"
+        );
     }
 
     /// While a live camera sends nothing, a wait longer than the queue holds is cut short by

@@ -572,6 +572,93 @@ impl SimCamera {
     }
 }
 
+/// Every camera host's clock set back together (3 s ahead, then corrected, as a correction of
+/// their one time source does): the steps go on from the new timeline at once, where every
+/// frame used to be refused as out of order until the new stamps passed the old ones (3 s of no
+/// step at all). The steps after it are earlier than those before, and paging by seq gets
+/// every one of them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn cameras_whose_clocks_are_set_back_together_go_on_making_steps() -> anyhow::Result<()> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    let now = mvsa_fusion_server::server::unix_now_ns;
+    let ahead = Arc::new(AtomicU64::new(3_000_000_000));
+    let publisher = {
+        let (client, ahead) = (client.clone(), ahead.clone());
+        tokio::spawn(async move {
+            let mut cameras: Vec<SimCamera> = ["front", "side", "top"]
+                .into_iter()
+                .map(SimCamera::new)
+                .collect();
+            for seq in 0u64.. {
+                let stamp = now() + ahead.load(Ordering::SeqCst);
+                for camera in &mut cameras {
+                    let key = format!("cams/{}/rgbd", camera.camera.as_str());
+                    if client.put(key, camera.frame(seq, stamp)).await.is_err() {
+                        return;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+    };
+    let before = eventually_async(Duration::from_secs(20), "20 steps, 3 s ahead", || async {
+        let steps = all_steps(&client).await.ok()?;
+        (steps.len() >= 20).then_some(steps)
+    })
+    .await?;
+    let last_before = before.last().unwrap().seq;
+    ahead.store(0, Ordering::SeqCst);
+    let set_back_ns = now();
+    // Steps of the new timeline: stamped within 2 s of the set back, which frames refused
+    // until the new stamps passed the old ones (3 s on) could never make.
+    let after = eventually_async(
+        Duration::from_secs(10),
+        "a step after the set back",
+        || async {
+            let steps = all_steps(&client).await.ok()?;
+            let new: Vec<Step> = steps
+                .into_iter()
+                .filter(|s| s.seq > last_before && s.time_ns < set_back_ns + 2_000_000_000)
+                .collect();
+            (new.len() >= 5).then_some(new)
+        },
+    )
+    .await?;
+    // The first holds only the last camera to step back (the others' frames of that instant
+    // were late, the sets not yet started over); the rest hold every view.
+    assert!(
+        after[1..].iter().all(|s| s.views.iter().all(|v| v.present)),
+        "{after:?}"
+    );
+    let status = get_json(&client, "mvsa/status").await?;
+    assert_eq!(status["sync"]["clock_steps"], 3, "{status}");
+    assert_eq!(status["sync"]["out_of_order"], 0, "{status}");
+    let metrics = get_metrics(&client).await?;
+    assert!(
+        metrics.contains("\nmvsa_sync_clock_steps_total 3\n"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("\nmvsa_store_time_regressions_total 1\n"),
+        "{metrics}"
+    );
+    // Paged by seq, every step once, in seq order.
+    let all = mvsa_fusion_server::client::fetch_trajectory(&client, "mvsa/trajectory").await?;
+    let seqs: Vec<u64> = all.iter().map(|s| s.seq).collect();
+    assert_eq!(seqs, (0..seqs.len() as u64).collect::<Vec<_>>());
+    assert!(all.windows(2).any(|w| w[1].time_ns < w[0].time_ns));
+    publisher.abort();
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await
+}
+
 /// A camera whose liveliness token stays up while it sends nothing (unplugged, its source
 /// stalled, or every frame refused before the synchronizer): the steps used to wait out the
 /// max wait (200 ms at 10 Hz) for it, every one of them, for as long as it stayed so. Once it
