@@ -357,6 +357,16 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                 tracing::info!(suppressed, camera, "camera {camera} sends again");
             }
         }
+        for clock_step in sync.take_clock_steps() {
+            let camera = cameras[clock_step.camera].as_str();
+            tracing::warn!(
+                camera,
+                "camera {camera}'s capture clock went back {:.3} s (its sequence runs on): \
+                 recorded on from its new stamps; the steps after it are earlier than those \
+                 before",
+                clock_step.back_ns as f64 * 1e-9
+            );
+        }
     }
     summary.steps = step;
     probe.abort();
