@@ -272,10 +272,16 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     Ok((view, frame)) => {
                         let (t, seq) = (frame.capture_ns, frame.seq);
                         for change in clocks.observe(view, now_ns(), t) {
-                            if let ClockChange::Off { camera, off_ms } = change {
-                                let name = cameras[camera].as_str();
-                                tracing::warn!(camera = name, "{}", clocks.warning(camera, off_ms));
-                                summary.clock_suspects.entry(name.to_owned()).or_insert(off_ms);
+                            // As the fusion server does: a camera whose clock is off does not
+                            // set the sets' time.
+                            match change {
+                                ClockChange::Off { camera, off_ms } => {
+                                    let name = cameras[camera].as_str();
+                                    tracing::warn!(camera = name, "{}", clocks.warning(camera, off_ms));
+                                    summary.clock_suspects.entry(name.to_owned()).or_insert(off_ms);
+                                    sync.set_clock_suspect(camera, true);
+                                }
+                                ClockChange::Back { camera } => sync.set_clock_suspect(camera, false),
                             }
                         }
                         if !pacers[view].admit(t, seq, spec.frame_rate_hz) {
@@ -358,6 +364,9 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
             }
         }
         for clock_step in sync.take_clock_steps() {
+            if clocks.restart(clock_step.camera) {
+                sync.set_clock_suspect(clock_step.camera, false);
+            }
             let camera = cameras[clock_step.camera].as_str();
             tracing::warn!(
                 camera,

@@ -937,19 +937,35 @@ fn check_rate(s: &Shared, camera: &str, st: &mut CameraState) {
 /// Warns once about each camera the valid frame just taken (camera `index`) makes the clock
 /// watch judge off the other cameras' (see [`ClockWatch`]), and notes those back in agreement.
 fn check_clocks(s: &Shared, index: usize, capture_ns: u64, received_ns: u64) {
-    let mut clocks = lock(&s.clocks);
-    for change in clocks.observe(index, received_ns, capture_ns) {
-        match change {
-            ClockChange::Off { camera, off_ms } => tracing::warn!(
-                camera = s.cameras[camera].as_str(),
-                capture_delay_ms = format!("{:.0}", clocks.delay_ms(camera).unwrap_or(0.0)),
-                "{}",
-                clocks.warning(camera, off_ms)
-            ),
-            ClockChange::Back { camera } => tracing::info!(
-                camera = s.cameras[camera].as_str(),
-                "camera's clock agrees with the others' again"
-            ),
+    let mut judged = Vec::new();
+    {
+        let mut clocks = lock(&s.clocks);
+        for change in clocks.observe(index, received_ns, capture_ns) {
+            match change {
+                ClockChange::Off { camera, off_ms } => {
+                    tracing::warn!(
+                        camera = s.cameras[camera].as_str(),
+                        capture_delay_ms = format!("{:.0}", clocks.delay_ms(camera).unwrap_or(0.0)),
+                        "{}",
+                        clocks.warning(camera, off_ms)
+                    );
+                    judged.push((camera, true));
+                }
+                ClockChange::Back { camera } => {
+                    tracing::info!(
+                        camera = s.cameras[camera].as_str(),
+                        "camera's clock agrees with the others' again"
+                    );
+                    judged.push((camera, false));
+                }
+            }
+        }
+    }
+    // Its stamps do not tell the instant its frames show: it must not set the sets' time.
+    if !judged.is_empty() {
+        let mut sync = lock(&s.sync);
+        for (camera, suspect) in judged {
+            sync.set_clock_suspect(camera, suspect);
         }
     }
 }
@@ -1087,7 +1103,10 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
             let pushed = sync.push(index, capture_ns, seq, unix_now_ns(), Prepared { inputs });
             (pushed, sync.take_clock_steps())
         };
-        for step in steps {
+        for step in &steps {
+            if lock(&s.clocks).restart(step.camera) {
+                lock(&s.sync).set_clock_suspect(step.camera, false);
+            }
             tracing::warn!(
                 camera,
                 back_s = format!("{:.3}", step.back_ns as f64 * 1e-9),

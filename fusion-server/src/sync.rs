@@ -362,6 +362,21 @@ impl ClockWatch {
         changes
     }
 
+    /// Starts over what is known of `camera`'s clock, which went back (see
+    /// [`Synchronizer::push`]): its capture delay, smoothed over the old stamps, and its host
+    /// clock's readings are of a clock that is gone, and its new delay is judged once measured
+    /// afresh (judged on the half-moved average, it and the cameras beside it were flagged and
+    /// cleared frame after frame). True when it was judged off: it is not any more.
+    pub fn restart(&mut self, camera: usize) -> bool {
+        if let Some(delay) = self.delays.get_mut(camera) {
+            *delay = CaptureDelay::default();
+        }
+        if let Some(probe) = self.probes.get_mut(camera) {
+            *probe = ClockProbe::default();
+        }
+        self.suspect.get_mut(camera).is_some_and(std::mem::take)
+    }
+
     /// Clock queries in a row the camera's host has left unanswered while the camera was up.
     pub fn unanswered(&self, camera: usize) -> u32 {
         self.unanswered.get(camera).copied().unwrap_or(0)
@@ -809,6 +824,8 @@ struct Stream<T> {
     silent: bool,
     /// Its clock went back to before the last set, which no other camera's had (yet).
     stepped_back: bool,
+    /// Its host clock is judged off the others' ([`Synchronizer::set_clock_suspect`]).
+    clock_suspect: bool,
 }
 
 /// A camera falling silent (`true`) or heard again (`false`), by index.
@@ -843,6 +860,7 @@ impl<T> Synchronizer<T> {
                     heard_ns: None,
                     silent: false,
                     stepped_back: false,
+                    clock_suspect: false,
                 })
                 .collect(),
             last_set_ns: None,
@@ -866,6 +884,30 @@ impl<T> Synchronizer<T> {
     /// The cameras whose clocks went back since the last call, in order.
     pub fn take_clock_steps(&mut self) -> Vec<ClockStep> {
         std::mem::take(&mut self.steps)
+    }
+
+    /// Marks a camera's host clock as judged off the others' ([`ClockWatch`]) or agreeing again.
+    /// While any camera not so marked is live, a marked one neither sets a set's time nor is
+    /// waited for or matched: its stamps do not tell the instant its frames show, so its view
+    /// is absent. Before, a camera stamping ahead of the others (by more than the tolerance, up
+    /// to the server's clock-skew limit) set every set's time, and every other camera's frames
+    /// were refused as late or passed over: one host's clock took out every other view. With
+    /// every camera marked (two cameras, neither near this server's clock), the marks are not
+    /// heeded.
+    pub fn set_clock_suspect(&mut self, camera: usize, suspect: bool) {
+        if let Some(s) = self.streams.get_mut(camera) {
+            s.clock_suspect = suspect;
+        }
+    }
+
+    /// Whether camera `c`'s frames are passed over: its clock is judged off while a camera
+    /// whose clock is not is live and sending.
+    fn distrusted(&self, c: usize) -> bool {
+        self.streams[c].clock_suspect
+            && self
+                .streams
+                .iter()
+                .any(|s| s.alive && !s.silent && !s.clock_suspect)
     }
 
     /// Notes that a frame of `camera` arrived at `now_ns`: a silent camera is waited for again.
@@ -1064,23 +1106,32 @@ impl<T> Synchronizer<T> {
                 || now_ns.saturating_sub(stream.queue[0].arrived_ns) >= self.config.max_wait_ns
         });
         self.mark_silent(now_ns);
-        let live_missing = self
-            .streams
-            .iter()
-            .any(|s| s.alive && !s.silent && s.queue.is_empty());
+        let live_missing = (0..self.streams.len()).any(|c| {
+            let s = &self.streams[c];
+            s.alive && !s.silent && s.queue.is_empty() && !self.distrusted(c)
+        });
         if live_missing && !waited_out {
             return None;
         }
         let head = |c: usize| &self.streams[c].queue[0];
-        let pivot_ns = nonempty
+        let trusted: Vec<usize> = nonempty
+            .iter()
+            .copied()
+            .filter(|&c| !self.distrusted(c))
+            .collect();
+        // Only cameras whose clocks are off have frames: the others' are to come.
+        if trusted.is_empty() {
+            return None;
+        }
+        let pivot_ns = trusted
             .iter()
             .filter(|&&c| !head(c).after_gap)
             .map(|&c| head(c).capture_ns)
             .max()
-            .or_else(|| nonempty.iter().map(|&c| head(c).capture_ns).max())?;
+            .or_else(|| trusted.iter().map(|&c| head(c).capture_ns).max())?;
         // Each camera's frame nearest the pivot; wait while a later arrival could be nearer.
         let mut chosen: Vec<Option<usize>> = vec![None; self.streams.len()];
-        for &c in &nonempty {
+        for &c in &trusted {
             let queue = &self.streams[c].queue;
             let (best, dist) = queue
                 .iter()
@@ -1100,6 +1151,9 @@ impl<T> Synchronizer<T> {
             }
         }
         let partial = chosen.iter().any(Option::is_none);
+        let passed_over: Vec<bool> = (0..self.streams.len())
+            .map(|c| self.distrusted(c))
+            .collect();
         let mut frames = Vec::with_capacity(self.streams.len());
         let (mut lo, mut hi) = (u64::MAX, 0u64);
         for (c, stream) in self.streams.iter_mut().enumerate() {
@@ -1112,6 +1166,12 @@ impl<T> Synchronizer<T> {
                     lo = lo.min(p.capture_ns);
                     hi = hi.max(p.capture_ns);
                     frames.push(Some((p.capture_ns, p.item)));
+                }
+                None if passed_over[c] => {
+                    // A camera whose clock is off: its frames are passed over.
+                    self.counters.unmatched += stream.queue.len() as u64;
+                    stream.queue.clear();
+                    frames.push(None);
                 }
                 None => {
                     // Frames too old for any later pivot go; newer ones wait for the next set.
@@ -1630,6 +1690,49 @@ mod tests {
             Err(PushError::OutOfOrder { .. })
         ));
         assert!(s.take_clock_steps().is_empty());
+    }
+
+    /// One camera of three stamping ahead of the others (300 ms or 2 s: within the server's
+    /// clock-skew limit) set every set's time, and the other two cameras' frames were passed
+    /// over or refused as late: every set held that camera alone. Once the clock watch judges
+    /// it off, it is passed over instead and the other two make the sets; with every camera
+    /// judged off, the marks are not heeded.
+    #[test]
+    fn a_camera_whose_clock_is_judged_off_does_not_set_the_sets_time() {
+        for ahead_ms in [300, 2_000] {
+            let run = |suspect: &[usize]| {
+                let mut s: Synchronizer<u8> = Synchronizer::new(3, SyncConfig::for_rate(10.0));
+                for &c in suspect {
+                    s.set_clock_suspect(c, true);
+                }
+                let mut sets = Vec::new();
+                for k in 0..100u64 {
+                    let t = 100_000 * MS + k * 100 * MS;
+                    for c in 0..3 {
+                        let stamp = if c == 0 { t + ahead_ms * MS } else { t };
+                        let _ = s.push(c, stamp, k, t + 5 * MS, 0);
+                    }
+                    while let Some(set) = s.poll(t + 10 * MS) {
+                        sets.push(set.present());
+                    }
+                }
+                (sets, s.counters())
+            };
+            let (before, _) = run(&[]);
+            assert!(
+                before.iter().all(|p| p == &[true, false, false]),
+                "{before:?}"
+            );
+            let (judged, counters) = run(&[0]);
+            assert!(judged.len() >= 98, "{}", judged.len());
+            assert!(
+                judged.iter().all(|p| p == &[false, true, true]),
+                "{judged:?}"
+            );
+            assert_eq!(counters.late, 0);
+            let (all_judged, _) = run(&[0, 1, 2]);
+            assert_eq!(all_judged, before);
+        }
     }
 
     /// A paced camera whose clock is set back goes on being paced from its new stamps.

@@ -572,6 +572,69 @@ impl SimCamera {
     }
 }
 
+/// One camera stamping 300 ms ahead of the other two: it used to set every set's time, and the
+/// other two cameras' frames were all passed over, so every step held that camera alone. Once
+/// the clock watch judges it off, the steps hold the other two and leave it out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_whose_clock_is_ahead_does_not_take_the_others_out_of_the_steps()
+-> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    let now = mvsa_fusion_server::server::unix_now_ns;
+    let publisher = {
+        let client = client.clone();
+        tokio::spawn(async move {
+            let mut cameras: Vec<SimCamera> = ["front", "side", "top"]
+                .into_iter()
+                .map(SimCamera::new)
+                .collect();
+            for seq in 0u64.. {
+                let stamp = now();
+                for camera in &mut cameras {
+                    let ahead = if camera.camera.as_str() == "top" {
+                        300_000_000
+                    } else {
+                        0
+                    };
+                    let key = format!("cams/{}/rgbd", camera.camera.as_str());
+                    if client
+                        .put(key, camera.frame(seq, stamp + ahead))
+                        .await
+                        .is_err()
+                    {
+                        return;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+    };
+    eventually_async(Duration::from_secs(20), "top judged off", || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        (camera_status(&status, "top")?["clock_suspect"] == true).then_some(())
+    })
+    .await?;
+    let judged = all_steps(&client).await?.len();
+    let steps = eventually_async(Duration::from_secs(20), "10 steps after", || async {
+        let steps = all_steps(&client).await.ok()?;
+        (steps.len() >= judged + 10).then_some(steps)
+    })
+    .await?;
+    let present = |s: &Step| -> Vec<bool> { s.views.iter().map(|v| v.present).collect() };
+    let after: Vec<Vec<bool>> = steps[judged + 1..].iter().map(present).collect();
+    assert!(
+        after.iter().all(|p| p == &[true, true, false]),
+        "front, side, top: {after:?}"
+    );
+    publisher.abort();
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await
+}
+
 /// Every camera host's clock set back together (3 s ahead, then corrected, as a correction of
 /// their one time source does): the steps go on from the new timeline at once, where every
 /// frame used to be refused as out of order until the new stamps passed the old ones (3 s of no
@@ -632,11 +695,11 @@ async fn cameras_whose_clocks_are_set_back_together_go_on_making_steps() -> anyh
     .await?;
     // The first holds only the last camera to step back (the others' frames of that instant
     // were late, the sets not yet started over); the rest hold every view.
+    let status = get_json(&client, "mvsa/status").await?;
     assert!(
         after[1..].iter().all(|s| s.views.iter().all(|v| v.present)),
-        "{after:?}"
+        "{status}"
     );
-    let status = get_json(&client, "mvsa/status").await?;
     assert_eq!(status["sync"]["clock_steps"], 3, "{status}");
     assert_eq!(status["sync"]["out_of_order"], 0, "{status}");
     let metrics = get_metrics(&client).await?;
