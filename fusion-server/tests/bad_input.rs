@@ -572,6 +572,36 @@ impl SimCamera {
     }
 }
 
+/// Publishes every camera of the test world from the test itself at 10 Hz, each frame stamped
+/// with this host's clock plus `ahead(camera)` ns (a camera host whose clock is ahead).
+fn publish_cameras(
+    client: &zenoh::Session,
+    ahead: impl Fn(&str) -> u64 + Send + 'static,
+) -> tokio::task::JoinHandle<()> {
+    let client = client.clone();
+    tokio::spawn(async move {
+        let mut cameras: Vec<SimCamera> = ["front", "side", "top"]
+            .into_iter()
+            .map(SimCamera::new)
+            .collect();
+        for seq in 0u64.. {
+            let now = mvsa_fusion_server::server::unix_now_ns();
+            for camera in &mut cameras {
+                let name = camera.camera.as_str().to_owned();
+                let bytes = camera.frame(seq, now + ahead(&name));
+                if client
+                    .put(format!("cams/{name}/rgbd"), bytes)
+                    .await
+                    .is_err()
+                {
+                    return;
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    })
+}
+
 /// One camera stamping 300 ms ahead of the other two: it used to set every set's time, and the
 /// other two cameras' frames were all passed over, so every step held that camera alone. Once
 /// the clock watch judges it off, the steps hold the other two and leave it out.
@@ -583,35 +613,12 @@ async fn a_camera_whose_clock_is_ahead_does_not_take_the_others_out_of_the_steps
     let data = tempfile::tempdir()?;
     let server = start_server(&router, data.path()).await?;
     let client = router.client().await?;
-    let now = mvsa_fusion_server::server::unix_now_ns;
-    let publisher = {
-        let client = client.clone();
-        tokio::spawn(async move {
-            let mut cameras: Vec<SimCamera> = ["front", "side", "top"]
-                .into_iter()
-                .map(SimCamera::new)
-                .collect();
-            for seq in 0u64.. {
-                let stamp = now();
-                for camera in &mut cameras {
-                    let ahead = if camera.camera.as_str() == "top" {
-                        300_000_000
-                    } else {
-                        0
-                    };
-                    let key = format!("cams/{}/rgbd", camera.camera.as_str());
-                    if client
-                        .put(key, camera.frame(seq, stamp + ahead))
-                        .await
-                        .is_err()
-                    {
-                        return;
-                    }
-                }
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        })
-    };
+    let publisher = publish_cameras(
+        &client,
+        |camera| {
+            if camera == "top" { 300_000_000 } else { 0 }
+        },
+    );
     eventually_async(Duration::from_secs(20), "top judged off", || async {
         let status = get_json(&client, "mvsa/status").await.ok()?;
         (camera_status(&status, "top")?["clock_suspect"] == true).then_some(())
@@ -652,23 +659,8 @@ async fn cameras_whose_clocks_are_set_back_together_go_on_making_steps() -> anyh
     let now = mvsa_fusion_server::server::unix_now_ns;
     let ahead = Arc::new(AtomicU64::new(3_000_000_000));
     let publisher = {
-        let (client, ahead) = (client.clone(), ahead.clone());
-        tokio::spawn(async move {
-            let mut cameras: Vec<SimCamera> = ["front", "side", "top"]
-                .into_iter()
-                .map(SimCamera::new)
-                .collect();
-            for seq in 0u64.. {
-                let stamp = now() + ahead.load(Ordering::SeqCst);
-                for camera in &mut cameras {
-                    let key = format!("cams/{}/rgbd", camera.camera.as_str());
-                    if client.put(key, camera.frame(seq, stamp)).await.is_err() {
-                        return;
-                    }
-                }
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        })
+        let ahead = ahead.clone();
+        publish_cameras(&client, move |_| ahead.load(Ordering::SeqCst))
     };
     let before = eventually_async(Duration::from_secs(20), "20 steps, 3 s ahead", || async {
         let steps = all_steps(&client).await.ok()?;
