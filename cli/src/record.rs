@@ -272,14 +272,14 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     Ok((view, frame)) => {
                         let (t, seq) = (frame.capture_ns, frame.seq);
                         for change in clocks.observe(view, now_ns(), t) {
-                            // As the fusion server does: a camera whose clock is off does not
-                            // set the sets' time.
+                            // As the fusion server does: a camera whose clock is ahead does
+                            // not set the sets' time.
                             match change {
                                 ClockChange::Off { camera, off_ms } => {
                                     let name = cameras[camera].as_str();
                                     tracing::warn!(camera = name, "{}", clocks.warning(camera, off_ms));
                                     summary.clock_suspects.entry(name.to_owned()).or_insert(off_ms);
-                                    sync.set_clock_suspect(camera, true);
+                                    sync.set_clock_suspect(camera, off_ms < 0.0);
                                 }
                                 ClockChange::Back { camera } => sync.set_clock_suspect(camera, false),
                             }

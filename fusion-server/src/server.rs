@@ -949,7 +949,9 @@ fn check_clocks(s: &Shared, index: usize, capture_ns: u64, received_ns: u64) {
                         "{}",
                         clocks.warning(camera, off_ms)
                     );
-                    judged.push((camera, true));
+                    // Only a clock ahead sets the sets' time (a camera behind, or whose
+                    // frames are slow to arrive, misses sets on its own, as before).
+                    judged.push((camera, off_ms < 0.0));
                 }
                 ClockChange::Back { camera } => {
                     tracing::info!(
@@ -961,7 +963,8 @@ fn check_clocks(s: &Shared, index: usize, capture_ns: u64, received_ns: u64) {
             }
         }
     }
-    // Its stamps do not tell the instant its frames show: it must not set the sets' time.
+    // Stamps ahead of the others' do not tell the instant its frames show: such a camera must
+    // not set the sets' time.
     if !judged.is_empty() {
         let mut sync = lock(&s.sync);
         for (camera, suspect) in judged {

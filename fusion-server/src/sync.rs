@@ -886,14 +886,15 @@ impl<T> Synchronizer<T> {
         std::mem::take(&mut self.steps)
     }
 
-    /// Marks a camera's host clock as judged off the others' ([`ClockWatch`]) or agreeing again.
-    /// While any camera not so marked is live, a marked one neither sets a set's time nor is
-    /// waited for or matched: its stamps do not tell the instant its frames show, so its view
+    /// Marks a camera's host clock as judged ahead of the others' ([`ClockWatch`]) or agreeing
+    /// again. While any camera not so marked is live, a marked one neither sets a set's time nor
+    /// is waited for or matched: its stamps do not tell the instant its frames show, so its view
     /// is absent. Before, a camera stamping ahead of the others (by more than the tolerance, up
     /// to the server's clock-skew limit) set every set's time, and every other camera's frames
-    /// were refused as late or passed over: one host's clock took out every other view. With
-    /// every camera marked (two cameras, neither near this server's clock), the marks are not
-    /// heeded.
+    /// were refused as late or passed over: one host's clock took out every other view. (A
+    /// camera behind, or whose frames are slow to arrive, is not marked: it misses the sets
+    /// its frames are too late for, on its own, and is in those they reach in time.) With
+    /// every camera marked, the marks are not heeded.
     pub fn set_clock_suspect(&mut self, camera: usize, suspect: bool) {
         if let Some(s) = self.streams.get_mut(camera) {
             s.clock_suspect = suspect;

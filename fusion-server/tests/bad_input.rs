@@ -573,10 +573,11 @@ impl SimCamera {
 }
 
 /// Publishes every camera of the test world from the test itself at 10 Hz, each frame stamped
-/// with this host's clock plus `ahead(camera)` ns (a camera host whose clock is ahead).
+/// with this host's clock plus `ahead(camera)` ns (a camera host whose clock is ahead, or
+/// behind where negative).
 fn publish_cameras(
     client: &zenoh::Session,
-    ahead: impl Fn(&str) -> u64 + Send + 'static,
+    ahead: impl Fn(&str) -> i64 + Send + 'static,
 ) -> tokio::task::JoinHandle<()> {
     let client = client.clone();
     tokio::spawn(async move {
@@ -588,7 +589,7 @@ fn publish_cameras(
             let now = mvsa_fusion_server::server::unix_now_ns();
             for camera in &mut cameras {
                 let name = camera.camera.as_str().to_owned();
-                let bytes = camera.frame(seq, now + ahead(&name));
+                let bytes = camera.frame(seq, now.saturating_add_signed(ahead(&name)));
                 if client
                     .put(format!("cams/{name}/rgbd"), bytes)
                     .await
@@ -602,12 +603,9 @@ fn publish_cameras(
     })
 }
 
-/// One camera stamping 300 ms ahead of the other two: it used to set every set's time, and the
-/// other two cameras' frames were all passed over, so every step held that camera alone. Once
-/// the clock watch judges it off, the steps hold the other two and leave it out.
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn a_camera_whose_clock_is_ahead_does_not_take_the_others_out_of_the_steps()
--> anyhow::Result<()> {
+/// Which views are present (front, side, top) in the steps once top, stamping `top_ahead_ns`
+/// off this host's clock, is judged off by the clock watch.
+async fn views_once_top_is_judged_off(top_ahead_ns: i64) -> anyhow::Result<Vec<Vec<bool>>> {
     init_tracing();
     let router = TestRouter::start().await?;
     let data = tempfile::tempdir()?;
@@ -615,8 +613,8 @@ async fn a_camera_whose_clock_is_ahead_does_not_take_the_others_out_of_the_steps
     let client = router.client().await?;
     let publisher = publish_cameras(
         &client,
-        |camera| {
-            if camera == "top" { 300_000_000 } else { 0 }
+        move |camera| {
+            if camera == "top" { top_ahead_ns } else { 0 }
         },
     );
     eventually_async(Duration::from_secs(20), "top judged off", || async {
@@ -630,16 +628,39 @@ async fn a_camera_whose_clock_is_ahead_does_not_take_the_others_out_of_the_steps
         (steps.len() >= judged + 10).then_some(steps)
     })
     .await?;
+    publisher.abort();
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await?;
     let present = |s: &Step| -> Vec<bool> { s.views.iter().map(|v| v.present).collect() };
-    let after: Vec<Vec<bool>> = steps[judged + 1..].iter().map(present).collect();
+    Ok(steps[judged + 1..].iter().map(present).collect())
+}
+
+/// One camera stamping 300 ms ahead of the other two: it used to set every set's time, and the
+/// other two cameras' frames were all passed over, so every step held that camera alone. Once
+/// the clock watch judges it off, the steps hold the other two and leave it out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_whose_clock_is_ahead_does_not_take_the_others_out_of_the_steps()
+-> anyhow::Result<()> {
+    let after = views_once_top_is_judged_off(300_000_000).await?;
     assert!(
         after.iter().all(|p| p == &[true, true, false]),
         "front, side, top: {after:?}"
     );
-    publisher.abort();
-    server.stop().await?;
-    close_session(client).await?;
-    router.close().await
+    Ok(())
+}
+
+/// A camera 100 ms behind is judged off too, but is not left out: a camera behind (or whose
+/// frames are slow to arrive) misses only the sets its frames are too late for, and its
+/// frames still make the others'.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_whose_clock_is_behind_is_judged_off_but_not_left_out() -> anyhow::Result<()> {
+    let after = views_once_top_is_judged_off(-100_000_000).await?;
+    assert!(
+        after.iter().all(|p| p == &[true, true, true]),
+        "front, side, top: {after:?}"
+    );
+    Ok(())
 }
 
 /// Every camera host's clock set back together (3 s ahead, then corrected, as a correction of
@@ -660,7 +681,7 @@ async fn cameras_whose_clocks_are_set_back_together_go_on_making_steps() -> anyh
     let ahead = Arc::new(AtomicU64::new(3_000_000_000));
     let publisher = {
         let ahead = ahead.clone();
-        publish_cameras(&client, move |_| ahead.load(Ordering::SeqCst))
+        publish_cameras(&client, move |_| ahead.load(Ordering::SeqCst) as i64)
     };
     let before = eventually_async(Duration::from_secs(20), "20 steps, 3 s ahead", || async {
         let steps = all_steps(&client).await.ok()?;
