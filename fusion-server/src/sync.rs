@@ -1107,10 +1107,15 @@ impl<T> Synchronizer<T> {
                 || now_ns.saturating_sub(stream.queue[0].arrived_ns) >= self.config.max_wait_ns
         });
         self.mark_silent(now_ns);
-        let live_missing = (0..self.streams.len()).any(|c| {
-            let s = &self.streams[c];
-            s.alive && !s.silent && s.queue.is_empty() && !self.distrusted(c)
-        });
+        // Judged once per poll: nothing below changes who is live, silent or marked.
+        let passed_over: Vec<bool> = (0..self.streams.len())
+            .map(|c| self.distrusted(c))
+            .collect();
+        let live_missing = self
+            .streams
+            .iter()
+            .zip(&passed_over)
+            .any(|(s, &passed)| s.alive && !s.silent && s.queue.is_empty() && !passed);
         if live_missing && !waited_out {
             return None;
         }
@@ -1118,7 +1123,7 @@ impl<T> Synchronizer<T> {
         let trusted: Vec<usize> = nonempty
             .iter()
             .copied()
-            .filter(|&c| !self.distrusted(c))
+            .filter(|&c| !passed_over[c])
             .collect();
         // Only cameras whose clocks are off have frames: the others' are to come.
         if trusted.is_empty() {
@@ -1152,9 +1157,6 @@ impl<T> Synchronizer<T> {
             }
         }
         let partial = chosen.iter().any(Option::is_none);
-        let passed_over: Vec<bool> = (0..self.streams.len())
-            .map(|c| self.distrusted(c))
-            .collect();
         let mut frames = Vec::with_capacity(self.streams.len());
         let (mut lo, mut hi) = (u64::MAX, 0u64);
         for (c, stream) in self.streams.iter_mut().enumerate() {
