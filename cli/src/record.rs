@@ -239,6 +239,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     if let Some(offset_ms) = clocks.probed(view, reading) {
                         tracing::warn!("{}", clocks.own_clock_warning(offset_ms));
                     }
+                    leave_out(&mut sync, &cameras, clocks.left_out_changes());
                 }
                 ClockEvent::Reading(Err(cause)) => reject(&mut summary, cause),
                 // Every camera is taken as up: the recording waited for each at the start.
@@ -272,18 +273,13 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     Ok((view, frame)) => {
                         let (t, seq) = (frame.capture_ns, frame.seq);
                         for change in clocks.observe(view, now_ns(), t) {
-                            // As the fusion server does: a camera whose clock is ahead does
-                            // not set the sets' time.
-                            match change {
-                                ClockChange::Off { camera, off_ms } => {
-                                    let name = cameras[camera].as_str();
-                                    tracing::warn!(camera = name, "{}", clocks.warning(camera, off_ms));
-                                    summary.clock_suspects.entry(name.to_owned()).or_insert(off_ms);
-                                    sync.set_clock_suspect(camera, off_ms < 0.0);
-                                }
-                                ClockChange::Back { camera } => sync.set_clock_suspect(camera, false),
+                            if let ClockChange::Off { camera, off_ms } = change {
+                                let name = cameras[camera].as_str();
+                                tracing::warn!(camera = name, "{}", clocks.warning(camera, off_ms));
+                                summary.clock_suspects.entry(name.to_owned()).or_insert(off_ms);
                             }
                         }
+                        leave_out(&mut sync, &cameras, clocks.left_out_changes());
                         if !pacers[view].admit(t, seq, spec.frame_rate_hz) {
                             sync.skip(view, seq, now_ns());
                             *summary.thinned.entry(cameras[view].clone()).or_default() += 1;
@@ -364,9 +360,8 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
             }
         }
         for clock_step in sync.take_clock_steps() {
-            if clocks.restart(clock_step.camera) {
-                sync.set_clock_suspect(clock_step.camera, false);
-            }
+            clocks.restart(clock_step.camera);
+            leave_out(&mut sync, &cameras, clocks.left_out_changes());
             let camera = cameras[clock_step.camera].as_str();
             tracing::warn!(
                 camera,
@@ -408,6 +403,24 @@ enum ClockEvent {
     Reading(Result<(usize, ClockReading), &'static str>),
     /// A query (sent at this time) is done: every host answered or it timed out.
     Done(u64),
+}
+
+/// As the fusion server does: a camera whose stamps are ahead of the others' does not set the
+/// sets' time (see `ClockWatch::left_out`).
+fn leave_out<T>(sync: &mut Synchronizer<T>, cameras: &[String], changes: Vec<(usize, bool)>) {
+    for (camera, out) in changes {
+        sync.set_clock_suspect(camera, out);
+        let name = cameras[camera].as_str();
+        if out {
+            tracing::warn!(
+                camera = name,
+                "camera {name} left out of the recording: its stamps are ahead of the other \
+                 cameras'; its frames are not recorded until its clock agrees with theirs"
+            );
+        } else {
+            tracing::info!(camera = name, "camera {name} is recorded again");
+        }
+    }
 }
 
 fn reject(summary: &mut RecordSummary, cause: &str) {

@@ -204,6 +204,8 @@ pub struct Snapshot {
     pub capture_delay_s: Vec<Option<f64>>,
     /// Per camera: its capture delay is further from the others' than the sync tolerance.
     pub clock_suspect: Vec<bool>,
+    /// Per camera: its stamps are ahead of the others' and it is left out of the sets.
+    pub clock_left_out: Vec<bool>,
     /// Per camera: its host clock minus this server's, as queried.
     pub clock_offset_s: Vec<Option<f64>>,
     /// Per camera: clock queries in a row its host left unanswered while it was up.
@@ -485,6 +487,13 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
         "1 while the camera's capture delay is further from the other cameras' than the sync \
          tolerance: its host clock is off.",
         flag(&s.clock_suspect),
+    );
+    camera_gauge(
+        "mvsa_camera_clock_left_out",
+        "1 while the camera is left out of the steps: its stamps are ahead of the other \
+         cameras' (its frames reach us sooner after them, and its host clock is not shown to \
+         agree with theirs), and they would set every step's time.",
+        flag(&s.clock_left_out),
     );
     camera_gauge(
         "mvsa_camera_clock_offset_seconds",

@@ -230,6 +230,7 @@ impl Shared {
                 .map(|i| clocks.delay_ms(i).map(|ms| ms * 1e-3))
                 .collect(),
             clock_suspect: (0..states.len()).map(|i| clocks.suspect(i)).collect(),
+            clock_left_out: (0..states.len()).map(|i| clocks.left_out(i)).collect(),
             clock_unanswered: (0..states.len()).map(|i| clocks.unanswered(i)).collect(),
             clock_offset_s: (0..states.len())
                 .map(|i| clocks.reading(i).map(|r| r.offset_ms * 1e-3))
@@ -881,6 +882,9 @@ fn on_clock_reading(s: &Shared, key: &str, payload: &[u8], sent_ns: u64, receive
             if let Some(offset_ms) = clocks.probed(index, reading) {
                 tracing::warn!("{}", clocks.own_clock_warning(offset_ms));
             }
+            // A reading can show a camera judged ahead to agree with the others' clocks (their
+            // links are slower), or not.
+            leave_out(s, &mut clocks);
         }
         Err(e) => refuse(s.cameras[index].as_str(), "clock_reading", e.to_string()),
     }
@@ -937,38 +941,55 @@ fn check_rate(s: &Shared, camera: &str, st: &mut CameraState) {
 /// Warns once about each camera the valid frame just taken (camera `index`) makes the clock
 /// watch judge off the other cameras' (see [`ClockWatch`]), and notes those back in agreement.
 fn check_clocks(s: &Shared, index: usize, capture_ns: u64, received_ns: u64) {
-    let mut judged = Vec::new();
-    {
-        let mut clocks = lock(&s.clocks);
-        for change in clocks.observe(index, received_ns, capture_ns) {
-            match change {
-                ClockChange::Off { camera, off_ms } => {
-                    tracing::warn!(
-                        camera = s.cameras[camera].as_str(),
-                        capture_delay_ms = format!("{:.0}", clocks.delay_ms(camera).unwrap_or(0.0)),
-                        "{}",
-                        clocks.warning(camera, off_ms)
-                    );
-                    // Only a clock ahead sets the sets' time (a camera behind, or whose
-                    // frames are slow to arrive, misses sets on its own, as before).
-                    judged.push((camera, off_ms < 0.0));
-                }
-                ClockChange::Back { camera } => {
-                    tracing::info!(
-                        camera = s.cameras[camera].as_str(),
-                        "camera's clock agrees with the others' again"
-                    );
-                    judged.push((camera, false));
-                }
+    let mut clocks = lock(&s.clocks);
+    for change in clocks.observe(index, received_ns, capture_ns) {
+        match change {
+            ClockChange::Off { camera, off_ms } => {
+                tracing::warn!(
+                    camera = s.cameras[camera].as_str(),
+                    capture_delay_ms = format!("{:.0}", clocks.delay_ms(camera).unwrap_or(0.0)),
+                    "{}",
+                    clocks.warning(camera, off_ms)
+                );
+            }
+            ClockChange::Back { camera } => {
+                tracing::info!(
+                    camera = s.cameras[camera].as_str(),
+                    "camera's clock agrees with the others' again"
+                );
             }
         }
     }
-    // Stamps ahead of the others' do not tell the instant its frames show: such a camera must
-    // not set the sets' time.
-    if !judged.is_empty() {
-        let mut sync = lock(&s.sync);
-        for (camera, suspect) in judged {
-            sync.set_clock_suspect(camera, suspect);
+    leave_out(s, &mut clocks);
+}
+
+/// Tells the synchronizer which cameras' stamps are ahead of the others' (see
+/// [`ClockWatch::left_out`]): stamps ahead do not tell the instant a camera's frames show, and
+/// such a camera must not set the sets' time (it took every other view out of the steps).
+/// Called with the clock watch locked, so that two threads' changes reach the synchronizer in
+/// the order they were judged (the lock order is clock watch, then synchronizer; nothing takes
+/// the clock watch while holding the synchronizer).
+fn leave_out(s: &Shared, clocks: &mut ClockWatch) {
+    let changes = clocks.left_out_changes();
+    if changes.is_empty() {
+        return;
+    }
+    let mut sync = lock(&s.sync);
+    for (camera, out) in changes {
+        sync.set_clock_suspect(camera, out);
+        let name = s.cameras[camera].as_str();
+        if out {
+            tracing::warn!(
+                camera = name,
+                "camera left out of the steps: its stamps are ahead of the other cameras' and \
+                 would set every step's time, so theirs would miss it; its view is absent until \
+                 its clock agrees with theirs"
+            );
+        } else {
+            tracing::info!(
+                camera = name,
+                "camera's stamps are taken in the steps again"
+            );
         }
     }
 }
@@ -1107,8 +1128,10 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
             (pushed, sync.take_clock_steps())
         };
         for step in &steps {
-            if lock(&s.clocks).restart(step.camera) {
-                lock(&s.sync).set_clock_suspect(step.camera, false);
+            {
+                let mut clocks = lock(&s.clocks);
+                clocks.restart(step.camera);
+                leave_out(s, &mut clocks);
             }
             tracing::warn!(
                 camera,
@@ -1418,6 +1441,9 @@ struct CameraStatus {
     /// The capture delay is further from the other cameras' than the sync tolerance: this
     /// camera's host clock is off, or its frames are slow to arrive (`clock_offset_ms` tells).
     clock_suspect: bool,
+    /// Left out of the steps while its stamps are ahead of the other cameras' (they would set
+    /// every step's time and the others' frames would miss it; see `ClockWatch::left_out`).
+    clock_left_out: bool,
     /// The camera host's clock minus this server's, as queried (`<cams>/<camera>/clock`; the
     /// reading of the shortest round trip of the last few), and that round trip.
     clock_offset_ms: Option<f64>,
@@ -1553,6 +1579,7 @@ fn status(s: &Shared) -> Status {
                 frames_thinned: s.metrics.thinned[i].load(Ordering::Relaxed),
                 capture_delay_ms: clocks.delay_ms(i).map(|ms| (ms * 10.0).round() / 10.0),
                 clock_suspect: clocks.suspect(i),
+                clock_left_out: clocks.left_out(i),
                 clock_offset_ms: reading.map(|r| (r.offset_ms * 10.0).round() / 10.0),
                 clock_round_trip_ms: reading.map(|r| (r.round_trip_ms * 10.0).round() / 10.0),
                 clock_unanswered: clocks.unanswered(i),

@@ -183,8 +183,7 @@ fn clock_outliers(delays: &[CaptureDelay], plausible_ms: f64) -> Vec<Option<f64>
             _ if n == delays.len() => Some(Reference::Other(settled[0] + settled[1])),
             _ => None,
         },
-        _ if n % 2 == 1 => Some(Reference::One(settled[n / 2])),
-        _ => Some(Reference::One((settled[n / 2 - 1] + settled[n / 2]) / 2.0)),
+        _ => median(&settled).map(Reference::One),
     };
     let Some(reference) = reference else {
         return vec![None; delays.len()];
@@ -199,6 +198,16 @@ fn clock_outliers(delays: &[CaptureDelay], plausible_ms: f64) -> Vec<Option<f64>
             })
         })
         .collect()
+}
+
+/// The median of `sorted` (ascending), the mean of the middle two where their number is even.
+fn median(sorted: &[f64]) -> Option<f64> {
+    let n = sorted.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(sorted[n / 2]),
+        _ => Some((sorted[n / 2 - 1] + sorted[n / 2]) / 2.0),
+    }
 }
 
 /// What [`clock_outliers`] measures each camera's delay against.
@@ -293,6 +302,11 @@ pub enum ClockChange {
 pub struct ClockWatch {
     delays: Vec<CaptureDelay>,
     suspect: Vec<bool>,
+    /// Per camera: judged off with its frames reaching us sooner after their stamps than the
+    /// others' (`off_ms < 0` when judged).
+    ahead: Vec<bool>,
+    /// Per camera: left out of the sets, as last given by [`ClockWatch::left_out_changes`].
+    left_out: Vec<bool>,
     /// The cameras' host clocks as queried, where they answer (see [`ClockReading`]).
     probes: Vec<ClockProbe>,
     /// Every host's clock was read off this one's (see [`ClockWatch::probed`]).
@@ -311,6 +325,8 @@ impl ClockWatch {
         Self {
             delays: vec![CaptureDelay::default(); cameras],
             suspect: vec![false; cameras],
+            ahead: vec![false; cameras],
+            left_out: vec![false; cameras],
             probes: vec![ClockProbe::default(); cameras],
             own_clock_off: false,
             tolerance_ms: tolerance_ns as f64 * 1e-6,
@@ -366,15 +382,19 @@ impl ClockWatch {
     /// [`Synchronizer::push`]): its capture delay, smoothed over the old stamps, and its host
     /// clock's readings are of a clock that is gone, and its new delay is judged once measured
     /// afresh (judged on the half-moved average, it and the cameras beside it were flagged and
-    /// cleared frame after frame). True when it was judged off: it is not any more.
-    pub fn restart(&mut self, camera: usize) -> bool {
+    /// cleared frame after frame). It is no longer judged off, nor left out (given by the next
+    /// [`ClockWatch::left_out_changes`]).
+    pub fn restart(&mut self, camera: usize) {
         if let Some(delay) = self.delays.get_mut(camera) {
             *delay = CaptureDelay::default();
         }
         if let Some(probe) = self.probes.get_mut(camera) {
             *probe = ClockProbe::default();
         }
-        self.suspect.get_mut(camera).is_some_and(std::mem::take)
+        if let Some(suspect) = self.suspect.get_mut(camera) {
+            *suspect = false;
+            self.ahead[camera] = false;
+        }
     }
 
     /// Clock queries in a row the camera's host has left unanswered while the camera was up.
@@ -404,9 +424,11 @@ impl ClockWatch {
             let suspect = &mut self.suspect[camera];
             if off_ms.abs() > self.tolerance_ms && !*suspect {
                 *suspect = true;
+                self.ahead[camera] = off_ms < 0.0;
                 changes.push(ClockChange::Off { camera, off_ms });
             } else if off_ms.abs() < self.tolerance_ms / 2.0 && *suspect {
                 *suspect = false;
+                self.ahead[camera] = false;
                 changes.push(ClockChange::Back { camera });
             }
         }
@@ -420,6 +442,60 @@ impl ClockWatch {
     /// The camera's clock is judged off the others'.
     pub fn suspect(&self, camera: usize) -> bool {
         self.suspect.get(camera).copied().unwrap_or(false)
+    }
+
+    /// Whether `camera`'s stamps are to be kept from setting the sets' time
+    /// ([`Synchronizer::set_clock_suspect`]): its frames reach us sooner after their stamps
+    /// than the other cameras' do, by more than the tolerance, and its host clock is not shown
+    /// to agree with theirs ([`ClockWatch::clock_agrees`]). A camera whose clock does agree is
+    /// on a faster link than theirs: its stamps are as true as theirs, and leaving it out would
+    /// lose a good view. A camera behind, or whose frames are slow to arrive, is never left
+    /// out: it misses, on its own, the sets its frames are too late for.
+    fn stamps_ahead(&self, camera: usize) -> bool {
+        self.suspect(camera) && self.ahead[camera] && !self.clock_agrees(camera)
+    }
+
+    /// Whether `camera` is left out of the sets, as last given by
+    /// [`ClockWatch::left_out_changes`] (see [`ClockWatch::stamps_ahead`]).
+    pub fn left_out(&self, camera: usize) -> bool {
+        self.left_out.get(camera).copied().unwrap_or(false)
+    }
+
+    /// The cameras whose [`ClockWatch::stamps_ahead`] changed since the last call, each with
+    /// its new value, for [`Synchronizer::set_clock_suspect`]. Called after each frame
+    /// observed, reading taken and restart: a reading that comes after the judgement changes
+    /// it.
+    pub fn left_out_changes(&mut self) -> Vec<(usize, bool)> {
+        let mut changes = Vec::new();
+        for camera in 0..self.left_out.len() {
+            let now = self.stamps_ahead(camera);
+            if std::mem::replace(&mut self.left_out[camera], now) != now {
+                changes.push((camera, now));
+            }
+        }
+        changes
+    }
+
+    /// `camera`'s host clock, queried, reads within half the tolerance of the median of the
+    /// other cameras' hosts' readings (those not judged off), each reading's round trip within
+    /// the tolerance (a reading is off by at most half its round trip). Readings are against
+    /// this server's clock, but only their differences count here, so a server whose own clock
+    /// is off judges the same. False where the camera or all the others give no reading.
+    pub fn clock_agrees(&self, camera: usize) -> bool {
+        let trusted = |c: usize| {
+            self.reading(c)
+                .filter(|r| r.round_trip_ms <= self.tolerance_ms)
+                .map(|r| r.offset_ms)
+        };
+        let Some(own) = trusted(camera) else {
+            return false;
+        };
+        let mut others: Vec<f64> = (0..self.probes.len())
+            .filter(|&c| c != camera && !self.suspect[c])
+            .filter_map(trusted)
+            .collect();
+        others.sort_by(f64::total_cmp);
+        median(&others).is_some_and(|m| (own - m).abs() < self.tolerance_ms / 2.0)
     }
 
     /// Takes a reading of `camera`'s host clock. Returns the offset (ms, the hosts' clock minus
@@ -494,6 +570,12 @@ impl ClockWatch {
             self.tolerance_ms
         );
         match self.reading(camera) {
+            Some(r) if !behind && self.clock_agrees(camera) => format!(
+                "{seen}, yet its host clock, queried, agrees with the other cameras' hosts' \
+                 (round trip {:.1} ms): their frames are slower to arrive than its own (slow or \
+                 congested links, or backlogs on their hosts), and its view stays in the sets",
+                r.round_trip_ms,
+            ),
             None => format!(
                 "{seen}: its host clock is about that far {} theirs{}. {fix}",
                 if behind { "behind" } else { "ahead of" },
@@ -514,10 +596,16 @@ impl ClockWatch {
                 },
                 r.round_trip_ms,
             ),
-            Some(r) => format!(
+            Some(r) if behind => format!(
                 "{seen}, yet its host clock, queried, is within {:.0} ms of this server's (round \
                  trip {:.1} ms): its frames are slow to arrive (a slow or congested link, or a \
                  backlog on the camera host), which keeps them out of the sets just the same",
+                r.offset_ms.abs().max(1.0),
+                r.round_trip_ms,
+            ),
+            Some(r) => format!(
+                "{seen}, and its host clock, queried, is within {:.0} ms of this server's (round \
+                 trip {:.1} ms) but not of the other cameras' hosts': theirs are behind. {fix}",
                 r.offset_ms.abs().max(1.0),
                 r.round_trip_ms,
             ),
@@ -893,8 +981,10 @@ impl<T> Synchronizer<T> {
     /// to the server's clock-skew limit) set every set's time, and every other camera's frames
     /// were refused as late or passed over: one host's clock took out every other view. (A
     /// camera behind, or whose frames are slow to arrive, is not marked: it misses the sets
-    /// its frames are too late for, on its own, and is in those they reach in time.) With
-    /// every camera marked, the marks are not heeded.
+    /// its frames are too late for, on its own, and is in those they reach in time. Nor is one
+    /// whose frames arrive sooner only because the others' links are slower, its host clock
+    /// agreeing with theirs: see [`ClockWatch::left_out`].) With every camera marked, the marks
+    /// are not heeded.
     pub fn set_clock_suspect(&mut self, camera: usize, suspect: bool) {
         if let Some(s) = self.streams.get_mut(camera) {
             s.clock_suspect = suspect;
@@ -1736,6 +1826,84 @@ mod tests {
             let (all_judged, _) = run(&[0, 1, 2]);
             assert_eq!(all_judged, before);
         }
+    }
+
+    /// A camera whose frames reach us sooner after their stamps than the others' is judged off
+    /// and left out of the sets (its stamps would set their time), unless its host clock,
+    /// queried, agrees with theirs: then the others are on slower links, its stamps are as
+    /// true as theirs, and leaving it out would lose a good view. Only the readings'
+    /// differences count (a server whose own clock is off judges the same); a reading of a long
+    /// round trip, or none, shows nothing; a restart lets it back in.
+    #[test]
+    fn a_camera_judged_ahead_is_left_out_unless_its_host_clock_agrees_with_the_others() {
+        let sec = 1_000 * MS;
+        // Camera 0's frames arrive 5 ms after their stamps, 1's and 2's 120 ms after.
+        let judged = || {
+            let mut watch = ClockWatch::new(3, 75 * MS);
+            for k in 0..2 * CaptureDelay::SETTLED {
+                let t = 100 * sec + k * 100 * MS;
+                for (c, late_ms) in [(0, 5), (1, 120), (2, 120)] {
+                    watch.observe(c, t + late_ms * MS, t);
+                }
+            }
+            assert!(watch.suspect(0) && !watch.suspect(1) && !watch.suspect(2));
+            watch
+        };
+        // Host clocks reading `offsets_ms` off this server's, round trip `rtt_ms`.
+        let read = |watch: &mut ClockWatch, offsets_ms: [i64; 3], rtt_ms: [u64; 3]| {
+            for c in 0..3 {
+                let sent = 110 * sec;
+                let host =
+                    (sent + rtt_ms[c] * MS / 2).saturating_add_signed(offsets_ms[c] * 1_000_000);
+                watch.probed(c, ClockReading::new(sent, sent + rtt_ms[c] * MS, host));
+            }
+        };
+        let mut unqueried = judged();
+        assert_eq!(unqueried.left_out_changes(), [(0, true)]);
+        assert_eq!(unqueried.left_out_changes(), []);
+        assert!(unqueried.left_out(0));
+        // Every clock agrees: the others' links are slower. A reading after the judgement
+        // lets it back in.
+        read(&mut unqueried, [0, 0, 0], [2, 2, 2]);
+        assert_eq!(unqueried.left_out_changes(), [(0, false)]);
+        assert!(!unqueried.left_out(0));
+        let warning = unqueried.warning(0, -115.0);
+        assert!(
+            warning.contains("agrees with the other cameras' hosts'")
+                && warning.contains("its view stays in the sets"),
+            "{warning}"
+        );
+        // This server's clock 400 ms off every host's: the same.
+        let mut own_off = judged();
+        read(&mut own_off, [-400, -400, -400], [2, 2, 2]);
+        assert_eq!(own_off.left_out_changes(), []);
+        // The others' clocks 120 ms behind camera 0's (and this server's): the sets follow
+        // theirs, so camera 0's stamps are ahead of the sets'.
+        let mut others_behind = judged();
+        read(&mut others_behind, [0, -120, -120], [2, 2, 2]);
+        assert_eq!(others_behind.left_out_changes(), [(0, true)]);
+        let warning = others_behind.warning(0, -115.0);
+        assert!(
+            warning.contains("but not of the other cameras' hosts'"),
+            "{warning}"
+        );
+        // Camera 0's own reading of a 200 ms round trip could be 100 ms off: not taken.
+        let mut slow_reading = judged();
+        read(&mut slow_reading, [0, 0, 0], [200, 2, 2]);
+        assert_eq!(slow_reading.left_out_changes(), [(0, true)]);
+        // Its clock set back: no longer judged, nor left out.
+        slow_reading.restart(0);
+        assert_eq!(slow_reading.left_out_changes(), [(0, false)]);
+        // A camera judged behind is never left out.
+        let mut behind = ClockWatch::new(3, 75 * MS);
+        for k in 0..2 * CaptureDelay::SETTLED {
+            let t = 100 * sec + k * 100 * MS;
+            for (c, late_ms) in [(0, 200), (1, 5), (2, 5)] {
+                behind.observe(c, t + late_ms * MS, t);
+            }
+        }
+        assert!(behind.suspect(0));
+        assert_eq!(behind.left_out_changes(), []);
     }
 
     /// A paced camera whose clock is set back goes on being paced from its new stamps.

@@ -572,30 +572,35 @@ impl SimCamera {
     }
 }
 
+const CAMERAS: [&str; 3] = ["front", "side", "top"];
+
 /// Publishes every camera of the test world from the test itself at 10 Hz, each frame stamped
 /// with this host's clock plus `ahead(camera)` ns (a camera host whose clock is ahead, or
-/// behind where negative).
+/// behind where negative) and sent `late(camera)` after its stamp (a slower link).
 fn publish_cameras(
     client: &zenoh::Session,
     ahead: impl Fn(&str) -> i64 + Send + 'static,
+    late: impl Fn(&str) -> Duration + Send + 'static,
 ) -> tokio::task::JoinHandle<()> {
     let client = client.clone();
     tokio::spawn(async move {
-        let mut cameras: Vec<SimCamera> = ["front", "side", "top"]
-            .into_iter()
-            .map(SimCamera::new)
-            .collect();
+        let mut cameras: Vec<SimCamera> = CAMERAS.into_iter().map(SimCamera::new).collect();
         for seq in 0u64.. {
             let now = mvsa_fusion_server::server::unix_now_ns();
             for camera in &mut cameras {
                 let name = camera.camera.as_str().to_owned();
                 let bytes = camera.frame(seq, now.saturating_add_signed(ahead(&name)));
-                if client
-                    .put(format!("cams/{name}/rgbd"), bytes)
-                    .await
-                    .is_err()
-                {
-                    return;
+                let (client, late) = (client.clone(), late(&name));
+                let send = async move { client.put(format!("cams/{name}/rgbd"), bytes).await };
+                if late.is_zero() {
+                    if send.await.is_err() {
+                        return;
+                    }
+                } else {
+                    tokio::spawn(async move {
+                        tokio::time::sleep(late).await;
+                        send.await
+                    });
                 }
             }
             tokio::time::sleep(Duration::from_millis(100)).await;
@@ -604,24 +609,47 @@ fn publish_cameras(
 }
 
 /// Which views are present (front, side, top) in the steps once top, stamping `top_ahead_ns`
-/// off this host's clock, is judged off by the clock watch.
-async fn views_once_top_is_judged_off(top_ahead_ns: i64) -> anyhow::Result<Vec<Vec<bool>>> {
+/// off this host's clock (its clock queryable reading as far off), is judged off by the clock
+/// watch and every camera's host clock is read; front's and side's frames are sent
+/// `others_late` after their stamps. Also top's status and the metrics then.
+async fn views_once_top_is_judged_off(
+    top_ahead_ns: i64,
+    others_late: Duration,
+) -> anyhow::Result<(Vec<Vec<bool>>, serde_json::Value, String)> {
     init_tracing();
     let router = TestRouter::start().await?;
     let data = tempfile::tempdir()?;
     let server = start_server(&router, data.path()).await?;
     let client = router.client().await?;
-    let publisher = publish_cameras(
-        &client,
-        move |camera| {
-            if camera == "top" { top_ahead_ns } else { 0 }
+    let ahead = move |camera: &str| if camera == "top" { top_ahead_ns } else { 0 };
+    let mut clocks = Vec::new();
+    for camera in CAMERAS {
+        let off = ahead(camera);
+        let answer = move |now: u64| now.saturating_add_signed(off).to_string();
+        clocks.push(serve_clock(&client, camera, Duration::ZERO, answer).await?);
+    }
+    let late = move |camera: &str| {
+        if camera == "top" {
+            Duration::ZERO
+        } else {
+            others_late
+        }
+    };
+    let publisher = publish_cameras(&client, ahead, late);
+    let top = eventually_async(
+        Duration::from_secs(30),
+        "top judged off and every clock read",
+        || async {
+            let status = get_json(&client, "mvsa/status").await.ok()?;
+            let read = CAMERAS
+                .iter()
+                .all(|&c| camera_status(&status, c).is_some_and(|c| c["clock_offset_ms"].is_f64()));
+            let top = camera_status(&status, "top")?;
+            (top["clock_suspect"] == true && read).then(|| top.clone())
         },
-    );
-    eventually_async(Duration::from_secs(20), "top judged off", || async {
-        let status = get_json(&client, "mvsa/status").await.ok()?;
-        (camera_status(&status, "top")?["clock_suspect"] == true).then_some(())
-    })
+    )
     .await?;
+    let metrics = get_metrics(&client).await?;
     let judged = all_steps(&client).await?.len();
     let steps = eventually_async(Duration::from_secs(20), "10 steps after", || async {
         let steps = all_steps(&client).await.ok()?;
@@ -629,11 +657,18 @@ async fn views_once_top_is_judged_off(top_ahead_ns: i64) -> anyhow::Result<Vec<V
     })
     .await?;
     publisher.abort();
+    for c in clocks {
+        c.abort();
+    }
     server.stop().await?;
     close_session(client).await?;
     router.close().await?;
     let present = |s: &Step| -> Vec<bool> { s.views.iter().map(|v| v.present).collect() };
-    Ok(steps[judged + 1..].iter().map(present).collect())
+    Ok((
+        steps[judged + 1..].iter().map(present).collect(),
+        top,
+        metrics,
+    ))
 }
 
 /// One camera stamping 300 ms ahead of the other two: it used to set every set's time, and the
@@ -642,10 +677,16 @@ async fn views_once_top_is_judged_off(top_ahead_ns: i64) -> anyhow::Result<Vec<V
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_camera_whose_clock_is_ahead_does_not_take_the_others_out_of_the_steps()
 -> anyhow::Result<()> {
-    let after = views_once_top_is_judged_off(300_000_000).await?;
+    let (after, top, metrics) = views_once_top_is_judged_off(300_000_000, Duration::ZERO).await?;
     assert!(
         after.iter().all(|p| p == &[true, true, false]),
         "front, side, top: {after:?}"
+    );
+    assert_eq!(top["clock_left_out"], true, "{top}");
+    assert!(
+        metrics.contains("mvsa_camera_clock_left_out{camera=\"top\"} 1\n")
+            && metrics.contains("mvsa_camera_clock_left_out{camera=\"front\"} 0\n"),
+        "{metrics}"
     );
     Ok(())
 }
@@ -655,7 +696,34 @@ async fn a_camera_whose_clock_is_ahead_does_not_take_the_others_out_of_the_steps
 /// frames still make the others'.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_camera_whose_clock_is_behind_is_judged_off_but_not_left_out() -> anyhow::Result<()> {
-    let after = views_once_top_is_judged_off(-100_000_000).await?;
+    let (after, top, _) = views_once_top_is_judged_off(-100_000_000, Duration::ZERO).await?;
+    assert!(
+        after.iter().all(|p| p == &[true, true, true]),
+        "front, side, top: {after:?}"
+    );
+    assert_eq!(top["clock_left_out"], false, "{top}");
+    Ok(())
+}
+
+/// Every clock right, but front's and side's frames sent 120 ms after capture (slower links
+/// than top's): top's frames reach the server sooner after their stamps than the others' by
+/// more than the tolerance, so it is judged ahead. Its host clock, queried, agrees with
+/// theirs, so it is not left out: its stamps are as true as theirs, and the sets, waiting for
+/// the late frames (within the max wait), hold all three views. It used to be left out, a good
+/// view lost.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_on_a_faster_link_than_the_others_is_judged_ahead_but_not_left_out()
+-> anyhow::Result<()> {
+    let (after, top, metrics) = views_once_top_is_judged_off(0, Duration::from_millis(120)).await?;
+    assert!(
+        top["capture_delay_ms"].as_f64().is_some_and(|d| d < 50.0),
+        "{top}"
+    );
+    assert_eq!(top["clock_left_out"], false, "{top}");
+    assert!(
+        metrics.contains("mvsa_camera_clock_left_out{camera=\"top\"} 0\n"),
+        "{metrics}"
+    );
     assert!(
         after.iter().all(|p| p == &[true, true, true]),
         "front, side, top: {after:?}"
@@ -681,7 +749,8 @@ async fn cameras_whose_clocks_are_set_back_together_go_on_making_steps() -> anyh
     let ahead = Arc::new(AtomicU64::new(3_000_000_000));
     let publisher = {
         let ahead = ahead.clone();
-        publish_cameras(&client, move |_| ahead.load(Ordering::SeqCst) as i64)
+        let ahead = move |_: &str| ahead.load(Ordering::SeqCst) as i64;
+        publish_cameras(&client, ahead, |_| Duration::ZERO)
     };
     let before = eventually_async(Duration::from_secs(20), "20 steps, 3 s ahead", || async {
         let steps = all_steps(&client).await.ok()?;

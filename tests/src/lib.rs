@@ -342,15 +342,14 @@ pub async fn wait_for_subscriber(router: &TestRouter, key: &str) -> Result<()> {
     close_session(session).await
 }
 
-/// Closes a session under the step timeout.
 /// A camera host's clock queryable (`cams/<camera>/clock`) on `session`, as the edge agent
 /// declares it, answering `answer(now)` (this host's clock, ns) after `after`; abort the
 /// handle to withdraw it. For tests of a host whose clock is off or that answers badly.
 pub async fn serve_clock(
     session: &Session,
-    camera: &'static str,
+    camera: &str,
     after: Duration,
-    answer: fn(u64) -> String,
+    answer: impl Fn(u64) -> String + Send + 'static,
 ) -> Result<tokio::task::JoinHandle<()>> {
     let key = format!("cams/{camera}/clock");
     let queryable = session
@@ -368,6 +367,7 @@ pub async fn serve_clock(
     }))
 }
 
+/// Closes a session under the step timeout.
 pub async fn close_session(session: Session) -> Result<()> {
     try_within(STEP_TIMEOUT, "closing a zenoh session", async {
         session.close().await
