@@ -272,7 +272,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     }
                     Ok((view, frame)) => {
                         let (t, seq) = (frame.capture_ns, frame.seq);
-                        for change in clocks.observe(view, now_ns(), t) {
+                        for change in clocks.observe(view, now_ns(), t, seq) {
                             if let ClockChange::Off { camera, off_ms } = change {
                                 let name = cameras[camera].as_str();
                                 tracing::warn!(camera = name, "{}", clocks.warning(camera, off_ms));
@@ -359,9 +359,8 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                 tracing::info!(suppressed, camera, "camera {camera} sends again");
             }
         }
+        // The clock watch saw each step as it observed the frame, and started over.
         for clock_step in sync.take_clock_steps() {
-            clocks.restart(clock_step.camera);
-            leave_out(&mut sync, &cameras, clocks.left_out_changes());
             let camera = cameras[clock_step.camera].as_str();
             tracing::warn!(
                 camera,

@@ -940,9 +940,9 @@ fn check_rate(s: &Shared, camera: &str, st: &mut CameraState) {
 
 /// Warns once about each camera the valid frame just taken (camera `index`) makes the clock
 /// watch judge off the other cameras' (see [`ClockWatch`]), and notes those back in agreement.
-fn check_clocks(s: &Shared, index: usize, capture_ns: u64, received_ns: u64) {
+fn check_clocks(s: &Shared, index: usize, capture_ns: u64, seq: u64, received_ns: u64) {
     let mut clocks = lock(&s.clocks);
-    for change in clocks.observe(index, received_ns, capture_ns) {
+    for change in clocks.observe(index, received_ns, capture_ns, seq) {
         match change {
             ClockChange::Off { camera, off_ms } => {
                 tracing::warn!(
@@ -998,7 +998,7 @@ fn leave_out(s: &Shared, clocks: &mut ClockWatch) {
 /// whether it is kept; a frame left out to pace the camera is counted and its sequence number
 /// passed on.
 fn admit(s: &Shared, index: usize, capture_ns: u64, seq: u64, received_ns: u64) -> bool {
-    check_clocks(s, index, capture_ns, received_ns);
+    check_clocks(s, index, capture_ns, seq, received_ns);
     let mut states = lock(&s.camera_state);
     let st = &mut states[index];
     let keep = match s.pace_hz {
@@ -1127,12 +1127,8 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
             let pushed = sync.push(index, capture_ns, seq, unix_now_ns(), Prepared { inputs });
             (pushed, sync.take_clock_steps())
         };
+        // The clock watch saw the step in `admit` and started the camera's judgement over.
         for step in &steps {
-            {
-                let mut clocks = lock(&s.clocks);
-                clocks.restart(step.camera);
-                leave_out(s, &mut clocks);
-            }
             tracing::warn!(
                 camera,
                 back_s = format!("{:.3}", step.back_ns as f64 * 1e-9),

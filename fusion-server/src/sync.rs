@@ -307,6 +307,9 @@ pub struct ClockWatch {
     ahead: Vec<bool>,
     /// Per camera: left out of the sets, as last given by [`ClockWatch::left_out_changes`].
     left_out: Vec<bool>,
+    /// Per camera: the last frame observed, its stamp and sequence number (a clock set back
+    /// is told by [`clock_set_back`]).
+    last: Vec<Option<(u64, u64)>>,
     /// The cameras' host clocks as queried, where they answer (see [`ClockReading`]).
     probes: Vec<ClockProbe>,
     /// Every host's clock was read off this one's (see [`ClockWatch::probed`]).
@@ -327,6 +330,7 @@ impl ClockWatch {
             suspect: vec![false; cameras],
             ahead: vec![false; cameras],
             left_out: vec![false; cameras],
+            last: vec![None; cameras],
             probes: vec![ClockProbe::default(); cameras],
             own_clock_off: false,
             tolerance_ms: tolerance_ns as f64 * 1e-6,
@@ -378,13 +382,13 @@ impl ClockWatch {
         changes
     }
 
-    /// Starts over what is known of `camera`'s clock, which went back (see
-    /// [`Synchronizer::push`]): its capture delay, smoothed over the old stamps, and its host
+    /// Starts over what is known of `camera`'s clock, set back (seen by
+    /// [`ClockWatch::observe`]): its capture delay, smoothed over the old stamps, and its host
     /// clock's readings are of a clock that is gone, and its new delay is judged once measured
     /// afresh (judged on the half-moved average, it and the cameras beside it were flagged and
     /// cleared frame after frame). It is no longer judged off, nor left out (given by the next
     /// [`ClockWatch::left_out_changes`]).
-    pub fn restart(&mut self, camera: usize) {
+    fn restart(&mut self, camera: usize) {
         if let Some(delay) = self.delays.get_mut(camera) {
             *delay = CaptureDelay::default();
         }
@@ -403,17 +407,29 @@ impl ClockWatch {
     }
 
     /// Takes a valid frame of `camera` received at `received_ns`; returns the cameras whose
-    /// judgement it changed.
+    /// judgement it changed. A frame that shows the camera's clock set back
+    /// ([`clock_set_back`], as the synchronizer judges it) starts its judgement over (see
+    /// [`ClockWatch::restart`]) before it is measured: folded into the old average, it moved
+    /// the camera's capture delay by a twentieth of the step, and a camera set back 3 s was
+    /// judged off, 150 ms behind, on that one frame, a false warning just before the clock
+    /// step's own.
     pub fn observe(
         &mut self,
         camera: usize,
         received_ns: u64,
         capture_ns: u64,
+        seq: u64,
     ) -> Vec<ClockChange> {
-        let Some(delay) = self.delays.get_mut(camera) else {
+        let Some(last) = self.last.get_mut(camera) else {
             return Vec::new();
         };
-        delay.observe(received_ns, capture_ns);
+        let previous = last.replace((capture_ns, seq));
+        if let Some((previous_ns, previous_seq)) = previous
+            && clock_set_back(previous_ns, Some(previous_seq), capture_ns, seq)
+        {
+            self.restart(camera);
+        }
+        self.delays[camera].observe(received_ns, capture_ns);
         let mut changes = Vec::new();
         let plausible_ms = self.tolerance_ms / 2.0;
         for (camera, off) in clock_outliers(&self.delays, plausible_ms)
@@ -881,6 +897,15 @@ pub struct SyncCounters {
 /// order.
 pub const CLOCK_STEP_NS: u64 = 1_000_000_000;
 
+/// Whether a camera's frame stamped `capture_ns`, sequence `seq`, after one stamped
+/// `previous_ns`, sequence `previous_seq`, shows its clock set back: its stamp goes back at
+/// least [`CLOCK_STEP_NS`] while its sequence runs on (by 1 to 10). The synchronizer and the
+/// clock watch judge a step by this one rule.
+fn clock_set_back(previous_ns: u64, previous_seq: Option<u64>, capture_ns: u64, seq: u64) -> bool {
+    capture_ns.saturating_add(CLOCK_STEP_NS) <= previous_ns
+        && previous_seq.is_some_and(|last| (1..=10).contains(&seq.wrapping_sub(last)))
+}
+
 /// A camera's capture clock gone back (by index), by how many ns, and the frames of its
 /// queue dropped with the old timeline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -1110,10 +1135,7 @@ impl<T> Synchronizer<T> {
         if let Some(previous_ns) = stream.last_pushed_ns
             && capture_ns <= previous_ns
         {
-            let running_on = stream
-                .last_seq
-                .is_some_and(|last| (1..=10).contains(&seq.wrapping_sub(last)));
-            if !(running_on && previous_ns - capture_ns >= CLOCK_STEP_NS) {
+            if !clock_set_back(previous_ns, stream.last_seq, capture_ns, seq) {
                 self.counters.out_of_order += 1;
                 return Err(PushError::OutOfOrder {
                     capture_ns,
@@ -1843,7 +1865,7 @@ mod tests {
             for k in 0..2 * CaptureDelay::SETTLED {
                 let t = 100 * sec + k * 100 * MS;
                 for (c, late_ms) in [(0, 5), (1, 120), (2, 120)] {
-                    watch.observe(c, t + late_ms * MS, t);
+                    watch.observe(c, t + late_ms * MS, t, k);
                 }
             }
             assert!(watch.suspect(0) && !watch.suspect(1) && !watch.suspect(2));
@@ -1891,19 +1913,55 @@ mod tests {
         let mut slow_reading = judged();
         read(&mut slow_reading, [0, 0, 0], [200, 2, 2]);
         assert_eq!(slow_reading.left_out_changes(), [(0, true)]);
-        // Its clock set back: no longer judged, nor left out.
-        slow_reading.restart(0);
+        // Its clock set back 3 s: no longer judged, nor left out.
+        let next = 100 * sec + 2 * CaptureDelay::SETTLED * 100 * MS;
+        let set_back =
+            slow_reading.observe(0, next + 5 * MS, next - 3 * sec, 2 * CaptureDelay::SETTLED);
+        assert_eq!(set_back, []);
+        assert!(!slow_reading.suspect(0));
         assert_eq!(slow_reading.left_out_changes(), [(0, false)]);
         // A camera judged behind is never left out.
         let mut behind = ClockWatch::new(3, 75 * MS);
         for k in 0..2 * CaptureDelay::SETTLED {
             let t = 100 * sec + k * 100 * MS;
             for (c, late_ms) in [(0, 200), (1, 5), (2, 5)] {
-                behind.observe(c, t + late_ms * MS, t);
+                behind.observe(c, t + late_ms * MS, t, k);
             }
         }
         assert!(behind.suspect(0));
         assert_eq!(behind.left_out_changes(), []);
+    }
+
+    /// Hosts whose clocks, 3 s ahead of this server's and agreeing, are set back together (a
+    /// correction of their one time source): each camera's judgement starts over at its first
+    /// frame of the new clock, and none is judged off. Before, that frame was folded into the
+    /// old average, which it moved 150 ms, and each camera in turn was judged 150 ms behind the
+    /// others, a false warning, until the synchronizer saw the step.
+    #[test]
+    fn clocks_set_back_together_start_their_judgement_over_and_none_is_judged_off() {
+        let sec = 1_000 * MS;
+        let mut watch = ClockWatch::new(3, 75 * MS);
+        let settled = 2 * CaptureDelay::SETTLED;
+        for k in 0..3 * settled {
+            let received = 100 * sec + k * 100 * MS;
+            let ahead = if k < settled { 3 * sec } else { 0 };
+            for c in 0..3 {
+                let changes = watch.observe(c, received, received - 10 * MS + ahead, k);
+                assert_eq!(changes, [], "camera {c}, frame {k}");
+                if k == settled {
+                    // Measured afresh from the new clock's first frame.
+                    assert_eq!(watch.delay_ms(c), Some(10.0));
+                }
+            }
+        }
+        assert!((0..3).all(|c| !watch.suspect(c)));
+        // A frame a second out of order, its sequence running on, is a step (the
+        // synchronizer's rule too); one a little less out of order, or of a sequence started
+        // over, or after none, is not.
+        assert!(clock_set_back(10 * sec, Some(7), 9 * sec, 8));
+        assert!(!clock_set_back(10 * sec, Some(7), 9 * sec + 1, 8));
+        assert!(!clock_set_back(10 * sec, Some(7), 5 * sec, 0));
+        assert!(!clock_set_back(10 * sec, None, 5 * sec, 8));
     }
 
     /// A paced camera whose clock is set back goes on being paced from its new stamps.
