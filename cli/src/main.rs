@@ -52,7 +52,7 @@ async fn main() -> ExitCode {
         .await
         .map(|s| {
             println!(
-                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}{}{}{}",
+                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}{}{}{}{}",
                 s.steps,
                 s.partial_steps,
                 s.frames,
@@ -69,6 +69,14 @@ async fn main() -> ExitCode {
                     format!(
                         "; clock off (ms) {:?}, host clocks as queried (ms) {:?}",
                         s.clock_suspects, s.clock_offsets_ms
+                    )
+                },
+                if s.clock_left_out.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        "; left out for a time, stamps ahead of the other cameras' {:?}",
+                        s.clock_left_out
                     )
                 },
                 if s.clock_unanswered.is_empty() {

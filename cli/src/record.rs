@@ -3,7 +3,7 @@
 //! synchronizer and writes the sets as a dataset in the project's format, with an empty labels
 //! template for annotators; the trainer reads it back as it reads simulated datasets.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -72,9 +72,13 @@ pub struct RecordSummary {
     /// camera as giving no frame, so no network trains on a picture of an instant gone by.
     pub frozen: BTreeMap<String, u64>,
     /// Cameras whose capture delay was further from the others' than the sync tolerance (their
-    /// host clock is off, so they are absent from most steps; see [`ClockWatch`]), with the
-    /// offset in ms when first judged off.
+    /// host clock is off, or their frames slow to arrive; see [`ClockWatch`]), with the offset
+    /// in ms when first judged off. One behind misses the steps its frames are too late for.
     pub clock_suspects: BTreeMap<String, f64>,
+    /// Cameras left out of the recording for a time, their stamps ahead of the other cameras'
+    /// (`ClockWatch::left_out`: they would set every step's time, and the others' frames would
+    /// miss it): while left out, their view is absent from the steps.
+    pub clock_left_out: BTreeSet<String>,
     /// Each camera host's clock minus this host's (ms), as queried (`<cams>/<camera>/clock`),
     /// for the hosts that answer.
     pub clock_offsets_ms: BTreeMap<String, f64>,
@@ -239,7 +243,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                     if let Some(offset_ms) = clocks.probed(view, reading) {
                         tracing::warn!("{}", clocks.own_clock_warning(offset_ms));
                     }
-                    leave_out(&mut sync, &cameras, clocks.left_out_changes());
+                    leave_out(&mut sync, &cameras, &mut summary, clocks.left_out_changes());
                 }
                 ClockEvent::Reading(Err(cause)) => reject(&mut summary, cause),
                 // Every camera is taken as up: the recording waited for each at the start.
@@ -279,7 +283,7 @@ pub async fn run(args: RecordArgs, stop: impl Future<Output = ()>) -> Result<Rec
                                 summary.clock_suspects.entry(name.to_owned()).or_insert(off_ms);
                             }
                         }
-                        leave_out(&mut sync, &cameras, clocks.left_out_changes());
+                        leave_out(&mut sync, &cameras, &mut summary, clocks.left_out_changes());
                         if !pacers[view].admit(t, seq, spec.frame_rate_hz) {
                             sync.skip(view, seq, now_ns());
                             *summary.thinned.entry(cameras[view].clone()).or_default() += 1;
@@ -406,11 +410,17 @@ enum ClockEvent {
 
 /// As the fusion server does: a camera whose stamps are ahead of the others' does not set the
 /// sets' time (see `ClockWatch::left_out`).
-fn leave_out<T>(sync: &mut Synchronizer<T>, cameras: &[String], changes: Vec<(usize, bool)>) {
+fn leave_out<T>(
+    sync: &mut Synchronizer<T>,
+    cameras: &[String],
+    summary: &mut RecordSummary,
+    changes: Vec<(usize, bool)>,
+) {
     for (camera, out) in changes {
         sync.set_clock_suspect(camera, out);
         let name = cameras[camera].as_str();
         if out {
+            summary.clock_left_out.insert(name.to_owned());
             tracing::warn!(
                 camera = name,
                 "camera {name} left out of the recording: its stamps are ahead of the other \

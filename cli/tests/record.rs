@@ -4,6 +4,7 @@
 // Outside #[test] functions too, a test should stop loudly at the first surprise.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use std::collections::BTreeSet;
 use std::time::Duration;
 
 use clap::Parser as _;
@@ -223,11 +224,12 @@ async fn a_frozen_camera_is_not_recorded_after_a_second() -> anyhow::Result<()> 
 }
 
 /// The top camera, published by hand on `client`: 60 grey 160x96 frames at 10 Hz, stamped
-/// `early_ns` before the host clock. The task hands the session back when done.
-fn publish_top(client: zenoh::Session, early_ns: u64) -> tokio::task::JoinHandle<zenoh::Session> {
+/// `ahead_ns` off the host clock (behind where negative). The task hands the session back
+/// when done.
+fn publish_top(client: zenoh::Session, ahead_ns: i64) -> tokio::task::JoinHandle<zenoh::Session> {
     tokio::spawn(async move {
         for seq in 0u64..60 {
-            let stamp = mvsa_edge_agent::unix_now_ns() - early_ns;
+            let stamp = mvsa_edge_agent::unix_now_ns().saturating_add_signed(ahead_ns);
             let bytes = mvsa_tests::uniform_frame("top", 160, 96, stamp, seq, 90).unwrap();
             if client.put("cams/top/rgbd", bytes).await.is_err() {
                 break;
@@ -251,7 +253,7 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
     let behind = |now: u64| (now - 300_000_000).to_string();
     let clock = mvsa_tests::serve_clock(&client, "top", Duration::ZERO, behind).await?;
     // The top camera is this test: stamped 300 ms early.
-    let top = publish_top(client, 300_000_000);
+    let top = publish_top(client, -300_000_000);
     let summary = record_agents(
         &router,
         &out,
@@ -283,9 +285,62 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
         "{summary:?}"
     );
     assert_eq!(summary.clock_suspects.len(), 1, "{summary:?}");
+    // Behind: it misses the steps its frames are too late for, and is not left out.
+    assert!(summary.clock_left_out.is_empty(), "{summary:?}");
     assert!(
         summary.frames.get("top").copied().unwrap_or(0) * 2 < summary.steps,
         "{summary:?}"
+    );
+    router.close().await
+}
+
+/// A camera whose host clock is 300 ms ahead of the others' is left out of the recording and
+/// named (its stamps would set every step's time, and the others' frames would miss it): the
+/// other two views are in the steps.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_whose_clock_is_ahead_is_left_out_and_named() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    let client = router.client().await?;
+    let ahead = |now: u64| (now + 300_000_000).to_string();
+    let clock = mvsa_tests::serve_clock(&client, "top", Duration::ZERO, ahead).await?;
+    let top = publish_top(client, 300_000_000);
+    let summary = record_agents(
+        &router,
+        &out,
+        &["front", "side"],
+        10.0,
+        45,
+        &["--seconds", "4.0"],
+        &[],
+    )
+    .await?;
+    clock.abort();
+    mvsa_tests::close_session(top.await?).await?;
+    let off = summary.clock_suspects.get("top").copied();
+    assert!(
+        off.is_some_and(|ms| (-400.0..-250.0).contains(&ms)),
+        "{summary:?}"
+    );
+    assert_eq!(
+        summary.clock_left_out,
+        BTreeSet::from(["top".to_owned()]),
+        "{summary:?}"
+    );
+    // Once left out (at the first clock query, a second in): the steps hold front and side,
+    // not top. Before, top's stamps set every step's time and the steps held top alone.
+    let dataset = Dataset::open(&out)?;
+    let present: Vec<[bool; 3]> = dataset
+        .steps(0)
+        .map(|s| s.map(|s| CAMERAS.map(|c| s.record.cameras[c].frame.is_some())))
+        .collect::<Result<_, _>>()?;
+    assert!(present.len() >= 20, "{present:?}");
+    let (before, after) = present.split_at(present.len() - 10);
+    assert!(
+        after.iter().all(|p| p == &[true, true, false]),
+        "front, side, top: {after:?} (before: {before:?})"
     );
     router.close().await
 }

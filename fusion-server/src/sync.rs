@@ -461,14 +461,19 @@ impl ClockWatch {
     }
 
     /// Whether `camera`'s stamps are to be kept from setting the sets' time
-    /// ([`Synchronizer::set_clock_suspect`]): its frames reach us sooner after their stamps
-    /// than the other cameras' do, by more than the tolerance, and its host clock is not shown
+    /// ([`Synchronizer::set_clock_suspect`]). Either its host clock, queried, reads more than
+    /// the tolerance ahead of the other cameras' hosts' ([`ClockWatch::clock_ahead_ms`]: the
+    /// direct measure, there from the first clock query, a second after start, where the
+    /// capture delays take twenty frames to judge); or its frames reach us sooner after their
+    /// stamps than the others' do, by more than the tolerance, and its host clock is not shown
     /// to agree with theirs ([`ClockWatch::clock_agrees`]). A camera whose clock does agree is
     /// on a faster link than theirs: its stamps are as true as theirs, and leaving it out would
     /// lose a good view. A camera behind, or whose frames are slow to arrive, is never left
     /// out: it misses, on its own, the sets its frames are too late for.
     fn stamps_ahead(&self, camera: usize) -> bool {
-        self.suspect(camera) && self.ahead[camera] && !self.clock_agrees(camera)
+        self.clock_ahead_ms(camera)
+            .is_some_and(|ms| ms > self.tolerance_ms)
+            || self.suspect(camera) && self.ahead[camera] && !self.clock_agrees(camera)
     }
 
     /// Whether `camera` is left out of the sets, as last given by
@@ -492,26 +497,44 @@ impl ClockWatch {
         changes
     }
 
-    /// `camera`'s host clock, queried, reads within half the tolerance of the median of the
-    /// other cameras' hosts' readings (those not judged off), each reading's round trip within
-    /// the tolerance (a reading is off by at most half its round trip). Readings are against
-    /// this server's clock, but only their differences count here, so a server whose own clock
-    /// is off judges the same. False where the camera or all the others give no reading.
+    /// `camera`'s host clock, queried, reads within half the tolerance of the other cameras'
+    /// hosts' ([`ClockWatch::clock_ahead_ms`]). False where the camera or all the others give
+    /// no reading.
     pub fn clock_agrees(&self, camera: usize) -> bool {
+        self.clock_ahead_ms(camera)
+            .is_some_and(|ms| ms.abs() < self.tolerance_ms / 2.0)
+    }
+
+    /// How far (ms) `camera`'s host clock, queried, reads ahead of the cameras' hosts' common
+    /// clock (behind where negative): the median reading of it and the other cameras not judged
+    /// off, where they are three or more (one clock off does not move it: the median of the
+    /// others alone, two of them, is their mean, and one of them off 300 ms put the other 150 ms
+    /// ahead). Where they are two, no majority tells which is off, and this server's clock
+    /// decides, as it does for the capture delays: the median of the two readings and this
+    /// server's (a camera 300 ms behind the other, the other on this server's clock, is behind;
+    /// taken against the other alone, the other was 300 ms ahead and left out, the good view
+    /// lost). Each reading's round trip is within the tolerance (a reading is off by at most
+    /// half its round trip). With three or more, only the readings' differences count, so a
+    /// server whose own clock is off judges the same. `None` where the camera or all the others
+    /// give no such reading.
+    pub fn clock_ahead_ms(&self, camera: usize) -> Option<f64> {
         let trusted = |c: usize| {
             self.reading(c)
                 .filter(|r| r.round_trip_ms <= self.tolerance_ms)
                 .map(|r| r.offset_ms)
         };
-        let Some(own) = trusted(camera) else {
-            return false;
-        };
-        let mut others: Vec<f64> = (0..self.probes.len())
+        let own = trusted(camera)?;
+        let others: Vec<f64> = (0..self.probes.len())
             .filter(|&c| c != camera && !self.suspect[c])
             .filter_map(trusted)
             .collect();
-        others.sort_by(f64::total_cmp);
-        median(&others).is_some_and(|m| (own - m).abs() < self.tolerance_ms / 2.0)
+        let mut votes = match others[..] {
+            [] => return None,
+            [other] => vec![own, other, 0.0],
+            _ => [others, vec![own]].concat(),
+        };
+        votes.sort_by(f64::total_cmp);
+        Some(own - median(&votes)?)
     }
 
     /// Takes a reading of `camera`'s host clock. Returns the offset (ms, the hosts' clock minus
@@ -1962,6 +1985,54 @@ mod tests {
         assert!(!clock_set_back(10 * sec, Some(7), 9 * sec + 1, 8));
         assert!(!clock_set_back(10 * sec, Some(7), 5 * sec, 0));
         assert!(!clock_set_back(10 * sec, None, 5 * sec, 8));
+    }
+
+    /// A camera whose host clock, queried, reads more than the tolerance ahead of the others'
+    /// hosts' is left out at once, before any capture delay is judged (twenty frames, two
+    /// seconds at 10 Hz, in which its stamps set every set's time); one reading behind, or
+    /// within the tolerance, or of a long round trip, is not; readings that come to agree let
+    /// it back in.
+    #[test]
+    fn a_host_clock_read_ahead_of_the_others_is_left_out_before_any_delay_is_judged() {
+        let sec = 1_000 * MS;
+        let read = |watch: &mut ClockWatch, at: u64, offsets_ms: [i64; 3], rtt_ms: [u64; 3]| {
+            for c in 0..3 {
+                let host =
+                    (at + rtt_ms[c] * MS / 2).saturating_add_signed(offsets_ms[c] * 1_000_000);
+                watch.probed(c, ClockReading::new(at, at + rtt_ms[c] * MS, host));
+            }
+        };
+        let mut watch = ClockWatch::new(3, 75 * MS);
+        read(&mut watch, 10 * sec, [300, 0, 0], [2, 2, 2]);
+        assert!((0..3).all(|c| !watch.suspect(c)));
+        assert!(
+            watch
+                .clock_ahead_ms(0)
+                .is_some_and(|ms| (ms - 300.0).abs() < 1.0)
+        );
+        assert_eq!(watch.left_out_changes(), [(0, true)]);
+        // Corrected (slewed): the shortest round trip's reading now agrees.
+        read(&mut watch, 15 * sec, [0, 0, 0], [1, 1, 1]);
+        assert_eq!(watch.left_out_changes(), [(0, false)]);
+        for (offsets, rtt) in [
+            ([-300, 0, 0], [2, 2, 2]),
+            ([60, 0, 0], [2, 2, 2]),
+            ([300, 0, 0], [200, 2, 2]),
+        ] {
+            let mut watch = ClockWatch::new(3, 75 * MS);
+            read(&mut watch, 10 * sec, offsets, rtt);
+            assert_eq!(watch.left_out_changes(), [], "{offsets:?} {rtt:?}");
+        }
+        // Two cameras: this server's clock decides which is off. One 300 ms behind the other
+        // and this server is behind, and not left out; one 300 ms ahead of both is.
+        for (offsets_ms, left_out) in [([-300, 0], vec![]), ([300, 0], vec![(0, true)])] {
+            let mut two = ClockWatch::new(2, 75 * MS);
+            for (c, offset_ms) in offsets_ms.into_iter().enumerate() {
+                let host = (10 * sec + MS).saturating_add_signed(offset_ms * 1_000_000);
+                two.probed(c, ClockReading::new(10 * sec, 10 * sec + 2 * MS, host));
+            }
+            assert_eq!(two.left_out_changes(), left_out, "{offsets_ms:?}");
+        }
     }
 
     /// A paced camera whose clock is set back goes on being paced from its new stamps.
