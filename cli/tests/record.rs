@@ -240,23 +240,21 @@ fn publish_top(client: zenoh::Session, ahead_ns: i64) -> tokio::task::JoinHandle
     })
 }
 
-/// A camera whose host clock is 300 ms behind the others' is named in the summary, with
-/// that offset, while the recording goes on.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
-    init_tracing();
-    let router = TestRouter::start().await?;
-    let dir = tempfile::tempdir()?;
-    let out = dir.path().join("recording");
+/// Records 4 s of the front and side sim agents and of top, published by this test, its host
+/// clock `top_ahead_ns` ahead of this host's (behind where negative), its stamps and its clock
+/// queryable's readings alike.
+async fn record_beside_top(
+    router: &TestRouter,
+    out: &std::path::Path,
+    top_ahead_ns: i64,
+) -> anyhow::Result<mvsa_cli::record::RecordSummary> {
     let client = router.client().await?;
-    // Its host clock, queried, reads 300 ms behind too.
-    let behind = |now: u64| (now - 300_000_000).to_string();
-    let clock = mvsa_tests::serve_clock(&client, "top", Duration::ZERO, behind).await?;
-    // The top camera is this test: stamped 300 ms early.
-    let top = publish_top(client, -300_000_000);
+    let answer = move |now: u64| now.saturating_add_signed(top_ahead_ns).to_string();
+    let clock = mvsa_tests::serve_clock(&client, "top", Duration::ZERO, answer).await?;
+    let top = publish_top(client, top_ahead_ns);
     let summary = record_agents(
-        &router,
-        &out,
+        router,
+        out,
         &["front", "side"],
         10.0,
         45,
@@ -266,6 +264,18 @@ async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
     .await?;
     clock.abort();
     mvsa_tests::close_session(top.await?).await?;
+    Ok(summary)
+}
+
+/// A camera whose host clock is 300 ms behind the others' is named in the summary, with
+/// that offset, while the recording goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_whose_clock_is_off_is_named() -> anyhow::Result<()> {
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("recording");
+    let summary = record_beside_top(&router, &out, -300_000_000).await?;
     // The clock query: top's host clock 300 ms behind, the edge agents' on this host's.
     let host = &summary.clock_offsets_ms;
     assert!(
@@ -303,22 +313,7 @@ async fn a_camera_whose_clock_is_ahead_is_left_out_and_named() -> anyhow::Result
     let router = TestRouter::start().await?;
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("recording");
-    let client = router.client().await?;
-    let ahead = |now: u64| (now + 300_000_000).to_string();
-    let clock = mvsa_tests::serve_clock(&client, "top", Duration::ZERO, ahead).await?;
-    let top = publish_top(client, 300_000_000);
-    let summary = record_agents(
-        &router,
-        &out,
-        &["front", "side"],
-        10.0,
-        45,
-        &["--seconds", "4.0"],
-        &[],
-    )
-    .await?;
-    clock.abort();
-    mvsa_tests::close_session(top.await?).await?;
+    let summary = record_beside_top(&router, &out, 300_000_000).await?;
     let off = summary.clock_suspects.get("top").copied();
     assert!(
         off.is_some_and(|ms| (-400.0..-250.0).contains(&ms)),
