@@ -246,32 +246,44 @@ impl ClockReading {
 }
 
 /// A camera host's last few clock readings; the one with the shortest round trip is the
-/// measure (the least delayed by the network, as NTP's clock filter takes).
+/// measure (the least delayed by the network, as NTP's clock filter takes). Each is kept with
+/// the camera's capture delay when it was taken (see [`ClockProbe::forget_changed`]).
 #[derive(Debug, Clone, Default)]
 pub struct ClockProbe {
-    readings: VecDeque<ClockReading>,
+    readings: VecDeque<(ClockReading, Option<f64>)>,
 }
 
 impl ClockProbe {
     /// Readings kept.
     pub const KEPT: usize = 8;
 
-    pub fn add(&mut self, reading: ClockReading) {
+    /// Takes `reading`, made while the camera's capture delay was `delay_ms`.
+    pub fn add(&mut self, reading: ClockReading, delay_ms: Option<f64>) {
         if self.readings.len() == Self::KEPT {
             self.readings.pop_front();
         }
-        self.readings.push_back(reading);
+        self.readings.push_back((reading, delay_ms));
     }
 
     /// Forgets the readings that came before `since_ns`.
     pub fn expire(&mut self, since_ns: u64) {
-        self.readings.retain(|r| r.at_ns >= since_ns);
+        self.readings.retain(|(r, _)| r.at_ns >= since_ns);
+    }
+
+    /// Forgets the readings made while the camera's capture delay was more than `limit_ms` from
+    /// `delay_ms`, its delay now: its clock (or its link) has changed since, and they read a
+    /// clock that is gone. A clock stepped by less than a second (ntpd steps an offset over 128 ms) is
+    /// not a clock set back ([`clock_set_back`]); a camera 300 ms ahead, stepped right, stayed
+    /// left out on its old readings until they aged out, up to [`ClockProbe::KEPT`] queries.
+    pub fn forget_changed(&mut self, delay_ms: f64, limit_ms: f64) {
+        self.readings
+            .retain(|(_, then)| then.is_none_or(|then| (then - delay_ms).abs() <= limit_ms));
     }
 
     pub fn best(&self) -> Option<ClockReading> {
         self.readings
             .iter()
-            .copied()
+            .map(|(r, _)| *r)
             .min_by(|a, b| a.round_trip_ms.total_cmp(&b.round_trip_ms))
     }
 }
@@ -430,6 +442,9 @@ impl ClockWatch {
             self.restart(camera);
         }
         self.delays[camera].observe(received_ns, capture_ns);
+        if let Some(delay_ms) = self.delays[camera].ms() {
+            self.probes[camera].forget_changed(delay_ms, self.tolerance_ms / 2.0);
+        }
         let mut changes = Vec::new();
         let plausible_ms = self.tolerance_ms / 2.0;
         for (camera, off) in clock_outliers(&self.delays, plausible_ms)
@@ -542,7 +557,8 @@ impl ClockWatch {
     /// host's clock, all on one side (this host's clock is the one off; once until it is back
     /// within half the tolerance), and `None` otherwise.
     pub fn probed(&mut self, camera: usize, reading: ClockReading) -> Option<f64> {
-        self.probes.get_mut(camera)?.add(reading);
+        let delay_ms = self.delay_ms(camera);
+        self.probes.get_mut(camera)?.add(reading, delay_ms);
         self.answered[camera] = true;
         let offsets: Option<Vec<f64>> = (0..self.probes.len())
             .map(|c| self.reading(c).map(|r| r.offset_ms))
@@ -2035,6 +2051,51 @@ mod tests {
         }
     }
 
+    /// A camera whose host clock, 300 ms ahead, is stepped right (by less than a second: not
+    /// a clock set back) is taken back once its capture delay has settled, though no reading
+    /// of its new clock has come: the readings of its old clock are forgotten as its delay
+    /// moves away from theirs. Kept, they held it out until they aged out (8 queries, 40 s).
+    #[test]
+    fn readings_of_a_clock_since_stepped_are_forgotten_and_the_camera_is_taken_back() {
+        let sec = 1_000 * MS;
+        let mut watch = ClockWatch::new(3, 75 * MS);
+        let frame = |watch: &mut ClockWatch, k: u64, top_ahead_ms: u64| {
+            let received = 100 * sec + k * 100 * MS;
+            for c in 0..3 {
+                let ahead = if c == 0 { top_ahead_ms * MS } else { 0 };
+                watch.observe(c, received, received - 10 * MS + ahead, k);
+            }
+        };
+        let settled = 2 * CaptureDelay::SETTLED;
+        for k in 0..settled {
+            frame(&mut watch, k, 300);
+        }
+        for (c, offset_ms) in [(0, 300), (1, 0), (2, 0)] {
+            let at = 100 * sec + settled * 100 * MS;
+            let host = (at + MS).saturating_add_signed(offset_ms * 1_000_000);
+            watch.probed(c, ClockReading::new(at, at + 2 * MS, host));
+        }
+        assert!(watch.suspect(0));
+        assert_eq!(watch.left_out_changes(), [(0, true)]);
+        // Stepped right: the stamps go back 200 ms from one frame to the next.
+        let (mut forgotten, mut back) = (None, None);
+        for k in settled..3 * settled {
+            frame(&mut watch, k, 0);
+            if watch.reading(0).is_none() {
+                forgotten.get_or_insert(k - settled);
+            }
+            if watch.left_out_changes() == [(0, false)] {
+                back = Some(k - settled);
+            }
+        }
+        // Forgotten within a few frames of the step (its delay 37.5 ms from theirs by the
+        // third); taken back once its delay is judged back with the others'.
+        assert!(forgotten.is_some_and(|k| k < 5), "{forgotten:?}");
+        assert!(watch.reading(1).is_some(), "the others' readings are kept");
+        assert!(back.is_some_and(|k| k < 2 * settled), "{back:?}");
+        assert!(!watch.suspect(0) && !watch.left_out(0));
+    }
+
     /// A paced camera whose clock is set back goes on being paced from its new stamps.
     #[test]
     fn a_paced_camera_set_back_goes_on_being_paced() {
@@ -2182,11 +2243,14 @@ mod tests {
         // The probe keeps the reading of the shortest round trip of the last few: one delayed
         // 50 ms on the way back reads 25 ms off and is passed over.
         let mut probe = ClockProbe::default();
-        probe.add(ClockReading::new(0, 60 * MS, 5 * MS));
-        probe.add(ClockReading::new(100 * MS, 102 * MS, 101 * MS));
+        probe.add(ClockReading::new(0, 60 * MS, 5 * MS), None);
+        probe.add(ClockReading::new(100 * MS, 102 * MS, 101 * MS), None);
         assert_eq!(probe.best().map(|r| r.offset_ms), Some(0.0));
         for k in 0..ClockProbe::KEPT as u64 {
-            probe.add(ClockReading::new(k * MS, k * MS + 10 * MS, k * MS + 8 * MS));
+            probe.add(
+                ClockReading::new(k * MS, k * MS + 10 * MS, k * MS + 8 * MS),
+                None,
+            );
         }
         assert_eq!(
             probe.best().map(|r| r.offset_ms),
