@@ -2055,6 +2055,8 @@ mod tests {
     /// a clock set back) is taken back once its capture delay has settled, though no reading
     /// of its new clock has come: the readings of its old clock are forgotten as its delay
     /// moves away from theirs. Kept, they held it out until they aged out (8 queries, 40 s).
+    /// And one read right, then stepped ahead, is left out once judged ahead: its old reading
+    /// does not show it agreeing.
     #[test]
     fn readings_of_a_clock_since_stepped_are_forgotten_and_the_camera_is_taken_back() {
         let sec = 1_000 * MS;
@@ -2094,6 +2096,25 @@ mod tests {
         assert!(watch.reading(1).is_some(), "the others' readings are kept");
         assert!(back.is_some_and(|k| k < 2 * settled), "{back:?}");
         assert!(!watch.suspect(0) && !watch.left_out(0));
+        // The other way: read right, then stepped 300 ms ahead. Its old reading, kept, showed
+        // its clock agreeing with the others' and kept it in the sets once it was judged ahead.
+        let mut watch = ClockWatch::new(3, 75 * MS);
+        for k in 0..settled {
+            frame(&mut watch, k, 0);
+        }
+        for c in 0..3 {
+            let at = 100 * sec + settled * 100 * MS;
+            watch.probed(c, ClockReading::new(at, at + 2 * MS, at + MS));
+        }
+        let mut judged = None;
+        for k in settled..2 * settled {
+            frame(&mut watch, k, 300);
+            if watch.suspect(0) {
+                judged.get_or_insert(k - settled);
+            }
+        }
+        assert!(judged.is_some(), "judged ahead");
+        assert_eq!(watch.left_out_changes(), [(0, true)]);
     }
 
     /// A paced camera whose clock is set back goes on being paced from its new stamps.
