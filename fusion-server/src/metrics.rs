@@ -491,8 +491,9 @@ pub fn render(m: &Metrics, s: &Snapshot) -> String {
     camera_gauge(
         "mvsa_camera_clock_left_out",
         "1 while the camera is left out of the steps: its stamps are ahead of the other \
-         cameras' (its frames reach us sooner after them, and its host clock is not shown to \
-         agree with theirs), and they would set every step's time.",
+         cameras' (its host clock, queried, reads ahead of theirs, or its frames reach us \
+         sooner after their stamps and its host clock is not shown to agree), and they would \
+         set every step's time.",
         flag(&s.clock_left_out),
     );
     camera_gauge(
