@@ -731,6 +731,84 @@ async fn a_camera_on_a_faster_link_than_the_others_is_judged_ahead_but_not_left_
     Ok(())
 }
 
+/// Top's host clock 300 ms ahead of the others', then stepped right by 300 ms (less than a
+/// second: not a clock set back; ntpd steps any offset over 128 ms): left out while ahead, it
+/// is back in the steps within seconds. Its clock readings of 300 ms ahead are forgotten as its
+/// capture delay moves; kept, they held it out for as long as they were kept (8 queries, 40 s)
+/// where no reading of the new clock came over a shorter round trip.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_camera_stepped_right_after_running_ahead_is_back_in_the_steps_within_seconds()
+-> anyhow::Result<()> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicI64, Ordering};
+    init_tracing();
+    let router = TestRouter::start().await?;
+    let data = tempfile::tempdir()?;
+    let server = start_server(&router, data.path()).await?;
+    let client = router.client().await?;
+    let top_ahead = Arc::new(AtomicI64::new(300_000_000));
+    let ahead = {
+        let top_ahead = top_ahead.clone();
+        move |camera: &str| {
+            if camera == "top" {
+                top_ahead.load(Ordering::SeqCst)
+            } else {
+                0
+            }
+        }
+    };
+    let mut clocks = Vec::new();
+    for camera in CAMERAS {
+        let ahead = ahead.clone();
+        let answer = move |now: u64| now.saturating_add_signed(ahead(camera)).to_string();
+        clocks.push(serve_clock(&client, camera, Duration::ZERO, answer).await?);
+    }
+    let publisher = publish_cameras(&client, ahead, |_| Duration::ZERO);
+    eventually_async(Duration::from_secs(30), "top left out", || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        (camera_status(&status, "top")?["clock_left_out"] == true).then_some(())
+    })
+    .await?;
+    // Stay left out over a clock query or two (one every 5 s, the first a second in).
+    tokio::time::sleep(Duration::from_secs(6)).await;
+    top_ahead.store(0, Ordering::SeqCst);
+    let stepped = std::time::Instant::now();
+    // Its host now answers 20 ms late: its new readings, of a longer round trip than the old
+    // ones' 2 ms, never take their place as the best (the old ones must be forgotten).
+    clocks.pop().expect("top's clock").abort();
+    let answer = |now: u64| now.to_string();
+    clocks.push(serve_clock(&client, "top", Duration::from_millis(20), answer).await?);
+    let last_before = all_steps(&client).await?.last().map_or(0, |s| s.seq);
+    // Its delay is judged back with the others' in about 4 s.
+    let back = eventually_async(Duration::from_secs(10), "top back in the steps", || async {
+        let status = get_json(&client, "mvsa/status").await.ok()?;
+        let top = camera_status(&status, "top")?;
+        (top["clock_left_out"] == false && top["clock_suspect"] == false).then(|| top.clone())
+    })
+    .await?;
+    let back_after = stepped.elapsed();
+    let after = eventually_async(Duration::from_secs(10), "5 steps after", || async {
+        let steps = all_steps(&client).await.ok()?;
+        let new: Vec<Step> = steps.into_iter().filter(|s| s.seq > last_before).collect();
+        let with_top = new
+            .iter()
+            .rev()
+            .take_while(|s| s.views.iter().all(|v| v.present));
+        (with_top.count() >= 5).then_some(())
+    })
+    .await;
+    publisher.abort();
+    for c in clocks {
+        c.abort();
+    }
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await?;
+    after?;
+    println!("top back after {back_after:?}: {back}");
+    Ok(())
+}
+
 /// Every camera host's clock set back together (3 s ahead, then corrected, as a correction of
 /// their one time source does): the steps go on from the new timeline at once, where every
 /// frame used to be refused as out of order until the new stamps passed the old ones (3 s of no
