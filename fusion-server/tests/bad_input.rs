@@ -608,6 +608,46 @@ fn publish_cameras(
     })
 }
 
+/// Withdraws the test's cameras (`publisher`) and clock queryables, then stops the server,
+/// the client's session and the router.
+async fn stop_all(
+    router: TestRouter,
+    server: Server,
+    client: zenoh::Session,
+    publisher: tokio::task::JoinHandle<()>,
+    clocks: Vec<tokio::task::JoinHandle<()>>,
+) -> anyhow::Result<()> {
+    publisher.abort();
+    for c in clocks {
+        c.abort();
+    }
+    server.stop().await?;
+    close_session(client).await?;
+    router.close().await
+}
+
+/// Whether `mvsa/status` shows a reading of each of `cameras`' host clocks.
+fn clocks_read(status: &serde_json::Value, cameras: &[&str]) -> bool {
+    cameras
+        .iter()
+        .all(|&c| camera_status(status, c).is_some_and(|c| c["clock_offset_ms"].is_f64()))
+}
+
+/// Every camera's host clock queryable, in `CAMERAS` order, each reading `ahead(camera)` ns
+/// off this host's clock, answering at once.
+async fn serve_clocks(
+    client: &zenoh::Session,
+    ahead: impl Fn(&str) -> i64 + Clone + Send + 'static,
+) -> anyhow::Result<Vec<tokio::task::JoinHandle<()>>> {
+    let mut clocks = Vec::new();
+    for camera in CAMERAS {
+        let ahead = ahead.clone();
+        let answer = move |now: u64| now.saturating_add_signed(ahead(camera)).to_string();
+        clocks.push(serve_clock(client, camera, Duration::ZERO, answer).await?);
+    }
+    Ok(clocks)
+}
+
 /// Which views are present (front, side, top) in the steps once top, stamping `top_ahead_ns`
 /// off this host's clock (its clock queryable reading as far off), is judged off by the clock
 /// watch and every camera's host clock is read; front's and side's frames are sent
@@ -622,12 +662,7 @@ async fn views_once_top_is_judged_off(
     let server = start_server(&router, data.path()).await?;
     let client = router.client().await?;
     let ahead = move |camera: &str| if camera == "top" { top_ahead_ns } else { 0 };
-    let mut clocks = Vec::new();
-    for camera in CAMERAS {
-        let off = ahead(camera);
-        let answer = move |now: u64| now.saturating_add_signed(off).to_string();
-        clocks.push(serve_clock(&client, camera, Duration::ZERO, answer).await?);
-    }
+    let clocks = serve_clocks(&client, ahead).await?;
     let late = move |camera: &str| {
         if camera == "top" {
             Duration::ZERO
@@ -641,9 +676,7 @@ async fn views_once_top_is_judged_off(
         "top judged off and every clock read",
         || async {
             let status = get_json(&client, "mvsa/status").await.ok()?;
-            let read = CAMERAS
-                .iter()
-                .all(|&c| camera_status(&status, c).is_some_and(|c| c["clock_offset_ms"].is_f64()));
+            let read = clocks_read(&status, &CAMERAS);
             let top = camera_status(&status, "top")?;
             (top["clock_suspect"] == true && read).then(|| top.clone())
         },
@@ -656,13 +689,7 @@ async fn views_once_top_is_judged_off(
         (steps.len() >= judged + 10).then_some(steps)
     })
     .await?;
-    publisher.abort();
-    for c in clocks {
-        c.abort();
-    }
-    server.stop().await?;
-    close_session(client).await?;
-    router.close().await?;
+    stop_all(router, server, client, publisher, clocks).await?;
     let present = |s: &Step| -> Vec<bool> { s.views.iter().map(|v| v.present).collect() };
     Ok((
         steps[judged + 1..].iter().map(present).collect(),
@@ -757,12 +784,7 @@ async fn a_camera_stepped_right_after_running_ahead_is_back_in_the_steps_within_
             }
         }
     };
-    let mut clocks = Vec::new();
-    for camera in CAMERAS {
-        let ahead = ahead.clone();
-        let answer = move |now: u64| now.saturating_add_signed(ahead(camera)).to_string();
-        clocks.push(serve_clock(&client, camera, Duration::ZERO, answer).await?);
-    }
+    let mut clocks = serve_clocks(&client, ahead.clone()).await?;
     let publisher = publish_cameras(&client, ahead, |_| Duration::ZERO);
     eventually_async(Duration::from_secs(30), "top left out", || async {
         let status = get_json(&client, "mvsa/status").await.ok()?;
@@ -797,13 +819,7 @@ async fn a_camera_stepped_right_after_running_ahead_is_back_in_the_steps_within_
         (with_top.count() >= 5).then_some(())
     })
     .await;
-    publisher.abort();
-    for c in clocks {
-        c.abort();
-    }
-    server.stop().await?;
-    close_session(client).await?;
-    router.close().await?;
+    stop_all(router, server, client, publisher, clocks).await?;
     after?;
     println!("top back after {back_after:?}: {back}");
     Ok(())
@@ -1083,10 +1099,7 @@ async fn top_beside(honest: &[&str], fault: Top) -> anyhow::Result<serde_json::V
         "top flagged and measured",
         || async {
             let status = get_json(&client, "mvsa/status").await.ok()?;
-            let measured = honest
-                .iter()
-                .chain(&["top"])
-                .all(|&c| camera_status(&status, c).is_some_and(|c| c["clock_offset_ms"].is_f64()));
+            let measured = clocks_read(&status, honest) && clocks_read(&status, &["top"]);
             let flagged = camera_status(&status, "top")?["clock_suspect"] == true;
             let counted = !side_dead || status["rejected"]["clock_reading"].as_u64() >= Some(1);
             (flagged && measured && counted).then_some(status)
