@@ -51,43 +51,32 @@ async fn main() -> ExitCode {
         })
         .await
         .map(|s| {
-            println!(
-                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}{}{}{}{}",
-                s.steps,
-                s.partial_steps,
-                s.frames,
-                s.rejected,
-                s.thinned,
-                if s.frozen.is_empty() {
-                    String::new()
-                } else {
-                    format!("; frozen, not recorded {:?}", s.frozen)
-                },
-                if s.clock_suspects.is_empty() {
-                    String::new()
-                } else {
-                    format!(
-                        "; clock off (ms) {:?}, host clocks as queried (ms) {:?}",
-                        s.clock_suspects, s.clock_offsets_ms
-                    )
-                },
-                if s.clock_left_out.is_empty() {
-                    String::new()
-                } else {
-                    format!(
-                        "; left out for a time, stamps ahead of the other cameras' {:?}",
-                        s.clock_left_out
-                    )
-                },
-                if s.clock_unanswered.is_empty() {
-                    String::new()
-                } else {
-                    format!(
-                        "; host clocks not checked, clock queries unanswered in a row {:?}",
-                        s.clock_unanswered
-                    )
-                }
+            let mut line = format!(
+                "recorded {} steps ({} partial); frames {:?}; rejected {:?}; thinned {:?}",
+                s.steps, s.partial_steps, s.frames, s.rejected, s.thinned,
             );
+            if !s.frozen.is_empty() {
+                line += &format!("; frozen, not recorded {:?}", s.frozen);
+            }
+            if !s.clock_suspects.is_empty() {
+                line += &format!(
+                    "; clock off (ms) {:?}, host clocks as queried (ms) {:?}",
+                    s.clock_suspects, s.clock_offsets_ms
+                );
+            }
+            if !s.clock_left_out.is_empty() {
+                line += &format!(
+                    "; left out for a time, stamps ahead of the other cameras' {:?}",
+                    s.clock_left_out
+                );
+            }
+            if !s.clock_unanswered.is_empty() {
+                line += &format!(
+                    "; host clocks not checked, clock queries unanswered in a row {:?}",
+                    s.clock_unanswered
+                );
+            }
+            println!("{line}");
         }),
     };
     match result {

@@ -944,20 +944,16 @@ fn check_clocks(s: &Shared, index: usize, capture_ns: u64, seq: u64, received_ns
     let mut clocks = lock(&s.clocks);
     for change in clocks.observe(index, received_ns, capture_ns, seq) {
         match change {
-            ClockChange::Off { camera, off_ms } => {
-                tracing::warn!(
-                    camera = s.cameras[camera].as_str(),
-                    capture_delay_ms = format!("{:.0}", clocks.delay_ms(camera).unwrap_or(0.0)),
-                    "{}",
-                    clocks.warning(camera, off_ms)
-                );
-            }
-            ClockChange::Back { camera } => {
-                tracing::info!(
-                    camera = s.cameras[camera].as_str(),
-                    "camera's clock agrees with the others' again"
-                );
-            }
+            ClockChange::Off { camera, off_ms } => tracing::warn!(
+                camera = s.cameras[camera].as_str(),
+                capture_delay_ms = format!("{:.0}", clocks.delay_ms(camera).unwrap_or(0.0)),
+                "{}",
+                clocks.warning(camera, off_ms)
+            ),
+            ClockChange::Back { camera } => tracing::info!(
+                camera = s.cameras[camera].as_str(),
+                "camera's clock agrees with the others' again"
+            ),
         }
     }
     leave_out(s, &mut clocks);
@@ -1128,7 +1124,7 @@ fn decode_loop(s: &Shared, mut splitter: Option<ExpertSplitter>) {
             (pushed, sync.take_clock_steps())
         };
         // The clock watch saw the step in `admit` and started the camera's judgement over.
-        for step in &steps {
+        for step in steps {
             tracing::warn!(
                 camera,
                 back_s = format!("{:.3}", step.back_ns as f64 * 1e-9),

@@ -486,9 +486,9 @@ impl ClockWatch {
     /// lose a good view. A camera behind, or whose frames are slow to arrive, is never left
     /// out: it misses, on its own, the sets its frames are too late for.
     fn stamps_ahead(&self, camera: usize) -> bool {
-        self.clock_ahead_ms(camera)
-            .is_some_and(|ms| ms > self.tolerance_ms)
-            || self.suspect(camera) && self.ahead[camera] && !self.clock_agrees(camera)
+        let read = self.clock_ahead_ms(camera);
+        read.is_some_and(|ms| ms > self.tolerance_ms)
+            || self.suspect(camera) && self.ahead[camera] && !self.agrees(read)
     }
 
     /// Whether `camera` is left out of the sets, as last given by
@@ -516,8 +516,13 @@ impl ClockWatch {
     /// hosts' ([`ClockWatch::clock_ahead_ms`]). False where the camera or all the others give
     /// no reading.
     pub fn clock_agrees(&self, camera: usize) -> bool {
-        self.clock_ahead_ms(camera)
-            .is_some_and(|ms| ms.abs() < self.tolerance_ms / 2.0)
+        self.agrees(self.clock_ahead_ms(camera))
+    }
+
+    /// Whether a clock read `ahead_ms` ahead of the common clock ([`ClockWatch::clock_ahead_ms`])
+    /// agrees with it.
+    fn agrees(&self, ahead_ms: Option<f64>) -> bool {
+        ahead_ms.is_some_and(|ms| ms.abs() < self.tolerance_ms / 2.0)
     }
 
     /// How far (ms) `camera`'s host clock, queried, reads ahead of the cameras' hosts' common
@@ -539,15 +544,15 @@ impl ClockWatch {
                 .map(|r| r.offset_ms)
         };
         let own = trusted(camera)?;
-        let others: Vec<f64> = (0..self.probes.len())
+        let mut votes: Vec<f64> = (0..self.probes.len())
             .filter(|&c| c != camera && !self.suspect[c])
             .filter_map(trusted)
             .collect();
-        let mut votes = match others[..] {
-            [] => return None,
-            [other] => vec![own, other, 0.0],
-            _ => [others, vec![own]].concat(),
-        };
+        match votes.len() {
+            0 => return None,
+            1 => votes.extend([own, 0.0]),
+            _ => votes.push(own),
+        }
         votes.sort_by(f64::total_cmp);
         Some(own - median(&votes)?)
     }
